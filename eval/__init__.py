@@ -1,0 +1,1 @@
+"""sedino-jax eval entry points."""

@@ -1,0 +1,1 @@
+"""The SeDINO encoder: CLIP-text -> DINOv2 aligner, per-head selection, instruction tags, segmentation."""

@@ -1,0 +1,1 @@
+"""A batched MJX tabletop manipulation benchmark with language-instructed tasks."""

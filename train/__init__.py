@@ -1,0 +1,1 @@
+"""sedino-jax train entry points."""

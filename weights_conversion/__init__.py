@@ -1,0 +1,1 @@
+"""Turn PyTorch checkpoints (Hugging Face, facebookresearch, OpenAI/open_clip) into Orbax checkpoints."""

@@ -1,0 +1,26 @@
+"""sedino-jax: SeDINO, its DINOv2 and CLIP towers, and an MJX manipulation benchmark, in JAX/Flax.
+
+The public API is imported lazily so that `import sedino_jax` (and the CLI's start-up) stays fast.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+__version__ = "0.1.0"
+
+# public name -> module that defines it
+_LAZY = {
+    "SedinoError": "sedino_jax.errors",
+    "save_checkpoint": "sedino_jax.checkpoint",
+    "load_checkpoint": "sedino_jax.checkpoint",
+}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'sedino_jax' has no attribute {name!r}")

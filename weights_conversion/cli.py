@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 
 # Each model family adds a parser here: name -> (module with `convert_cli(args)`, help text).
-FAMILIES: dict[str, tuple[str, str]] = {}
+FAMILIES: dict[str, tuple[str, str]] = {
+    "aligner": ("weights_conversion.aligner", "Talk2DINO projection (CLIP text -> DINOv2) -> aligner φ"),
+}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

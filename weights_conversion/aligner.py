@@ -1,0 +1,96 @@
+"""Talk2DINO projection weights (PyTorch) -> an aligner checkpoint: `sedino convert aligner SRC OUT`.
+
+Talk2DINO's `ProjectionLayer` state dict (e.g. its released `vitb_mlp_infonce.pth`) names the layers
+`linear_layer.{weight,bias}` (P→D) and `hidden_layers.N.{weight,bias}` (D→D); older checkpoints call the
+single hidden layer `linear_layer2`. Its head-weighting extras (`attn_weights`, `weight_layer1/2`) are not
+used by SeDINO and are skipped. PyTorch Linear weights are (out, in): transposed into Flax kernels.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+
+import numpy as np
+
+from sedino_jax.errors import ConversionError
+from weights_conversion.state_dict import StateDict, check_state_dict, read_state_dict, strip_prefix
+
+_IGNORED = ("attn_weights", "weight_layer1.weight", "weight_layer1.bias", "weight_layer2.weight",
+            "weight_layer2.bias", "logit_scale")
+
+
+def convert_state_dict(state: StateDict, act: str = "tanh") -> tuple[dict, dict]:
+    """Talk2DINO projection state dict -> (aligner params pytree, aligner config)."""
+    from sedino_jax.encoder.aligner import aligner_config
+
+    state = strip_prefix(dict(state), ("module.", "proj."))
+    if "linear_layer2.weight" in state:  # the old single-hidden-layer name
+        state["hidden_layers.0.weight"] = state.pop("linear_layer2.weight")
+        state["hidden_layers.0.bias"] = state.pop("linear_layer2.bias")
+    if "linear_layer.weight" not in state:
+        raise ConversionError(
+            "not a Talk2DINO projection: no 'linear_layer.weight' among "
+            f"{sorted(state)[:8]}{' ...' if len(state) > 8 else ''}"
+        )
+    vision_dim, text_dim = state["linear_layer.weight"].shape
+    hidden = sorted({int(m.group(1)) for k in state if (m := re.match(r"hidden_layers\.(\d+)\.", k))})
+    hidden_layers = len(hidden)
+    expected = {"linear_layer.weight": (vision_dim, text_dim), "linear_layer.bias": (vision_dim,)}
+    for i in range(hidden_layers):
+        expected[f"hidden_layers.{i}.weight"] = (vision_dim, vision_dim)
+        expected[f"hidden_layers.{i}.bias"] = (vision_dim,)
+    check_state_dict(state, expected, what=f"a Talk2DINO projection {text_dim}->{vision_dim}",
+                     ignored=_IGNORED)
+    names = ["linear_layer"] + [f"hidden_layers.{i}" for i in range(hidden_layers)]
+    params = {
+        f"dense_{i}": {"kernel": np.ascontiguousarray(state[f"{name}.weight"].T, dtype=np.float32),
+                       "bias": np.asarray(state[f"{name}.bias"], dtype=np.float32)}
+        for i, name in enumerate(names)
+    }
+    return params, aligner_config(text_dim, vision_dim, act=act, hidden_layers=hidden_layers)
+
+
+def _torch_reference(state: StateDict, act: str, text: np.ndarray) -> np.ndarray:
+    """Talk2DINO's `project_clip_txt` rebuilt from torch layers, for --verify."""
+    import torch
+
+    state = strip_prefix(dict(state), ("module.", "proj."))
+    if "linear_layer2.weight" in state:
+        state["hidden_layers.0.weight"] = state.pop("linear_layer2.weight")
+        state["hidden_layers.0.bias"] = state.pop("linear_layer2.bias")
+    activation = {"tanh": torch.tanh, "gelu": torch.nn.functional.gelu, "relu": torch.relu}[act]
+    with torch.no_grad():
+        x = torch.nn.functional.linear(torch.from_numpy(text), torch.from_numpy(state["linear_layer.weight"]),
+                                       torch.from_numpy(state["linear_layer.bias"]))
+        i = 0
+        while f"hidden_layers.{i}.weight" in state:
+            weight, bias = state[f"hidden_layers.{i}.weight"], state[f"hidden_layers.{i}.bias"]
+            x = torch.nn.functional.linear(activation(x), torch.from_numpy(weight), torch.from_numpy(bias))
+            i += 1
+    return x.numpy()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--act", choices=("tanh", "gelu", "relu"), default="tanh",
+                        help="hidden activation of the weights (Talk2DINO: tanh; SeDINO: gelu)")
+
+
+def convert_cli(args: argparse.Namespace) -> int:
+    from sedino_jax.checkpoint import save_checkpoint
+    from sedino_jax.encoder.aligner import Aligner
+
+    state = read_state_dict(args.src)
+    params, config = convert_state_dict(state, act=args.act)
+    if args.verify:
+        text = np.random.default_rng(0).standard_normal((4, config["text_dim"])).astype(np.float32)
+        ours = np.asarray(Aligner(params, config)(text))
+        ref = _torch_reference(state, args.act, text)
+        err = float(np.max(np.abs(ours - ref)) / (np.max(np.abs(ref)) + 1e-12))
+        print(f"verify: max relative difference to the PyTorch projection {err:.2e}")
+        if err > 1e-4:
+            raise ConversionError(f"converted aligner differs from PyTorch (relative error {err:.2e})")
+    save_checkpoint(args.out, params, config, overwrite=args.overwrite)
+    print(f"wrote aligner {config['text_dim']}->{config['vision_dim']} ({config['act']}, "
+          f"{config['hidden_layers']} hidden layer(s)) to {args.out}")
+    return 0

@@ -15,6 +15,10 @@ _LAZY = {
     "SedinoError": "sedino_jax.errors",
     "save_checkpoint": "sedino_jax.checkpoint",
     "load_checkpoint": "sedino_jax.checkpoint",
+    "load_clip": "sedino_jax.towers.clip",
+    "ClipModel": "sedino_jax.towers.clip",
+    "ClipConfig": "sedino_jax.towers.clip",
+    "tokenize": "sedino_jax.towers.tokenizer",
 }
 
 __all__ = sorted(_LAZY)

@@ -6,6 +6,7 @@ import argparse
 
 # Each model family adds a parser here: name -> (module with `convert_cli(args)`, help text).
 FAMILIES: dict[str, tuple[str, str]] = {
+    "dinov2": ("weights_conversion.dinov2", "DINOv2 (HF directory, facebookresearch .pth, Hub id) -> DINOv2"),
     "clip": ("weights_conversion.clip", "CLIP (Hugging Face dir, OpenAI .pt, open_clip state dict) -> CLIP"),
     "aligner": ("weights_conversion.aligner", "Talk2DINO projection (CLIP text -> DINOv2) -> aligner φ"),
 }

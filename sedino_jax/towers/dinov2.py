@@ -1,0 +1,412 @@
+"""DINOv2 ViT (S/B/L/g, with or without register tokens) in Flax, equal to the PyTorch references.
+
+The forward pass is a pure function of (params, images): `Dinov2(config).apply({"params": p}, images)`.
+Block parameters are stacked over layers (leading axis L), so the blocks can run unrolled or as a scan
+without changing the checkpoint. Every block uses fused attention (cuDNN on NVIDIA GPUs for 16-bit compute)
+except the last, which forms its q·k/√d logits explicitly because SeDINO reads them.
+
+Numerics follow the checkpoint's origin, kept in the config:
+- position-embedding interpolation (bicubic, PyTorch's exact kernels, see `layers.resize_bicubic`):
+  Hugging Face `Dinov2Model`: size=(h, w), no antialias; `Dinov2WithRegistersModel`: the same with
+  antialias; facebookresearch non-register models: scale_factor=((h + 0.1)/M, (w + 0.1)/M), no antialias;
+  facebookresearch register models: antialias, size=(h, w). All skip it when the grid matches a square image.
+- token order [CLS, registers, patches]; registers are inserted after the position embedding is added.
+- LayerNorm eps 1e-6, exact (erf) GELU, SwiGLU for g/14; LayerNorm and softmax in float32 under bf16.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+from typing import Any
+
+import flax.linen as nn
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sedino_jax.errors import ImageError, SedinoError
+from sedino_jax.towers import layers
+
+# width, depth, heads; head_dim is 64 in every released DINOv2
+VARIANTS = {"S": (384, 12, 6), "B": (768, 12, 12), "L": (1024, 24, 16), "g": (1536, 40, 24)}
+
+# origin -> (antialias, offset) of the position-embedding interpolation; offset > 0 means PyTorch gets
+# scale_factor=(n + offset) / grid instead of size=n
+INTERPOLATION_RULES = {
+    "hf": (False, 0.0),
+    "hf-registers": (True, 0.0),
+    "facebookresearch": (False, 0.1),
+    "facebookresearch-registers": (True, 0.0),
+}
+
+
+def swiglu_hidden_dim(hidden_size: int, mlp_ratio: float = 4.0) -> int:
+    """DINOv2's SwiGLU width: two thirds of the MLP width, rounded up to a multiple of 8 (4096 for g/14)."""
+    return (int(int(hidden_size * mlp_ratio) * 2 / 3) + 7) // 8 * 8
+
+
+@dataclasses.dataclass(frozen=True)
+class Dinov2Config:
+    """What a DINOv2 checkpoint is: sizes, FFN kind, and the numerics rules of where it came from."""
+
+    hidden_size: int = 768
+    num_layers: int = 12
+    num_heads: int = 12
+    mlp_dim: int = 3072  # hidden width of the FFN (per branch for SwiGLU)
+    ffn: str = "mlp"  # "mlp" (Linear-GELU-Linear) or "swiglu" (g/14)
+    patch_size: int = 14
+    num_channels: int = 3
+    num_register_tokens: int = 0
+    pos_grid: int = 37  # the learned position embeddings form a pos_grid × pos_grid grid (518 / 14)
+    interpolate_antialias: bool = False
+    interpolate_offset: float = 0.0
+    layer_norm_eps: float = 1e-6
+    origin: str = "hf"  # a key of INTERPOLATION_RULES; kept for the record
+
+    def __post_init__(self):
+        if self.ffn not in ("mlp", "swiglu"):
+            raise SedinoError(f"Dinov2Config.ffn must be 'mlp' or 'swiglu', got {self.ffn!r}")
+        if self.hidden_size % self.num_heads:
+            raise SedinoError(
+                f"hidden_size {self.hidden_size} is not divisible by num_heads {self.num_heads}"
+            )
+
+    @property
+    def head_dim(self) -> int:
+        return self.hidden_size // self.num_heads
+
+    @classmethod
+    def from_variant(
+        cls, variant: str, *, registers: int = 0, origin: str | None = None, **overrides
+    ) -> Dinov2Config:
+        """ "S/14", "B/14", "L/14", "g/14" (SwiGLU); `registers=4` for the register models; overrides win."""
+        name, _, patch = variant.partition("/")
+        if name not in VARIANTS or patch not in ("", "14"):
+            raise SedinoError(f"unknown DINOv2 variant {variant!r}; expected one of S/14, B/14, L/14, g/14")
+        width, depth, heads = VARIANTS[name]
+        origin = origin or ("hf-registers" if registers else "hf")
+        if origin not in INTERPOLATION_RULES:
+            raise SedinoError(f"unknown origin {origin!r}; expected one of {', '.join(INTERPOLATION_RULES)}")
+        antialias, offset = INTERPOLATION_RULES[origin]
+        fields = dict(
+            hidden_size=width,
+            num_layers=depth,
+            num_heads=heads,
+            mlp_dim=swiglu_hidden_dim(width) if name == "g" else 4 * width,
+            ffn="swiglu" if name == "g" else "mlp",
+            num_register_tokens=registers,
+            interpolate_antialias=antialias,
+            interpolate_offset=offset,
+            origin=origin,
+        )
+        fields.update(overrides)
+        return cls(**fields)
+
+    def to_dict(self) -> dict:
+        return {"family": "dinov2", **dataclasses.asdict(self)}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> Dinov2Config:
+        data = dict(data)
+        family = data.pop("family", "dinov2")
+        if family != "dinov2":
+            raise SedinoError(f"this checkpoint holds a {family!r} model, not DINOv2")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise SedinoError(f"unknown DINOv2 config fields {unknown}; known: {sorted(known)}")
+        return cls(**data)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> Dinov2Config:
+        return cls.from_dict(json.loads(text))
+
+
+@flax.struct.dataclass
+class Dinov2Output:
+    cls_token: jax.Array  # (B, D), after the final norm
+    patch_tokens: jax.Array  # (B, h, w, D), after the final norm
+    register_tokens: jax.Array  # (B, R, D), after the final norm; R may be 0
+    attn_logits: jax.Array  # (B, heads, T, T) last block, pre-softmax q·k/√d; tokens [CLS, R.., patches]
+    hidden_states: dict  # {i: (B, T, D)}: tokens after i blocks (0 = embeddings), before the final norm
+
+
+def check_images(images: Any, config: Dinov2Config) -> None:
+    """Raise ImageError unless `images` is (B, H, W, C) with H, W multiples of the patch and C channels."""
+    shape = tuple(getattr(images, "shape", ()))
+    p, c = config.patch_size, config.num_channels
+    if len(shape) != 4:
+        hint = " (add a batch axis: images[None])" if len(shape) == 3 else ""
+        raise ImageError(f"DINOv2 takes NHWC images (B, H, W, {c}); got an array of shape {shape}{hint}")
+    _, height, width, channels = shape
+    if channels != c:
+        hint = " (this looks like NCHW: transpose to NHWC)" if shape[1] == c else ""
+        raise ImageError(f"DINOv2 takes images with {c} channels (B, H, W, {c}); got shape {shape}{hint}")
+    bad = [(name, n) for name, n in (("height", height), ("width", width)) if n % p or n == 0]
+    if bad:
+        what = ", ".join(f"{name} {n} (nearest: {max(p, n // p * p)} or {n // p * p + p})" for name, n in bad)
+        raise ImageError(f"image height and width must be multiples of the patch size {p}; got {what}")
+
+
+def _layer_norm(x: jax.Array, p: dict, eps: float) -> jax.Array:
+    """LayerNorm over the last axis in float32, whatever the compute dtype."""
+    x = x.astype(jnp.float32)
+    mean = x.mean(-1, keepdims=True)
+    var = jnp.square(x - mean).mean(-1, keepdims=True)
+    return (x - mean) * jax.lax.rsqrt(var + eps) * p["scale"] + p["bias"]
+
+
+def _dense(x: jax.Array, p: dict, dtype: Any) -> jax.Array:
+    return jnp.dot(x.astype(dtype), p["kernel"].astype(dtype)) + p["bias"].astype(dtype)
+
+
+def _ffn(x: jax.Array, p: dict, ffn: str, dtype: Any) -> jax.Array:
+    if ffn == "swiglu":
+        gate, up = jnp.split(_dense(x, p["w12"], dtype), 2, axis=-1)  # (B, T, F) each; the gate comes first
+        return _dense(jax.nn.silu(gate) * up, p["w3"], dtype)
+    return _dense(jax.nn.gelu(_dense(x, p["fc1"], dtype), approximate=False), p["fc2"], dtype)
+
+
+def block(
+    p: dict,
+    x: jax.Array,
+    *,
+    config: Dinov2Config,
+    dtype: Any,
+    explicit_logits: bool = False,
+    attention_impl: str | None = None,
+) -> tuple[jax.Array, dict]:
+    """One pre-norm ViT block with LayerScale. x (B, T, D) float32 -> (x, {"attn_logits": (B, H, T, T)}).
+
+    The residual stream stays in float32 (as under PyTorch autocast, where LayerScale's float32 gamma
+    promotes the branch); the matmuls run in `dtype`.
+    """
+    batch, tokens, width = x.shape
+    heads, head_dim = config.num_heads, config.head_dim
+    h = _layer_norm(x, p["norm1"], config.layer_norm_eps)
+    qkv = _dense(h, p["attn"]["qkv"], dtype).reshape(batch, tokens, 3, heads, head_dim)
+    q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]  # (B, T, H, Dh)
+    out = {}
+    if explicit_logits:
+        logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32)
+        logits = logits * head_dim**-0.5  # (B, H, T, T), like PyTorch: (q @ k^T) * scale
+        probs = jax.nn.softmax(logits, axis=-1).astype(dtype)
+        attn = jnp.einsum("bhqk,bkhd->bqhd", probs, v)  # (B, T, H, Dh)
+        out["attn_logits"] = logits
+    else:
+        attn = layers.dot_product_attention(q, k, v, implementation=attention_impl)
+    attn = _dense(attn.reshape(batch, tokens, width), p["attn"]["out"], dtype)
+    x = x + attn.astype(jnp.float32) * p["ls1"]
+    h = _ffn(_layer_norm(x, p["norm2"], config.layer_norm_eps), p["mlp"], config.ffn, dtype)
+    x = x + h.astype(jnp.float32) * p["ls2"]
+    return x, out
+
+
+def interpolated_pos_embed(pos_embed: jax.Array, config: Dinov2Config, grid_hw: tuple[int, int]) -> jax.Array:
+    """(1, 1 + M*M, D) learned embeddings -> (1, 1 + h*w, D) for an h × w patch grid, by the origin's rule."""
+    h, w = grid_hw
+    m = config.pos_grid
+    if (h, w) == (m, m):  # both references skip when the grid matches and the image is square
+        return pos_embed.astype(jnp.float32)
+    cls_pos, patch_pos = pos_embed[:, :1], pos_embed[:, 1:].reshape(m, m, -1)  # (M, M, D)
+    offset = config.interpolate_offset
+    scale_factor = ((h + offset) / m, (w + offset) / m) if offset else None
+    patch_pos = layers.resize_bicubic(
+        patch_pos, (h, w), scale_factor=scale_factor, antialias=config.interpolate_antialias
+    )  # (h, w, D)
+    return jnp.concatenate([cls_pos.astype(jnp.float32), patch_pos.reshape(1, h * w, -1)], axis=1)
+
+
+def _take_layer(blocks: dict, i: Any) -> dict:
+    return jax.tree.map(lambda a: a[i], blocks)
+
+
+class Dinov2(nn.Module):
+    """DINOv2 forward pass. images (B, H, W, C) float32, normalised; H, W multiples of the patch size."""
+
+    config: Dinov2Config
+    dtype: Any = jnp.float32  # compute dtype of matmuls and attention (LayerNorm/softmax stay float32)
+    scan_layers: bool = False  # lax.scan over blocks (faster compile) instead of unrolled
+    attention_impl: str | None = None  # None: cuDNN on NVIDIA GPUs for 16-bit compute, XLA otherwise
+
+    def _init_blocks(self, rng: jax.Array) -> dict:
+        c = self.config
+        n, d, f = c.num_layers, c.hidden_size, c.mlp_dim
+        keys = iter(jax.random.split(rng, 8))
+
+        def dense(fan_in: int, fan_out: int) -> dict:
+            kernel = 0.02 * jax.random.truncated_normal(next(keys), -2.0, 2.0, (n, fan_in, fan_out))
+            return {"kernel": kernel, "bias": jnp.zeros((n, fan_out))}
+
+        def norm() -> dict:
+            return {"scale": jnp.ones((n, d)), "bias": jnp.zeros((n, d))}
+
+        mlp = (
+            {"w12": dense(d, 2 * f), "w3": dense(f, d)}
+            if c.ffn == "swiglu"
+            else {"fc1": dense(d, f), "fc2": dense(f, d)}
+        )
+        return {
+            "norm1": norm(),
+            "attn": {"qkv": dense(d, 3 * d), "out": dense(d, d)},
+            "ls1": jnp.ones((n, d)),
+            "norm2": norm(),
+            "mlp": mlp,
+            "ls2": jnp.ones((n, d)),
+        }
+
+    @nn.compact
+    def __call__(self, images: jax.Array, *, hidden_layers: tuple[int, ...] = ()) -> Dinov2Output:
+        c = self.config
+        check_images(images, c)
+        batch, height, width, _ = images.shape
+        p, d, r = c.patch_size, c.hidden_size, c.num_register_tokens
+        gh, gw = height // p, width // p
+        normal = nn.initializers.truncated_normal(0.02)
+
+        patch_kernel = self.param(
+            "patch_embed",
+            lambda k: {
+                "kernel": normal(k, (p, p, c.num_channels, d)),  # HWIO
+                "bias": jnp.zeros((d,)),
+            },
+        )
+        cls_token = self.param("cls_token", normal, (1, 1, d))
+        pos_embed = self.param("pos_embed", normal, (1, 1 + c.pos_grid**2, d))
+        register_tokens = self.param("register_tokens", nn.initializers.zeros, (1, r, d)) if r else None
+        blocks = self.param("blocks", self._init_blocks)
+        final_norm = self.param("norm", lambda k: {"scale": jnp.ones((d,)), "bias": jnp.zeros((d,))})
+
+        # A stride-p, p×p convolution is a matmul over non-overlapping patches.
+        patches = images.reshape(batch, gh, p, gw, p, c.num_channels).transpose(0, 1, 3, 2, 4, 5)
+        patches = patches.reshape(batch, gh * gw, p * p * c.num_channels)  # (B, N, p*p*C), (y, x, c) order
+        kernel = patch_kernel["kernel"].reshape(p * p * c.num_channels, d)
+        x = _dense(patches, {"kernel": kernel, "bias": patch_kernel["bias"]}, self.dtype).astype(jnp.float32)
+        x = jnp.concatenate([jnp.broadcast_to(cls_token.astype(jnp.float32), (batch, 1, d)), x], axis=1)
+        x = x + interpolated_pos_embed(pos_embed, c, (gh, gw))  # (B, 1 + N, D)
+        if r:
+            regs = jnp.broadcast_to(register_tokens.astype(jnp.float32), (batch, r, d))
+            x = jnp.concatenate([x[:, :1], regs, x[:, 1:]], axis=1)  # (B, T = 1 + R + N, D)
+
+        wanted = sorted({i % (c.num_layers + 1) for i in hidden_layers})
+        hidden = {0: x} if 0 in wanted else {}
+        run_block = functools.partial(block, config=c, dtype=self.dtype, attention_impl=self.attention_impl)
+        body_layers = c.num_layers - 1  # all but the last, which forms explicit logits
+        if self.scan_layers and body_layers > 0:
+            keep = any(0 < i <= body_layers for i in wanted)
+
+            def step(x, i):
+                x, _ = run_block(_take_layer(blocks, i), x)
+                return x, (x if keep else None)
+
+            x, per_layer = jax.lax.scan(step, x, jnp.arange(body_layers))  # per_layer (L-1, B, T, D)
+            hidden.update({i: per_layer[i - 1] for i in wanted if 0 < i <= body_layers})
+        else:
+            for i in range(body_layers):
+                x, _ = run_block(_take_layer(blocks, i), x)
+                if i + 1 in wanted:
+                    hidden[i + 1] = x
+        x, out = run_block(_take_layer(blocks, c.num_layers - 1), x, explicit_logits=True)
+        if c.num_layers in wanted:
+            hidden[c.num_layers] = x
+
+        x = _layer_norm(x, final_norm, c.layer_norm_eps)  # (B, T, D) float32
+        return Dinov2Output(
+            cls_token=x[:, 0],
+            patch_tokens=x[:, 1 + r :].reshape(batch, gh, gw, d),
+            register_tokens=x[:, 1 : 1 + r],
+            attn_logits=out["attn_logits"],
+            hidden_states=hidden,
+        )
+
+
+_MATMUL_WEIGHTS = ("kernel",)
+
+
+def cast_matmul_weights(params: Any, dtype: Any) -> Any:
+    """Cast only the matmul kernels to `dtype` (LayerNorm, LayerScale, tokens and biases stay float32).
+
+    With bf16 compute the kernels are cast at every use anyway; casting them once saves that traffic and
+    gives the same numbers.
+    """
+
+    def cast(path, leaf):
+        name = getattr(path[-1], "key", None)
+        return leaf.astype(dtype) if name in _MATMUL_WEIGHTS else leaf
+
+    return jax.tree_util.tree_map_with_path(cast, params)
+
+
+class Dinov2Model:
+    """A DINOv2 tower with its params and config: `model(images, hidden_layers=())` -> Dinov2Output.
+
+    `model.module.apply({"params": model.params}, images)` is the same pure function, unjitted.
+    """
+
+    def __init__(
+        self,
+        config: Dinov2Config,
+        params: Any,
+        *,
+        dtype: Any = jnp.float32,
+        param_dtype: Any = None,
+        scan_layers: bool = False,
+        attention_impl: str | None = None,
+    ):
+        self.config = config
+        self.dtype = jnp.dtype(dtype)
+        self.module = Dinov2(config, dtype=self.dtype, scan_layers=scan_layers, attention_impl=attention_impl)
+        params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params)
+        kernel_dtype = self.dtype if param_dtype is None else jnp.dtype(param_dtype)
+        self.params = cast_matmul_weights(params, kernel_dtype) if kernel_dtype != jnp.float32 else params
+        self._forward = jax.jit(self.module.apply, static_argnames=("hidden_layers",))
+
+    def __call__(self, images: Any, *, hidden_layers: tuple[int, ...] = ()) -> Dinov2Output:
+        check_images(images, self.config)
+        layers_ = tuple(sorted({int(i) % (self.config.num_layers + 1) for i in hidden_layers}))
+        bad = [
+            i for i in hidden_layers if not -(self.config.num_layers + 1) <= int(i) <= self.config.num_layers
+        ]
+        if bad:
+            raise SedinoError(
+                f"hidden_layers {bad} out of range: this model has {self.config.num_layers} blocks "
+                f"(0 = embeddings, {self.config.num_layers} = last block, negatives count back)"
+            )
+        return self._forward({"params": self.params}, jnp.asarray(images, jnp.float32), hidden_layers=layers_)
+
+    @classmethod
+    def random(cls, config: Dinov2Config, *, seed: int = 0, **kwargs) -> Dinov2Model:
+        """Random weights (for benchmarks and smoke tests)."""
+        size = 2 * config.patch_size
+        dummy = jnp.zeros((1, size, size, config.num_channels))
+        params = jax.jit(Dinov2(config).init)(jax.random.key(seed), dummy)
+        return cls(config, params["params"], **kwargs)
+
+
+def load_dinov2(path_or_source: Any, *, dtype: Any = jnp.float32, **kwargs) -> Dinov2Model:
+    """A DINOv2 model from a converted checkpoint directory, or from anything `sedino convert dinov2` takes
+    (a Hugging Face directory, a facebookresearch `.pth`, a Hub id), converted in memory.
+
+    kwargs: `param_dtype` (matmul weights; default: `dtype`), `scan_layers`, `attention_impl`.
+    """
+    from sedino_jax.checkpoint import is_checkpoint, load_checkpoint
+
+    if is_checkpoint(path_or_source):
+        params, config_dict = load_checkpoint(path_or_source)
+        config = Dinov2Config.from_dict(config_dict)
+    else:
+        from weights_conversion.dinov2 import convert
+
+        params, config = convert(path_or_source)
+    return Dinov2Model(config, params, dtype=dtype, **kwargs)
+
+
+def tokens_to_numpy(output: Dinov2Output) -> dict[str, np.ndarray]:
+    """The named outputs as numpy arrays (for printing and comparisons)."""
+    return {k: np.asarray(v) for k, v in dataclasses.asdict(output).items() if k != "hidden_states"}

@@ -1,0 +1,133 @@
+"""Image preprocessing for the DINOv2 tower, reproducing Hugging Face's DINOv2 image processor.
+
+`facebook/dinov2-*` ship a `BitImageProcessor` config: convert to RGB, resize the shortest edge to 256
+with PIL bicubic, center-crop 224, rescale by 1/255, normalise with the ImageNet mean and std. `preprocess`
+follows the PIL path of that processor step by step (PIL for the resize, the same integer crop offsets, the
+same float rounding), so it gives the same array for the same input; sizes are parameters (SeDINO uses
+448 / 448).
+`preprocess_to_patch_multiple` keeps the aspect ratio instead of cropping: each side becomes a multiple of the
+patch size.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+from sedino_jax.errors import ImageError
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def _to_pil_rgb(image: Any) -> Image.Image:
+    if isinstance(image, Image.Image):
+        return image if image.mode == "RGB" else image.convert("RGB")
+    array = np.asarray(image)
+    if array.dtype != np.uint8:
+        raise ImageError(
+            f"expected uint8 images (H, W, 3) with values 0..255 or PIL images, got dtype {array.dtype}; "
+            "images that are already floats should be normalised directly"
+        )
+    if array.ndim == 2 or (array.ndim == 3 and array.shape[-1] in (1, 4)):
+        mode = {2: "L", 1: "L", 4: "RGBA"}[array.shape[-1] if array.ndim == 3 else 2]
+        return Image.fromarray(array.squeeze(-1) if array.ndim == 3 and mode == "L" else array, mode).convert(
+            "RGB"
+        )
+    if array.ndim != 3 or array.shape[-1] != 3:
+        raise ImageError(f"expected an image of shape (H, W, 3) (or (H, W), (H, W, 4)), got {array.shape}")
+    return Image.fromarray(array, "RGB")
+
+
+def _as_image_list(images: Any) -> list[Image.Image]:
+    if isinstance(images, Image.Image):
+        return [_to_pil_rgb(images)]
+    if isinstance(images, np.ndarray) and images.ndim == 4:
+        return [_to_pil_rgb(image) for image in images]
+    if isinstance(images, np.ndarray) and images.ndim in (2, 3):
+        return [_to_pil_rgb(images)]
+    if isinstance(images, Sequence) and not isinstance(images, str | bytes):
+        return [_to_pil_rgb(image) for image in images]
+    raise ImageError(
+        f"expected a PIL image, a uint8 array (H, W, 3) / (B, H, W, 3) or a list, got {type(images)}"
+    )
+
+
+def shortest_edge_size(height: int, width: int, shortest_edge: int) -> tuple[int, int]:
+    """(new_height, new_width) with the shorter side equal to `shortest_edge`; the longer one is truncated,
+    as transformers' `get_resize_output_image_size(default_to_square=False)` does."""
+    short, long = (width, height) if width <= height else (height, width)
+    new_long = int(shortest_edge * long / short)
+    return (new_long, shortest_edge) if width <= height else (shortest_edge, new_long)
+
+
+def _center_crop(array: np.ndarray, crop_hw: tuple[int, int]) -> np.ndarray:
+    """Center crop (H, W, C) uint8, zero-padding first when the image is smaller (transformers' rule)."""
+    height, width = array.shape[:2]
+    crop_h, crop_w = crop_hw
+    top, left = (height - crop_h) // 2, (width - crop_w) // 2
+    if top >= 0 and left >= 0:
+        return array[top : top + crop_h, left : left + crop_w]
+    new_h, new_w = max(crop_h, height), max(crop_w, width)
+    padded = np.zeros((new_h, new_w, array.shape[2]), array.dtype)
+    pad_top, pad_left = -(-(new_h - height) // 2), -(-(new_w - width) // 2)  # ceil
+    padded[pad_top : pad_top + height, pad_left : pad_left + width] = array
+    top, left = top + pad_top, left + pad_left
+    return padded[max(0, top) : min(new_h, top + crop_h), max(0, left) : min(new_w, left + crop_w)]
+
+
+def _normalise(array: np.ndarray, mean: Sequence[float], std: Sequence[float]) -> np.ndarray:
+    # transformers: uint8 -> float64 * (1/255) -> float32, then (x - mean) / std in float32
+    scaled = (array.astype(np.float64) * (1 / 255)).astype(np.float32)
+    return (scaled - np.asarray(mean, np.float32)) / np.asarray(std, np.float32)
+
+
+def preprocess(
+    images: Any,
+    *,
+    shortest_edge: int = 256,
+    crop_size: int | tuple[int, int] = 224,
+    mean: Sequence[float] = IMAGENET_MEAN,
+    std: Sequence[float] = IMAGENET_STD,
+) -> np.ndarray:
+    """Hugging Face's DINOv2 image processor: images -> (B, crop_h, crop_w, 3) float32, normalised.
+
+    `images`: a PIL image, a uint8 array (H, W, 3) or (B, H, W, 3), or a list of those (sizes may differ).
+    Defaults are `facebook/dinov2-*`'s (shortest edge 256, crop 224); SeDINO/Talk2DINO use 448 / 448.
+    """
+    crop_hw = (crop_size, crop_size) if isinstance(crop_size, int) else tuple(crop_size)
+    out = []
+    for image in _as_image_list(images):
+        new_h, new_w = shortest_edge_size(image.height, image.width, shortest_edge)
+        resized = np.asarray(image.resize((new_w, new_h), resample=Image.Resampling.BICUBIC))  # (h, w, 3)
+        out.append(_normalise(_center_crop(resized, crop_hw), mean, std))
+    return np.stack(out)  # (B, crop_h, crop_w, 3)
+
+
+def preprocess_to_patch_multiple(
+    image: Any,
+    *,
+    shortest_edge: int | None = None,
+    patch_size: int = 14,
+    mean: Sequence[float] = IMAGENET_MEAN,
+    std: Sequence[float] = IMAGENET_STD,
+) -> np.ndarray:
+    """One image -> (1, H, W, 3) float32 normalised, H and W multiples of `patch_size`, aspect ratio kept.
+
+    With `shortest_edge`, the short side is first scaled to it; each side is then rounded to the nearest
+    multiple of the patch size (at least one patch) and the image resized there with PIL bicubic, no crop.
+    """
+    images = _as_image_list(image)
+    if len(images) != 1:
+        raise ImageError(f"preprocess_to_patch_multiple takes one image (sizes differ), got {len(images)}")
+    (image,) = images
+    height, width = image.height, image.width
+    if shortest_edge is not None:
+        height, width = shortest_edge_size(height, width, shortest_edge)
+    new_h = max(patch_size, int(round(height / patch_size)) * patch_size)
+    new_w = max(patch_size, int(round(width / patch_size)) * patch_size)
+    resized = np.asarray(image.resize((new_w, new_h), resample=Image.Resampling.BICUBIC))
+    return _normalise(resized, mean, std)[None]  # (1, H, W, 3)

@@ -327,7 +327,7 @@ def _torch_reference(state: StateDict, config: ClipConfig, ids: np.ndarray, pixe
         projection_dim=config.projection_dim,
     )
     model = CLIPModel(hf_config).eval()
-    weights = {k: torch.from_numpy(np.ascontiguousarray(a, np.float32)) for k, a in state.items()
+    weights = {k: torch.from_numpy(np.array(a, np.float32)) for k, a in state.items()
                if k not in _HF_IGNORED}
     model.load_state_dict(weights, strict=False)
     with torch.no_grad():

@@ -182,10 +182,10 @@ def block(
     explicit_logits: bool = False,
     attention_impl: str | None = None,
 ) -> tuple[jax.Array, dict]:
-    """One pre-norm ViT block with LayerScale. x (B, T, D) float32 -> (x, {"attn_logits": (B, H, T, T)}).
+    """One pre-norm ViT block with LayerScale. x (B, T, D) -> (x, {"attn_logits": (B, H, T, T)}).
 
-    The residual stream stays in float32 (as under PyTorch autocast, where LayerScale's float32 gamma
-    promotes the branch); the matmuls run in `dtype`.
+    The matmuls run in `dtype`; the residual stream keeps x's dtype (float32 by default, as under PyTorch
+    autocast, where LayerScale's float32 gamma promotes each branch back to float32).
     """
     batch, tokens, width = x.shape
     heads, head_dim = config.num_heads, config.head_dim
@@ -202,9 +202,10 @@ def block(
     else:
         attn = layers.dot_product_attention(q, k, v, implementation=attention_impl)
     attn = _dense(attn.reshape(batch, tokens, width), p["attn"]["out"], dtype)
-    x = x + attn.astype(jnp.float32) * p["ls1"]
+    residual = x.dtype
+    x = x + (attn.astype(jnp.float32) * p["ls1"]).astype(residual)
     h = _ffn(_layer_norm(x, p["norm2"], config.layer_norm_eps), p["mlp"], config.ffn, dtype)
-    x = x + h.astype(jnp.float32) * p["ls2"]
+    x = x + (h.astype(jnp.float32) * p["ls2"]).astype(residual)
     return x, out
 
 
@@ -234,6 +235,7 @@ class Dinov2(nn.Module):
     dtype: Any = jnp.float32  # compute dtype of matmuls and attention (LayerNorm/softmax stay float32)
     scan_layers: bool = False  # lax.scan over blocks (faster compile) instead of unrolled
     attention_impl: str | None = None  # None: cuDNN on NVIDIA GPUs for 16-bit compute, XLA otherwise
+    residual_dtype: Any = jnp.float32  # bfloat16 halves the residual stream's memory traffic (less exact)
 
     def _init_blocks(self, rng: jax.Array) -> dict:
         c = self.config
@@ -293,6 +295,7 @@ class Dinov2(nn.Module):
         if r:
             regs = jnp.broadcast_to(register_tokens.astype(jnp.float32), (batch, r, d))
             x = jnp.concatenate([x[:, :1], regs, x[:, 1:]], axis=1)  # (B, T = 1 + R + N, D)
+        x = x.astype(self.residual_dtype)
 
         wanted = sorted({i % (c.num_layers + 1) for i in hidden_layers})
         hidden = {0: x} if 0 in wanted else {}
@@ -358,10 +361,17 @@ class Dinov2Model:
         param_dtype: Any = None,
         scan_layers: bool = False,
         attention_impl: str | None = None,
+        residual_dtype: Any = jnp.float32,
     ):
         self.config = config
         self.dtype = jnp.dtype(dtype)
-        self.module = Dinov2(config, dtype=self.dtype, scan_layers=scan_layers, attention_impl=attention_impl)
+        self.module = Dinov2(
+            config,
+            dtype=self.dtype,
+            scan_layers=scan_layers,
+            attention_impl=attention_impl,
+            residual_dtype=residual_dtype,
+        )
         params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params)
         kernel_dtype = self.dtype if param_dtype is None else jnp.dtype(param_dtype)
         self.params = cast_matmul_weights(params, kernel_dtype) if kernel_dtype != jnp.float32 else params
@@ -393,7 +403,8 @@ def load_dinov2(path_or_source: Any, *, dtype: Any = jnp.float32, **kwargs) -> D
     """A DINOv2 model from a converted checkpoint directory, or from anything `sedino convert dinov2` takes
     (a Hugging Face directory, a facebookresearch `.pth`, a Hub id), converted in memory.
 
-    kwargs: `param_dtype` (matmul weights; default: `dtype`), `scan_layers`, `attention_impl`.
+    kwargs: `param_dtype` (matmul weights; default: `dtype`), `scan_layers`, `attention_impl`,
+    `residual_dtype` (see `Dinov2`).
     """
     from sedino_jax.checkpoint import is_checkpoint, load_checkpoint
 

@@ -1,0 +1,157 @@
+"""DINOv2 ViT-B/14 forward throughput: sedino-jax (Flax) vs Hugging Face PyTorch `Dinov2Model`, same run.
+
+    PYTHONUNBUFFERED=1 PYTHONPATH=. python3 bench/dinov2.py            # GPU: batch 1, 64, 256 at 224, bf16
+    PYTHONPATH=. python bench/dinov2.py --smoke                         # CPU: tiny sizes, checks the script
+
+Random weights (perturbed so no block is near identity). PyTorch: eager (no torch.compile), the default
+attention (SDPA), bf16 autocast. JAX: bf16 compute, float32 LayerNorm/softmax, variants below. Each figure:
+median over repeats after warm-up, `block_until_ready` / `cuda.synchronize` around every call. Output
+includes `attn_logits` (B, 12, 257, 257) float32 for the last block. First a parity check at batch 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import subprocess
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import torch
+import transformers
+
+from sedino_jax.towers.dinov2 import Dinov2Config, Dinov2Model
+from weights_conversion.dinov2 import convert_state
+
+
+def hf_model(smoke: bool, device: str) -> tuple[torch.nn.Module, dict]:
+    size = dict(hidden_size=64, num_hidden_layers=2, num_attention_heads=2) if smoke else {}
+    hf_config = transformers.Dinov2Config(image_size=518, patch_size=14, **size)  # ViT-B/14 by default
+    torch.manual_seed(0)
+    model = transformers.Dinov2Model(hf_config).eval()
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if "layer_scale" in name or "norm" in name:
+                p.copy_(1.0 + 0.1 * torch.randn_like(p))  # gammas ~1 (not 1e-5): every block matters
+            else:
+                p.add_(0.02 * torch.randn_like(p))
+    return model.to(device), hf_config.to_dict()
+
+
+SECONDARY: set[str] = set()
+
+
+def time_calls(fn, repeats: int, warmup: int = 3) -> float:
+    """Median seconds per call; `fn` must block until its result is ready."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def rel_err(a, b) -> float:
+    a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+    return float(np.abs(a - b).max() / np.abs(b).max())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument(
+        "--smoke", action="store_true", help="tiny model and sizes on CPU (checks the script)"
+    )
+    parser.add_argument("--batches", default=None, help="comma-separated batch sizes (default 1,64,256)")
+    args = parser.parse_args()
+    gpu = torch.cuda.is_available() and not args.smoke
+    device = "cuda" if gpu else "cpu"
+    batches = [int(b) for b in (args.batches or ("1,2" if args.smoke else "1,64,256")).split(",")]
+    size = 56 if args.smoke else 224
+    repeats = {1: 50, 64: 20}.get
+    if gpu:
+        name = subprocess.run(
+            ["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True, text=True
+        ).stdout.strip()
+        print(f"card: {name}; jax {jax.__version__} {jax.devices()[0]}; torch {torch.__version__}")
+
+    model, hf_config = hf_model(args.smoke, device)
+    state = {k: v.detach().float().cpu().numpy() for k, v in model.state_dict().items()}  # v5 names
+    params, config = convert_state("hf", state, hf_config)
+    assert isinstance(config, Dinov2Config)
+
+    # -- parity at batch 2 (float32 highest vs PyTorch float32; bf16 variants vs the same)
+    rng = np.random.default_rng(0)
+    images = rng.normal(size=(2, size, size, 3)).astype(np.float32)
+    with torch.no_grad():
+        ref = model(pixel_values=torch.from_numpy(images.transpose(0, 3, 1, 2).copy()).to(device))
+    ref_tokens = ref.last_hidden_state.float().cpu().numpy()
+    with jax.default_matmul_precision("highest"):
+        out = Dinov2Model(config, params)(images)
+    print(
+        f"parity fp32 (highest) vs PyTorch fp32: cls {rel_err(out.cls_token, ref_tokens[:, 0]):.2e}, "
+        f"patches {rel_err(out.patch_tokens.reshape(2, -1, config.hidden_size), ref_tokens[:, 1:]):.2e}"
+    )
+
+    variants = {
+        "unrolled, cuDNN attn, bf16 params": dict(param_dtype=jnp.bfloat16),
+        "scan, cuDNN attn, bf16 params": dict(param_dtype=jnp.bfloat16, scan_layers=True),
+        "unrolled, XLA attn, bf16 params": dict(param_dtype=jnp.bfloat16, attention_impl="xla"),
+        "unrolled, cuDNN, fp32 params": dict(param_dtype=jnp.float32),
+        "unrolled, cuDNN, bf16 residual": dict(param_dtype=jnp.bfloat16, residual_dtype=jnp.bfloat16),
+    }
+    SECONDARY.update({"unrolled, XLA attn, bf16 params", "unrolled, cuDNN, fp32 params"})
+    if not gpu:
+        for kwargs in variants.values():
+            kwargs.pop("attention_impl", None)
+    models = {name: Dinov2Model(config, params, dtype=jnp.bfloat16, **kw) for name, kw in variants.items()}
+    for name, m in models.items():
+        out = m(images)
+        print(
+            f"parity {name} vs PyTorch fp32: cls {rel_err(out.cls_token, ref_tokens[:, 0]):.2e}, patches "
+            f"{rel_err(out.patch_tokens.reshape(2, -1, config.hidden_size), ref_tokens[:, 1:]):.2e}"
+        )
+
+    # -- throughput
+    rows = []
+    autocast = torch.autocast(device_type=device, dtype=torch.bfloat16)
+    for batch in batches:
+        reps = repeats(batch, 10) if gpu else 3
+        pixels = torch.randn(batch, 3, size, size, device=device)
+
+        def torch_call(pixels=pixels):
+            with torch.no_grad(), autocast:
+                model(pixel_values=pixels)
+            if gpu:
+                torch.cuda.synchronize()
+
+        t = time_calls(torch_call, reps)
+        rows.append((batch, "PyTorch HF eager, bf16 autocast", t))
+        print(f"batch {batch:4d}  {rows[-1][1]:38s} {t * 1e3:8.2f} ms {batch / t:9.0f} img/s")
+        x = jax.device_put(jnp.asarray(rng.normal(size=(batch, size, size, 3)), jnp.float32))
+        for name, m in models.items():
+            if batch != max(batches) and name in SECONDARY:
+                continue  # only at the largest batch, to keep the run short
+
+            def jax_call(m=m, x=x):
+                jax.block_until_ready(m(x))
+
+            start = time.perf_counter()
+            jax_call()  # compile
+            print(f"  (compile + first call {name}: {time.perf_counter() - start:.1f} s)")
+            t = time_calls(jax_call, reps)
+            rows.append((batch, name, t))
+            print(f"batch {batch:4d}  {'JAX ' + name:38s} {t * 1e3:8.2f} ms {batch / t:9.0f} img/s")
+
+    print("\n| batch | implementation | ms / batch | images/s | vs PyTorch |")
+    print("|---:|---|---:|---:|---:|")
+    base = {b: t for b, n, t in rows if n.startswith("PyTorch")}
+    for batch, name, t in rows:
+        print(f"| {batch} | {name} | {t * 1e3:.2f} | {batch / t:,.0f} | {base[batch] / t:.2f}× |")
+
+
+if __name__ == "__main__":
+    main()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -12,6 +13,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     tags.add_argument("--backend", choices=("lexicon", "spacy"), default="lexicon",
                       help="lexicon: offline and deterministic (default); spacy: needs an English model")
     tags.set_defaults(func=_tags)
+    _register_encode_segment(subparsers)
 
 
 def _tags(args: argparse.Namespace) -> int:
@@ -22,4 +24,139 @@ def _tags(args: argparse.Namespace) -> int:
     for instruction in args.instructions:
         tags = extract_tags(instruction, backend=args.backend)
         print(json.dumps(tags, ensure_ascii=False) if args.json else " | ".join(tags))
+    return 0
+
+
+def _add_weights(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dinov2", required=True, metavar="CKPT",
+                        help="DINOv2 checkpoint (sedino convert dinov2)")
+    parser.add_argument("--clip", required=True, metavar="CKPT", help="CLIP checkpoint (sedino convert clip)")
+    parser.add_argument("--aligner", metavar="CKPT",
+                        help="aligner φ checkpoint; without it a RANDOM aligner is used (with a warning)")
+    parser.add_argument("--act", choices=("gelu", "tanh"), default="gelu",
+                        help="activation of the random aligner used without --aligner")
+    parser.add_argument("--bf16", action="store_true", help="run the towers in bfloat16")
+
+
+def _register_encode_segment(subparsers: argparse._SubParsersAction) -> None:
+    encode = subparsers.add_parser(
+        "encode", help="encode an image for an instruction: tags, heads, heat maps")
+    encode.add_argument("image", metavar="IMAGE")
+    encode.add_argument("--instruction", required=True, help="the robot instruction")
+    encode.add_argument("--out", metavar="DIR", help="heat-map overlays directory (default: STEM_sedino)")
+    encode.add_argument("--size", type=int, default=448, help="image side fed to DINOv2 (multiple of 14)")
+    encode.add_argument("--threshold", type=float, default=0.0,
+                        help="minimum best-vs-runner-up head margin; below it: unweighted features")
+    encode.add_argument("--mode", choices=("embedding", "patch"), default="embedding",
+                        help="head similarity: cos(head embedding, tag) or attention-weighted patch cosine")
+    encode.add_argument("--max-tags", type=int, default=8)
+    _add_weights(encode)
+    encode.set_defaults(func=_encode)
+
+    seg = subparsers.add_parser("segment", help="open-vocabulary segmentation of an image for class names")
+    seg.add_argument("image", metavar="IMAGE")
+    group = seg.add_mutually_exclusive_group(required=True)
+    group.add_argument("--classes", help="comma-separated classes; synonyms of one class joined by ';'")
+    group.add_argument("--classes-file", metavar="FILE",
+                       help="one class per line, synonyms separated by commas (the benchmark files' format)")
+    seg.add_argument("--out", required=True, metavar="DIR", help="output directory (label and overlay PNGs)")
+    seg.add_argument("--size", type=int, default=448, help="window side (multiple of 14)")
+    seg.add_argument("--slide", action="store_true", help="slide windows (stride --stride) over the image")
+    seg.add_argument("--stride", type=int, help="slide stride (default size/2)")
+    seg.add_argument("--activation", choices=("sigmoid", "softmax"), default="sigmoid")
+    seg.add_argument("--background", type=float, default=0.55,
+                     help="background threshold in activation space (negative: no background class)")
+    seg.add_argument("--bg-clean", action="store_true", help="Talk2DINO's background cleaning")
+    seg.add_argument("--pamr", action="store_true", help="PAMR refinement (10 iterations)")
+    seg.add_argument("--templates", default="talk2dino", help="prompt templates: talk2dino, imagenet, simple")
+    _add_weights(seg)
+    seg.set_defaults(func=_segment)
+
+
+def _load_encoder(args: argparse.Namespace, **kwargs):
+    import warnings
+
+    import jax.numpy as jnp
+
+    from sedino_jax.encoder.encoder import SedinoEncoder
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        encoder = SedinoEncoder.load(args.dinov2, args.clip, args.aligner, act=args.act,
+                                     dtype=jnp.bfloat16 if args.bf16 else jnp.float32, **kwargs)
+    for warning in caught:
+        print(f"warning: {warning.message}", file=sys.stderr)
+    return encoder
+
+
+def _encode(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import numpy as np
+    from PIL import Image
+
+    from sedino_jax.encoder.segmentation import heatmap_overlay, load_image
+    from sedino_jax.encoder.tags import extract_tags
+
+    image = load_image(args.image)
+    extract_tags(args.instruction)  # a bad instruction fails before the towers load
+    encoder = _load_encoder(args, image_size=args.size, threshold=args.threshold, mode=args.mode,
+                            max_tags=args.max_tags)
+    out = encoder(image[None], [args.instruction])
+    out_dir = Path(args.out or f"{Path(args.image).stem}_sedino")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    crop = _center_crop_square(image)
+    print(f"instruction: {args.instruction}")
+    for j, tag in enumerate(out.tags[0]):
+        sims = out.similarities[0, j]
+        status = "selected" if out.confident[0, j] else "below threshold: unweighted features"
+        head, margin = int(out.head[0, j]), float(out.margin[0, j])
+        print(f"tag {j}: {tag!r}  head {head}  margin {margin:.4f} ({status})")
+        print("  head similarities: " + " ".join(f"{s:+.3f}" for s in sims))
+        stem = f"tag{j}_" + "".join(c if c.isalnum() else "_" for c in tag)
+        similarity = heatmap_overlay(crop, out.dense_similarity[0, j])
+        Image.fromarray(similarity).save(out_dir / f"{stem}_similarity.png")
+        Image.fromarray(heatmap_overlay(crop, out.weights[0, j])).save(out_dir / f"{stem}_head.png")
+    merged = np.linalg.norm(np.asarray(out.features[0], np.float32), axis=-1)
+    Image.fromarray(heatmap_overlay(crop, merged)).save(out_dir / "features_norm.png")
+    print(f"features {tuple(out.features.shape)}; overlays in {out_dir}")
+    return 0
+
+
+def _center_crop_square(image):
+    """The part of the image the encoder sees (shortest-edge resize + center crop), at full resolution."""
+    height, width = image.shape[:2]
+    side = min(height, width)
+    top, left = (height - side) // 2, (width - side) // 2
+    return image[top : top + side, left : left + side]
+
+
+def _segment(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from PIL import Image
+
+    from sedino_jax.encoder.segmentation import Segmenter, label_image, load_image, overlay, parse_classes
+    from sedino_jax.towers.prompts import load_class_names
+
+    image = load_image(args.image)
+    classes = load_class_names(args.classes_file) if args.classes_file else args.classes
+    classes = parse_classes(classes)  # a bad class list fails before the towers load
+    encoder = _load_encoder(args)
+    background = None if args.background < 0 else args.background
+    segmenter = Segmenter(encoder, size=args.size, slide=args.slide, stride=args.stride,
+                          activation=args.activation, background=background,
+                          bg_clean=args.bg_clean, pamr=args.pamr, templates=args.templates)
+    result = segmenter(image, classes)
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stem = Path(args.image).stem
+    label_image(result.labels).save(out_dir / f"{stem}_labels.png")
+    Image.fromarray(overlay(image, result.labels)).save(out_dir / f"{stem}_overlay.png")
+    counts = {name: int((result.labels == i).sum()) for i, name in enumerate(result.class_names)}
+    total = result.labels.size
+    print("label  class  pixels")
+    for i, name in enumerate(result.class_names):
+        print(f"{i:5d}  {name}  {counts[name]} ({100 * counts[name] / total:.1f}%)")
+    print(f"wrote {out_dir / (stem + '_labels.png')} and {out_dir / (stem + '_overlay.png')}")
     return 0

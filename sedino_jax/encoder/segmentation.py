@@ -1,0 +1,328 @@
+"""Open-vocabulary segmentation with SeDINO / Talk2DINO: label every pixel with one of a list of classes.
+
+Per window (the whole image resized to size×size, or slide windows of the short-side-resized image):
+    v = DINOv2 patch features (h, w, D);  τ_c,s = φ(mean over templates of CLIP(template(synonym s)))
+    score_c = max_s cos(v_p, τ_c,s)                       per-class cosine map        (C, h, w)
+    mask_c  = sigmoid(score_c)   or  softmax_c(score_c / temperature)
+    optional background cleaning (Talk2DINO): mix in head attention maps weighted by softmax over heads of
+        the head–text similarity: mask = (mask + λ·attn_c) / (1 + λ), attn_c min-max scaled to mask's range
+    bilinear upsampling (align_corners=True) to the window, windows averaged, upsampled to the image
+optional PAMR refinement (10 iterations, dilations 1, 2, 4, 8, 12, 24) on the image, then
+labels = argmax over [background channel (a constant, 0.55 for sigmoid in Talk2DINO), classes]:
+0 = background, c + 1 = class c (without a background channel, c = class c).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from PIL import Image
+
+from sedino_jax.encoder.aligner import apply_aligner
+from sedino_jax.encoder.heads import cls_patch_logits
+from sedino_jax.errors import ImageError, SedinoError
+
+PAMR_DILATIONS = (1, 2, 4, 8, 12, 24)
+_NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
+
+
+# --------------------------------------------------------------------------------------------- pieces
+@functools.lru_cache(maxsize=64)
+def _align_corners_matrix(n_in: int, n_out: int) -> np.ndarray:
+    """(n_out, n_in) linear-interpolation matrix of PyTorch's bilinear resize with align_corners=True."""
+    matrix = np.zeros((n_out, n_in), np.float32)
+    if n_in == 1 or n_out == 1:
+        matrix[:, 0] = 1.0
+        return matrix
+    pos = np.arange(n_out) * (n_in - 1) / (n_out - 1)
+    lo = np.minimum(np.floor(pos).astype(int), n_in - 2)
+    frac = (pos - lo).astype(np.float32)
+    matrix[np.arange(n_out), lo] = 1 - frac
+    matrix[np.arange(n_out), lo + 1] += frac
+    return matrix
+
+
+def resize_bilinear(maps: jax.Array, size: tuple[int, int]) -> jax.Array:
+    """(..., h, w) -> (..., H, W), bilinear with align_corners=True (Talk2DINO's `F.interpolate`)."""
+    rows = jnp.asarray(_align_corners_matrix(maps.shape[-2], size[0]))
+    cols = jnp.asarray(_align_corners_matrix(maps.shape[-1], size[1]))
+    return jnp.einsum("Hh,...hw,Ww->...HW", rows, maps.astype(jnp.float32), cols)
+
+
+def _shift(x: jax.Array, dy: int, dx: int, pad: int) -> jax.Array:
+    """x padded by `pad` (edge-replicated) on the last two axes -> the value at (y + dy, x + dx)."""
+    height, width = x.shape[-2] - 2 * pad, x.shape[-1] - 2 * pad
+    return x[..., pad + dy : pad + dy + height, pad + dx : pad + dx + width]
+
+
+@functools.partial(jax.jit, static_argnames=("iterations", "dilations"))
+def pamr(image: jax.Array, masks: jax.Array, iterations: int = 10,
+         dilations: tuple[int, ...] = PAMR_DILATIONS) -> jax.Array:
+    """Pixel-adaptive mask refinement (Araslanov & Roth, 2020). image (K, H, W), masks (C, H, W).
+
+    Affinity to each of the 8 neighbours at every dilation d: −|x − x_nb| / (1e-8 + 0.1·σ), σ the standard
+    deviation (unbiased) of the 3×3 dilated windows of all dilations together; averaged over channels,
+    softmax over all neighbours; then `iterations` times mask <- Σ_nb affinity · mask_nb. Edges replicate.
+    """
+    pad = max(dilations)
+    image = jnp.pad(image.astype(jnp.float32), ((0, 0), (pad, pad), (pad, pad)), mode="edge")
+    taps = [(dy * d, dx * d) for d in dilations for dy, dx in _NEIGHBOURS]
+    windows = jnp.stack([_shift(image, 0, 0, pad)] * len(dilations) + [_shift(image, dy, dx, pad)
+                                                                      for dy, dx in taps])  # (9·n, K, H, W)
+    std = jnp.std(windows, axis=0, ddof=1)  # (K, H, W)
+    center = _shift(image, 0, 0, pad)
+    diffs = jnp.stack([jnp.abs(center - _shift(image, dy, dx, pad)) for dy, dx in taps])  # (8·n, K, H, W)
+    affinity = jax.nn.softmax((-diffs / (1e-8 + 0.1 * std)).mean(axis=1), axis=0)  # (8·n, H, W)
+
+    def step(m, _):
+        padded = jnp.pad(m, ((0, 0), (pad, pad), (pad, pad)), mode="edge")
+        # a running sum over the neighbours: no (8·n, C, H, W) intermediate
+        refined = sum(affinity[k] * _shift(padded, dy, dx, pad) for k, (dy, dx) in enumerate(taps))
+        return refined, None
+
+    refined, _ = jax.lax.scan(step, masks.astype(jnp.float32), None, length=iterations)
+    return refined
+
+
+def background_clean(mask: jax.Array, patches: jax.Array, logits: jax.Array, text: jax.Array,
+                     lambda_bg: float = 0.2) -> jax.Array:
+    """Talk2DINO's background cleaning. mask (C, h, w) after the activation; patches (h, w, D); logits
+    (H, P) raw CLS->patch attention logits; text (C, D) unit class embeddings."""
+    num_classes, h, w = mask.shape
+    v = patches.reshape(h * w, -1).astype(jnp.float32)  # (P, D)
+    logits = logits.astype(jnp.float32)
+    head_embed = logits @ v / v.shape[0]  # (H, D): raw logits as weights, as Talk2DINO does here
+    head_embed = head_embed / jnp.maximum(jnp.linalg.norm(head_embed, axis=-1, keepdims=True), 1e-8)
+    head_weights = jax.nn.softmax(text @ head_embed.T, axis=-1)  # (C, H), rows sum to 1
+    attn = jax.nn.softmax(head_weights @ logits, axis=-1)  # (C, P) class attention over patches
+    lo, hi = attn.min(), attn.max()
+    attn = (attn - lo) / jnp.maximum(hi, hi - lo)
+    attn = attn * (mask.max() - mask.min()) + mask.min()
+    return (mask + lambda_bg * attn.reshape(num_classes, h, w)) / (1 + lambda_bg)
+
+
+# ---------------------------------------------------------------------------------------------- config
+@dataclasses.dataclass(frozen=True)
+class SegmentationConfig:
+    size: int = 448  # window side (no slide: the whole image resized to size×size)
+    slide: bool = False  # slide windows over the image resized to short side `size`
+    stride: int | None = None  # slide stride (default size // 2)
+    activation: str = "sigmoid"  # or "softmax"
+    temperature: float = 0.01  # softmax(cos / temperature)
+    background: float | None = 0.55  # constant background channel in activation space; None: no background
+    bg_clean: bool = False
+    lambda_bg: float = 0.2
+    pamr: bool = False
+    pamr_iterations: int = 10
+    pamr_dilations: tuple[int, ...] = PAMR_DILATIONS
+    templates: Any = "talk2dino"  # a template-set name or a list of "{}" templates
+
+    def __post_init__(self):
+        if self.activation not in ("sigmoid", "softmax"):
+            raise SedinoError(f"activation must be 'sigmoid' or 'softmax', got {self.activation!r}")
+        if self.size <= 0 or (self.stride is not None and self.stride <= 0):
+            raise SedinoError(f"bad window size {self.size} / stride {self.stride}")
+
+
+@dataclasses.dataclass
+class SegmentationResult:
+    labels: np.ndarray  # (H, W) int32: 0 = background, c + 1 = class c (c without a background channel)
+    scores: np.ndarray  # (C [+ 1], H, W) float32, background channel first when present
+    class_names: list[str]  # label value -> name ("background" first when present)
+
+
+def parse_classes(classes: Sequence[str | Sequence[str]] | str) -> list[list[str]]:
+    """Class list -> synonyms per class. A string is "a,b,c" (one class each); a class is a name, "x;y"
+    (synonyms) or a list of synonyms. Raises SedinoError on no class, an empty name or a name given twice."""
+    if isinstance(classes, str):
+        classes = [entry.split(";") for entry in classes.split(",")]
+    parsed: list[list[str]] = []
+    for i, entry in enumerate(classes):
+        names = entry.split(";") if isinstance(entry, str) else list(entry)
+        names = [" ".join(str(n).split()) for n in names]
+        if not names or any(not n for n in names):
+            raise SedinoError(f"class {i} has an empty name in {entry!r}: expected e.g. 'person,bottle'")
+        parsed.append(names)
+    if not parsed:
+        raise SedinoError("no classes given: expected a list such as 'person,bottle,chair'")
+    seen: dict[str, int] = {}
+    for i, names in enumerate(parsed):
+        for name in names:
+            key = name.lower()
+            if key in seen:
+                raise SedinoError(f"class name {name!r} appears twice (classes {seen[key]} and {i}): "
+                                  "give each class once; put synonyms of one class together as 'a;b'")
+            seen[key] = i
+    return parsed
+
+
+def load_image(path: str) -> np.ndarray:
+    """Decode an image file to uint8 RGB (H, W, 3); ImageError when it is not an image."""
+    try:
+        with Image.open(path) as image:
+            return np.asarray(image.convert("RGB"))
+    except FileNotFoundError:
+        raise ImageError(f"{path}: no such file") from None
+    except (OSError, ValueError, Image.DecompressionBombError) as error:
+        raise ImageError(f"cannot decode {path} as an image ({error.__class__.__name__}: {error})") from None
+
+
+def _normalise(image: np.ndarray) -> np.ndarray:
+    from sedino_jax.towers.preprocessing import IMAGENET_MEAN, IMAGENET_STD
+
+    scaled = image.astype(np.float32) / 255.0
+    return (scaled - np.asarray(IMAGENET_MEAN, np.float32)) / np.asarray(IMAGENET_STD, np.float32)
+
+
+def _resize(image: np.ndarray, height: int, width: int) -> np.ndarray:
+    return np.asarray(Image.fromarray(image).resize((width, height), resample=Image.Resampling.BICUBIC))
+
+
+def _windows(height: int, width: int, crop: int, stride: int) -> list[tuple[int, int]]:
+    """Top-left corners of crop×crop windows covering (height, width), the last ones flush with the edge."""
+    def starts(n):
+        if n <= crop:
+            return [0]
+        count = -(-(n - crop) // stride) + 1
+        return sorted({min(i * stride, n - crop) for i in range(count)})
+    return [(y, x) for y in starts(height) for x in starts(width)]
+
+
+# -------------------------------------------------------------------------------------------- segmenter
+class Segmenter:
+    """Segmentation with an encoder's towers (`SedinoEncoder`): `segmenter(image, classes)`."""
+
+    def __init__(self, encoder: Any, config: SegmentationConfig | None = None, **overrides):
+        self.encoder = encoder
+        self.config = dataclasses.replace(config or SegmentationConfig(), **overrides)
+        if self.config.size % encoder.dinov2.config.patch_size:
+            raise SedinoError(f"window size {self.config.size} is not a multiple of the patch "
+                              f"{encoder.dinov2.config.patch_size}")
+        module, registers = encoder.dinov2.module, encoder.dinov2.config.num_register_tokens
+        aligner_config = dict(encoder.aligner.config)
+        cfg = self.config
+
+        def window_scores(dino_params, aligner_params, window, class_text, synonym_mask):
+            """window (1, S, S, 3); class_text (C, Syn, P) raw CLIP -> masks (C, S, S), activation space."""
+            out = module.apply({"params": dino_params}, window)
+            patches = out.patch_tokens[0].astype(jnp.float32)  # (h, w, D)
+            logits = cls_patch_logits(out.attn_logits, registers)[0]  # (H, P)
+            text = apply_aligner(aligner_params, class_text, aligner_config)  # (C, Syn, D)
+            text = text / jnp.maximum(jnp.linalg.norm(text, axis=-1, keepdims=True), 1e-8)
+            unit = patches / jnp.maximum(jnp.linalg.norm(patches, axis=-1, keepdims=True), 1e-8)
+            cos = jnp.einsum("hwd,csd->cshw", unit, text)
+            cos = jnp.where(synonym_mask[:, :, None, None], cos, -jnp.inf).max(axis=1)  # (C, h, w)
+            if cfg.activation == "sigmoid":
+                mask = jax.nn.sigmoid(cos)
+            else:
+                mask = jax.nn.softmax(cos / cfg.temperature, axis=0)
+            if cfg.bg_clean:
+                mean_text = (text * synonym_mask[..., None]).sum(1)
+                mean_text = mean_text / jnp.maximum(jnp.linalg.norm(mean_text, axis=-1, keepdims=True), 1e-8)
+                mask = background_clean(mask, patches, logits, mean_text, cfg.lambda_bg)
+            return resize_bilinear(mask, window.shape[1:3])
+
+        self._window_scores = jax.jit(window_scores)
+
+    def class_text(self, classes: Sequence[str | Sequence[str]] | str) -> tuple[list[list[str]], Any]:
+        from sedino_jax.towers.prompts import class_text_embeddings
+
+        synonyms = parse_classes(classes)
+        return synonyms, class_text_embeddings(self.encoder.clip, synonyms, self.config.templates)
+
+    def __call__(self, image: np.ndarray, classes: Sequence[str | Sequence[str]] | str) -> SegmentationResult:
+        image = np.asarray(image)
+        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] != 3:
+            raise ImageError(f"expected a uint8 RGB image (H, W, 3), got {image.dtype} {image.shape}")
+        cfg, enc = self.config, self.encoder
+        synonyms, text = self.class_text(classes)
+        class_text, synonym_mask = jnp.asarray(text.embeddings), jnp.asarray(text.mask)
+        height, width = image.shape[:2]
+        if cfg.slide:
+            from sedino_jax.towers.preprocessing import shortest_edge_size
+
+            rh, rw = shortest_edge_size(height, width, cfg.size)
+            resized = _normalise(_resize(image, rh, rw))
+            crop, stride = cfg.size, cfg.stride or cfg.size // 2
+            total = np.zeros((len(synonyms), rh, rw), np.float32)
+            count = np.zeros((rh, rw), np.float32)
+            for y, x in _windows(rh, rw, crop, stride):
+                window = resized[y : y + crop, x : x + crop]
+                wh, ww = window.shape[:2]
+                if (wh, ww) != (crop, crop):  # an image smaller than a window: zero-pad, as mmseg does
+                    window = np.pad(window, ((0, crop - wh), (0, crop - ww), (0, 0)))
+                scores = np.asarray(self._window_scores(enc.dinov2.params, enc.aligner.params,
+                                                        jnp.asarray(window[None]), class_text, synonym_mask))
+                total[:, y : y + wh, x : x + ww] += scores[:, :wh, :ww]
+                count[y : y + wh, x : x + ww] += 1
+            masks = jnp.asarray(total / count)
+        else:
+            window = _normalise(_resize(image, cfg.size, cfg.size))[None]
+            masks = self._window_scores(enc.dinov2.params, enc.aligner.params, jnp.asarray(window),
+                                        class_text, synonym_mask)
+        masks = resize_bilinear(masks, (height, width))  # (C, H, W)
+        if cfg.pamr:
+            rgb = jnp.asarray(image, jnp.float32).transpose(2, 0, 1)
+            masks = pamr(rgb, masks, iterations=cfg.pamr_iterations, dilations=tuple(cfg.pamr_dilations))
+        names = [s[0] for s in synonyms]
+        if cfg.background is not None:
+            masks = jnp.concatenate([jnp.full((1, height, width), cfg.background, masks.dtype), masks])
+            names = ["background"] + names
+        scores = np.asarray(masks, np.float32)
+        return SegmentationResult(np.argmax(scores, axis=0).astype(np.int32), scores, names)
+
+
+def segment(encoder: Any, image: np.ndarray, classes: Sequence[str | Sequence[str]] | str,
+            **options) -> SegmentationResult:
+    """One-shot `Segmenter(encoder, **options)(image, classes)`."""
+    return Segmenter(encoder, **options)(image, classes)
+
+
+# ------------------------------------------------------------------------------------------------ images
+def palette(n: int) -> np.ndarray:
+    """The Pascal VOC colour map (n, 3) uint8: label 0 black, then distinct colours."""
+    colours = np.zeros((n, 3), np.uint8)
+    for label in range(n):
+        c, r, g, b = label, 0, 0, 0
+        for shift in range(7, -1, -1):
+            r |= ((c >> 0) & 1) << shift
+            g |= ((c >> 1) & 1) << shift
+            b |= ((c >> 2) & 1) << shift
+            c >>= 3
+        colours[label] = (r, g, b)
+    return colours
+
+
+def label_image(labels: np.ndarray) -> Image.Image:
+    """A palette PNG whose pixel values are the labels (readable back as integers)."""
+    if labels.max(initial=0) > 255:
+        return Image.fromarray(labels.astype(np.uint16))
+    image = Image.fromarray(labels.astype(np.uint8), mode="P")
+    image.putpalette(palette(256).reshape(-1).tolist())
+    return image
+
+
+def overlay(image: np.ndarray, labels: np.ndarray, alpha: float = 0.5) -> np.ndarray:
+    colours = palette(max(256, int(labels.max()) + 1))[labels]
+    return (image.astype(np.float32) * (1 - alpha) + colours.astype(np.float32) * alpha).astype(np.uint8)
+
+
+def heatmap_overlay(image: np.ndarray, values: np.ndarray, alpha: float = 0.5) -> np.ndarray:
+    """values (h, w), any range -> a blue-to-red heat map blended on the image (H, W, 3)."""
+    lo, hi = float(np.min(values)), float(np.max(values))
+    scaled = (values - lo) / (hi - lo) if hi > lo else np.zeros_like(values)
+    big = np.asarray(resize_bilinear(jnp.asarray(scaled[None], jnp.float32), image.shape[:2]))[0]
+    anchors = np.array([[0, 0, 128], [0, 128, 255], [0, 255, 128], [255, 255, 0], [255, 64, 0]], np.float32)
+    position = np.clip(big, 0, 1) * (len(anchors) - 1)
+    low = np.floor(position).astype(int).clip(0, len(anchors) - 2)
+    frac = (position - low)[..., None]
+    colours = anchors[low] * (1 - frac) + anchors[low + 1] * frac
+    if not isinstance(image, np.ndarray) or image.ndim != 3:
+        raise ImageError(f"expected an RGB image (H, W, 3), got {getattr(image, 'shape', None)}")
+    return (image.astype(np.float32) * (1 - alpha) + colours * alpha).astype(np.uint8)

@@ -23,6 +23,13 @@ _LAZY = {
     "ClipModel": "sedino_jax.towers.clip",
     "ClipConfig": "sedino_jax.towers.clip",
     "tokenize": "sedino_jax.towers.tokenizer",
+    "SedinoEncoder": "sedino_jax.encoder.encoder",
+    "Aligner": "sedino_jax.encoder.aligner",
+    "load_aligner": "sedino_jax.encoder.aligner",
+    "extract_tags": "sedino_jax.encoder.tags",
+    "select_heads": "sedino_jax.encoder.heads",
+    "Segmenter": "sedino_jax.encoder.segmentation",
+    "segment": "sedino_jax.encoder.segmentation",
 }
 
 __all__ = sorted(_LAZY)

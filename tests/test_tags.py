@@ -51,6 +51,8 @@ CORPUS = [
     ("pick the soup can up and put it in the bin", ["soup can", "bin"]),
     ("remove a slice of bread from the bag", ["slice", "bread", "bag"]),
     ("Stacking the red cups", ["red cups"]),
+    ("pick up the marker closest to the robot", ["marker", "robot"]),
+    ("leave the lid open and rotate the jar 90 degrees", ["lid", "jar"]),
     # duplicates collapse, relational-only phrases drop
     ("move the bowl on the left next to the bowl on the right", ["bowl"]),
     ("fold the towel from bottom left to top right", ["towel"]),

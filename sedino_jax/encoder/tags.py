@@ -64,7 +64,7 @@ ADVERBS = frozenset(
     "forward forwards backward backwards sideways upward upwards downward downwards clockwise "
     "counterclockwise anticlockwise counter-clockwise anti-clockwise horizontally vertically slightly "
     "partially partly entirely totally thoroughly briefly steadily smoothly precisely exactly roughly "
-    "somewhat quite too enough then thereafter meanwhile subsequently ok okay yes".split()
+    "somewhat quite too enough then thereafter meanwhile subsequently ok okay yes twice thrice".split()
 )
 NUMBER_WORDS = frozenset(
     "two three four five six seven eight nine ten eleven twelve dozen twenty hundred".split()
@@ -97,10 +97,13 @@ RELATIONAL = frozenset(
     "direction way time times moment one ones upper lower near far nearest closest farthest furthest "
     "leftmost rightmost topmost bottommost central first second third last other rest same bit piece "
     "pieces pair handful bunch couple lot lots kind type sort number amount group thing things stuff "
-    "another remaining single while little".split()
+    "another remaining single while little degree degrees inch inches cm centimeter centimeters "
+    "centimetre centimetres mm millimeter millimeters meter meters metre metres second seconds".split()
 )
-# directions that trail a phrase ("rotate the blue block right"): not part of the object's name
-TRAILING_DIRECTIONS = frozenset("left right".split())
+# superlatives that follow a noun ("the cup closest to the plate"): a boundary, not part of the name
+POSTNOMINAL = frozenset("closest nearest farthest furthest closer nearer".split())
+# directions and states that trail a phrase ("rotate the block right", "leave the door open")
+TRAILING_DIRECTIONS = frozenset("left right open shut closed".split())
 
 # --- verbs -----------------------------------------------------------------------------------------------
 
@@ -264,6 +267,8 @@ def _context_class(word: str, prev: str | None, nxt: str | None, nxt_word: str |
         return CONTENT if inside_phrase else AUX
     if word in ("close", "near") and nxt_word == "to":  # "close to the plate"
         return PREP
+    if word in POSTNOMINAL and prev == CONTENT:
+        return ADV
     lemma = verb_lemma(word)
     if clause_start is True:
         if nxt_word == "of":

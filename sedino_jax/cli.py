@@ -15,6 +15,7 @@ from sedino_jax.errors import SedinoError
 # Modules that register subcommands, in the order `sedino --help` lists them.
 SUBCOMMAND_MODULES = [
     "weights_conversion.cli",  # convert
+    "sedino_jax.sim.cli",  # env
     "sedino_jax.encoder.cli",  # tags, encode, segment
 ]
 

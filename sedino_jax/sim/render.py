@@ -45,6 +45,9 @@ def _normals(geom_type: np.ndarray, size: jax.Array, local: jax.Array) -> jax.Ar
     return normal / jnp.maximum(jnp.linalg.norm(normal, axis=-1, keepdims=True), 1e-9)
 
 
+PIXEL_CHUNK = 4096  # rays cast per vectorised batch: bounds the (rays x geoms) intermediates at 224 x 224
+
+
 def render(env, data, camera_id: int, image_size: tuple[int, int], geom_rgb: jax.Array) -> dict:
     """{'rgb': (H, W, 3) uint8, 'depth': (H, W) float32 metres, 'segmentation': (H, W) int32} of one world."""
     from mujoco import mjx
@@ -54,7 +57,11 @@ def render(env, data, camera_id: int, image_size: tuple[int, int], geom_rgb: jax
     dirs_cam = jnp.asarray(camera_rays(float(env.mj_model.cam_fovy[camera_id]), height, width))  # (P, 3)
     origin, cam_mat = data.cam_xpos[camera_id], data.cam_xmat[camera_id]
     dirs = dirs_cam @ cam_mat.T  # (P, 3) world frame
-    dist, geom = jax.vmap(lambda v: mjx.ray(m, data, origin, v, geomgroup=GEOMGROUP))(dirs)
+    cast = lambda v: mjx.ray(m, data, origin, v, geomgroup=GEOMGROUP)  # noqa: E731
+    if dirs.shape[0] <= PIXEL_CHUNK:
+        dist, geom = jax.vmap(cast)(dirs)
+    else:  # batches of PIXEL_CHUNK rays, one after another
+        dist, geom = jax.lax.map(cast, dirs, batch_size=PIXEL_CHUNK)
     hit = geom >= 0
     g = jnp.maximum(geom, 0)
     point = origin + dist[:, None] * dirs  # (P, 3)

@@ -217,7 +217,7 @@ def _arm() -> str:
                 <inertial pos="0 0 0.05" mass="0.6" diaginertia="0.001 0.001 0.001"/>
                 {_vis("palm", "box", dark, size=_v(0.025, f + 0.015, 0.015), pos=_v(0, 0, 0.075))}
                 {_vis("coupling", "capsule", grey, fromto=_v(0, 0, 0.0, 0, 0, 0.06), size="0.035")}
-                <camera name="wrist" pos="0.07 0 0.06" xyaxes="0 -1 0 -0.5 0 0.866" fovy="75"/>
+                <camera name="wrist" pos="0.06 0 0.05" xyaxes="0 1 0 1 0 0.3" fovy="80"/>
                 <site name="tcp" pos="0 0 0.135" size="0.005" rgba="1 0 0 0"/>
                 <body name="finger_left" gravcomp="1" pos="0 {f} 0.135">
                   <joint name="finger_left" type="slide" axis="0 -1 0" range="0 {f}" limited="true" damping="3"
@@ -268,7 +268,7 @@ def scene_xml(config: SceneConfig = SceneConfig()) -> str:
         f'<position name="{j}" joint="{j}" kp="{kp}" kv="{kv}" ctrlrange="-6.2832 6.2832" forcerange="-{fmax} {fmax}"/>'
         for j, kp, kv, fmax in zip(ARM_JOINTS, (2000, 2000, 1500, 500, 500, 500), (200, 200, 150, 50, 50, 50),
                                    (150, 150, 150, 28, 28, 28)))
-    agent_pos, agent_target = (0.72, 0.0, 0.62), (-0.02, 0.0, 0.0)
+    agent_pos, agent_target = (0.62, 0.0, 0.58), (-0.08, 0.0, 0.0)
     side_pos = (0.35, -0.75, 0.55)
     return f"""<mujoco model="sedino_tabletop">
   <compiler angle="radian" autolimits="true"/>

@@ -173,8 +173,11 @@ _BUILDERS = {"spatial": _spatial, "object": _object, "goal": _goal, "long": _lon
 
 
 def suite_tasks(suite: str) -> list[Task]:
+    """The tasks of a suite; "all" is the four suites concatenated (task 10 * k + i is task i of SUITES[k])."""
+    if suite == "all":
+        return [t for name in SUITES for t in _BUILDERS[name]()]
     if suite not in _BUILDERS:
-        raise SedinoError(f"unknown suite {suite!r}; expected one of {', '.join(SUITES)}")
+        raise SedinoError(f"unknown suite {suite!r}; expected one of {', '.join(SUITES)} or all")
     return _BUILDERS[suite]()
 
 

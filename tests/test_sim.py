@@ -1,0 +1,202 @@
+"""The MJX tabletop environment: determinism, vmap = loop, success predicates, expert success, ray-cast images
+against CPU MuJoCo's mj_ray, and numerical health under random actions. One env (all 40 tasks) and its
+compiled functions are shared by every test (module-scoped fixtures: MJX compiles slowly on CPU)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from sedino_jax.sim import render, rollout, scene, tasks
+from sedino_jax.sim.env import EnvConfig, TabletopEnv
+
+
+@pytest.fixture(scope="module")
+def env():
+    return TabletopEnv(EnvConfig(suite="all"))
+
+
+@pytest.fixture(scope="module")
+def vreset(env):
+    return jax.jit(jax.vmap(env.reset))
+
+
+@pytest.fixture(scope="module")
+def vstep(env):
+    return jax.jit(jax.vmap(env.step))
+
+
+@pytest.fixture(scope="module")
+def batch(env, vreset):
+    """Three worlds: spatial task 0, goal task 0 (drawer), long task 9."""
+    rngs = jax.random.split(jax.random.PRNGKey(7), 3)
+    return vreset(rngs, jnp.asarray([0, 20, 39]))
+
+
+def _world(tree, i):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def test_scene_follows_the_mjx_rules():
+    m = scene.build_model()
+    assert m.nmat >= 1  # mjx.ray needs a material (DESIGN.md §4)
+    assert not np.any(m.geom_type == mujoco.mjtGeom.mjGEOM_CYLINDER)  # no cylinder rays in mjx.ray
+    assert np.all(m.geom_contype == 0) and np.all(m.geom_conaffinity == 0)  # contacts only from <pair>s
+    assert m.npair == len(scene.MOVABLE) * 3 + 4
+    assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+    # UR5e kinematics: the chain's joint offsets reproduce the DH lengths
+    pos = {n: m.body(n).pos for n in ("shoulder_link", "upper_arm_link", "forearm_link", "wrist_1_link",
+                                      "wrist_2_link", "wrist_3_link", "gripper")}
+    assert pos["shoulder_link"][2] == pytest.approx(scene.UR5E_D1)
+    assert pos["forearm_link"][2] == pytest.approx(scene.UR5E_A2)
+    assert pos["wrist_1_link"][2] == pytest.approx(scene.UR5E_A3)
+    y_offsets = pos["upper_arm_link"][1] + pos["forearm_link"][1] + pos["wrist_2_link"][1]
+    assert y_offsets == pytest.approx(scene.UR5E_D4)
+    assert pos["wrist_3_link"][2] == pytest.approx(scene.UR5E_D5)
+    assert pos["gripper"][1] == pytest.approx(scene.UR5E_D6)
+
+
+def test_suites_have_ten_instructed_tasks():
+    for suite in tasks.SUITES:
+        listed = tasks.suite_tasks(suite)
+        assert len(listed) >= 10
+        assert len({t.instruction for t in listed}) == len(listed)
+    assert len(tasks.suite_tasks("long")[0].goals) == 2
+
+
+def test_reset_is_deterministic_per_seed(env, vreset, batch):
+    again = vreset(jax.random.split(jax.random.PRNGKey(7), 3), jnp.asarray([0, 20, 39]))
+    for a, b in zip(jax.tree.leaves(batch), jax.tree.leaves(again)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    other = vreset(jax.random.split(jax.random.PRNGKey(8), 3), jnp.asarray([0, 20, 39]))
+    pos, _, _ = jax.vmap(env.slot_state)(batch.data)
+    pos2, _, _ = jax.vmap(env.slot_state)(other.data)
+    assert np.abs(np.asarray(pos) - np.asarray(pos2)).max() > 1e-3  # another seed, another layout
+    # home pose: TCP at the requested point, pointing down, fingers open, objects resting on the table
+    tcp = np.asarray(batch.obs["proprio"][:, :3])
+    np.testing.assert_allclose(tcp, np.tile([-0.17, 0.0, 0.25], (3, 1)), atol=2e-3)
+    assert np.all(np.asarray(pos[:, :, 2]) > 0.0)
+
+
+def test_step_is_deterministic_and_vmap_equals_a_loop(env, vstep, batch):
+    actions = jnp.asarray([[1.0, 0.2, -0.5, 0.3, -1.0], [-0.4, 0.8, 0.1, -1.0, 1.0], [0.0, -1.0, 0.9, 0.5, 0.2]])
+    s1, s2 = vstep(batch, actions), vstep(batch, actions)
+    for a, b in zip(jax.tree.leaves(s1), jax.tree.leaves(s2)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    looped = jax.jit(lambda s, a: jax.lax.map(lambda sa: env.step(*sa), (s, a)))(batch, actions)
+    np.testing.assert_allclose(np.asarray(s1.data.qpos), np.asarray(looped.data.qpos), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(s1.obs["proprio"]), np.asarray(looped.obs["proprio"]), atol=1e-5)
+    # the controller moved the TCP the commanded way (world 0: +x, world 2: -y, +z)
+    moved = np.asarray(s1.obs["proprio"][:, :3] - batch.obs["proprio"][:, :3])
+    assert moved[0, 0] > 0.005 and moved[2, 1] < -0.005 and moved[2, 2] > 0.005
+
+
+def test_out_of_range_actions_are_clipped(vstep, batch):
+    big = jnp.asarray([[7.0, -9.0, 3.0, 4.0, 5.0]] * 3)
+    clipped = jnp.clip(big, -1.0, 1.0)
+    a, b = vstep(batch, big), vstep(batch, clipped)
+    np.testing.assert_array_equal(np.asarray(a.data.qpos), np.asarray(b.data.qpos))
+
+
+def _hand_set(env, state, slot: str, xyz, drawer=None):
+    """A copy of `state` with one object teleported (qpos and body pose) and at rest; optional drawer opening."""
+    k = tasks.SLOTS.index(slot)
+    adr, body = int(env.slot_qpos[k]), int(env.slot_bodies[k])
+    data = state.data
+    qpos = data.qpos.at[adr:adr + 3].set(jnp.asarray(xyz, jnp.float32))
+    if drawer is not None:
+        qpos = qpos.at[env.drawer_qpos].set(drawer)
+    data = data.replace(qpos=qpos, xpos=data.xpos.at[body].set(jnp.asarray(xyz, jnp.float32)),
+                        qvel=jnp.zeros_like(data.qvel))
+    return state.replace(data=data)
+
+
+def test_success_predicates_on_hand_set_states(env, batch):
+    spatial0 = _world(batch, 0)  # "pick up the black bowl ... and place it on the plate"
+    plate = np.asarray(env.receptacle_xy(spatial0.data)[0])
+    rest = scene.MOVABLE["bowl_1"][1][2]
+    assert not bool(env.goals_met(spatial0)[0])
+    on = _hand_set(env, spatial0, "bowl_1", (plate[0] + 0.02, plate[1] - 0.03, rest))
+    assert bool(env.goals_met(on)[0])
+    lifted = _hand_set(env, spatial0, "bowl_1", (plate[0], plate[1], rest + 0.05))
+    assert not bool(env.goals_met(lifted)[0])
+    beside = _hand_set(env, spatial0, "bowl_1", (plate[0] + 0.1, plate[1], rest))
+    assert not bool(env.goals_met(beside)[0])
+    wrong_bowl = _hand_set(env, spatial0, "bowl_2", (plate[0], plate[1], rest))
+    assert not bool(env.goals_met(wrong_bowl)[0])
+
+    drawer_task = _world(batch, 1)  # "open the drawer of the cabinet"
+    assert not bool(jnp.all(env.goals_met(drawer_task)))
+    opened = _hand_set(env, drawer_task, "mug", np.asarray(drawer_task.data.xpos[env.slot_bodies[2]]), drawer=0.15)
+    assert bool(jnp.all(env.goals_met(opened)))
+
+    long9 = _world(batch, 2)  # red box in the basket AND black bowl to the left of the plate
+    basket = np.asarray(env.receptacle_xy(long9.data)[1])
+    plate = np.asarray(env.receptacle_xy(long9.data)[0])
+    box_in = _hand_set(env, long9, "box_1", (basket[0], basket[1] + 0.05, scene.MOVABLE["box_1"][1][2]))
+    np.testing.assert_array_equal(np.asarray(env.goals_met(box_in)), [True, False])
+    both = _hand_set(env, box_in, "bowl_1", (plate[0], plate[1] + 0.14, rest))
+    np.testing.assert_array_equal(np.asarray(env.goals_met(both)), [True, True])
+    wrong_side = _hand_set(env, box_in, "bowl_1", (plate[0], plate[1] - 0.14, rest))
+    np.testing.assert_array_equal(np.asarray(env.goals_met(wrong_side)), [True, False])
+
+
+@pytest.mark.slow
+def test_scripted_expert_succeeds(env):
+    """A few seeds per suite here; the 100-seed figures per task are measured on the GPU (bench/RESULTS.md)."""
+    task_ids = jnp.asarray([3, 17, 20, 21, 26, 32])  # spatial, object, goal open/close drawer + mug, long
+    rngs = jax.random.split(jax.random.PRNGKey(3), len(task_ids))
+    out = jax.jit(rollout.episode_fn(env, "expert", 300))(rngs, task_ids)
+    assert np.asarray(out["success"]).all(), np.asarray(out["success"])
+    assert np.all(np.asarray(out["length"]) < np.asarray(env.tables.max_steps)[np.asarray(task_ids)])
+
+
+@pytest.mark.parametrize("camera", ["agentview", "wrist"])
+def test_ray_cast_images_match_cpu_mj_ray(env, batch, camera):
+    state = _world(batch, 1)
+    cam = env.mj_model.camera(camera).id
+    h, w = 24, 32
+    images = jax.jit(lambda d, c: render.render(env, d, cam, (h, w), c))(state.data, state.info["geom_rgb"])
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(state.data.qpos)
+    d.mocap_pos[:] = np.asarray(state.data.mocap_pos)
+    d.mocap_quat[:] = np.asarray(state.data.mocap_quat)
+    mujoco.mj_forward(m, d)
+    dirs_cam = render.camera_rays(m.cam_fovy[cam], h, w)
+    dirs = dirs_cam @ d.cam_xmat[cam].reshape(3, 3).T
+    geomgroup = np.asarray(render.GEOMGROUP, np.uint8)
+    ref_depth, ref_seg = np.zeros(h * w), np.zeros(h * w, np.int32)
+    geom_id = np.zeros(1, np.int32)
+    for p in range(h * w):
+        dist = mujoco.mj_ray(m, d, d.cam_xpos[cam], dirs[p].astype(np.float64), geomgroup, 1, -1, geom_id)
+        if geom_id[0] >= 0:
+            ref_depth[p] = dist * -dirs_cam[p, 2]
+            ref_seg[p] = env.geom_object[geom_id[0]]
+    seg = np.asarray(images["segmentation"]).reshape(-1)
+    depth = np.asarray(images["depth"]).reshape(-1)
+    same = seg == ref_seg
+    assert same.mean() > 0.99, same.mean()
+    np.testing.assert_allclose(depth[same], ref_depth[same], atol=2e-3)
+    assert len(np.unique(seg)) >= 3  # table, robot and objects are in view
+    rgb = np.asarray(images["rgb"]).reshape(-1, 3)
+    miss = ref_seg == 0
+    if miss.any():
+        np.testing.assert_allclose(rgb[miss], np.tile(render.SKY * 255, (miss.sum(), 1)), atol=1.0)
+    assert rgb[~miss].std() > 5  # shaded, coloured geometry
+
+
+@pytest.mark.slow
+def test_no_nan_after_1000_random_steps(env, vstep, batch):
+    state, key = batch, jax.random.PRNGKey(0)
+    for _ in range(1000):
+        key, k = jax.random.split(key)
+        state = vstep(state, jax.random.uniform(k, (3, 5), minval=-1.0, maxval=1.0))
+    for leaf in jax.tree.leaves(state.data):
+        if jnp.issubdtype(leaf.dtype, jnp.floating):
+            assert np.isfinite(np.asarray(leaf)).all()
+    pos, _, _ = jax.vmap(env.slot_state)(state.data)
+    assert np.all(np.abs(np.asarray(pos)) < 5.0)  # nothing flew away

@@ -40,9 +40,6 @@ def hf_model(smoke: bool, device: str) -> tuple[torch.nn.Module, dict]:
     return model.to(device), hf_config.to_dict()
 
 
-SECONDARY: set[str] = set()
-
-
 def time_calls(fn, repeats: int, warmup: int = 3) -> float:
     """Median seconds per call; `fn` must block until its result is ready."""
     for _ in range(warmup):
@@ -66,6 +63,7 @@ def main() -> None:
         "--smoke", action="store_true", help="tiny model and sizes on CPU (checks the script)"
     )
     parser.add_argument("--batches", default=None, help="comma-separated batch sizes (default 1,64,256)")
+    parser.add_argument("--all-variants", action="store_true", help="also XLA attention and fp32 params")
     args = parser.parse_args()
     gpu = torch.cuda.is_available() and not args.smoke
     device = "cuda" if gpu else "cpu"
@@ -99,21 +97,22 @@ def main() -> None:
     variants = {
         "unrolled, cuDNN attn, bf16 params": dict(param_dtype=jnp.bfloat16),
         "scan, cuDNN attn, bf16 params": dict(param_dtype=jnp.bfloat16, scan_layers=True),
-        "unrolled, XLA attn, bf16 params": dict(param_dtype=jnp.bfloat16, attention_impl="xla"),
-        "unrolled, cuDNN, fp32 params": dict(param_dtype=jnp.float32),
         "unrolled, cuDNN, bf16 residual": dict(param_dtype=jnp.bfloat16, residual_dtype=jnp.bfloat16),
     }
-    SECONDARY.update({"unrolled, XLA attn, bf16 params", "unrolled, cuDNN, fp32 params"})
+    if args.all_variants:
+        variants["unrolled, XLA attn, bf16 params"] = dict(param_dtype=jnp.bfloat16, attention_impl="xla")
+        variants["unrolled, cuDNN, fp32 params"] = dict(param_dtype=jnp.float32)
     if not gpu:
         for kwargs in variants.values():
             kwargs.pop("attention_impl", None)
     models = {name: Dinov2Model(config, params, dtype=jnp.bfloat16, **kw) for name, kw in variants.items()}
-    for name, m in models.items():
-        out = m(images)
-        print(
-            f"parity {name} vs PyTorch fp32: cls {rel_err(out.cls_token, ref_tokens[:, 0]):.2e}, patches "
-            f"{rel_err(out.patch_tokens.reshape(2, -1, config.hidden_size), ref_tokens[:, 1:]):.2e}"
-        )
+    # parity of the main bf16 variant only: each first compile on a GPU autotunes its GEMMs (~25 s)
+    name, m = next(iter(models.items()))
+    out = m(images)
+    print(
+        f"parity {name} vs PyTorch fp32: cls {rel_err(out.cls_token, ref_tokens[:, 0]):.2e}, patches "
+        f"{rel_err(out.patch_tokens.reshape(2, -1, config.hidden_size), ref_tokens[:, 1:]):.2e}"
+    )
 
     # -- throughput
     rows = []
@@ -133,8 +132,6 @@ def main() -> None:
         print(f"batch {batch:4d}  {rows[-1][1]:38s} {t * 1e3:8.2f} ms {batch / t:9.0f} img/s")
         x = jax.device_put(jnp.asarray(rng.normal(size=(batch, size, size, 3)), jnp.float32))
         for name, m in models.items():
-            if batch != max(batches) and name in SECONDARY:
-                continue  # only at the largest batch, to keep the run short
 
             def jax_call(m=m, x=x):
                 jax.block_until_ready(m(x))

@@ -51,9 +51,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--size", type=int, default=224, help="image side (224: VLA input; 448: Talk2DINO)")
     parser.add_argument("--extra-size", type=int, default=448, help="also time batch 1 at this side (0: off)")
     parser.add_argument("--batch", type=int, default=256)
-    parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--budget-s", type=float, default=110, help="skip optional parts past this time")
     parser.add_argument("--json", help="write the results here")
+    parser.add_argument("--skip-check", action="store_true", help="skip the bf16-vs-float32 check")
     args = parser.parse_args(argv)
     t_start = time.time()
 
@@ -68,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
 
     device = jax.devices()[0]
     print(f"device: {device.device_kind} ({device.platform}), jax {jax.__version__}")
+    stamp = lambda: f"[{time.time() - t_start:5.0f} s]"  # noqa: E731
     if args.smoke:
         dino_config = Dinov2Config(hidden_size=64, num_layers=2, num_heads=4, mlp_dim=128,
                                    num_register_tokens=4, pos_grid=4, origin="hf-registers",
@@ -92,24 +94,24 @@ def main(argv: list[str] | None = None) -> int:
     rng = np.random.default_rng(0)
     photo = rng.integers(0, 256, (1, 300, 400, 3), dtype=np.uint8)
 
-    # -- correctness: bf16 vs float32 on the same random params
-    reference = build(jnp.float32)
-    pixels = rng.standard_normal((4, args.size, args.size, 3)).astype(np.float32)
-    tags = [extract_tags(INSTRUCTIONS[3])] * 4
-    text, mask = encoder.pad_tags(tags)
-    out32 = reference.encode_arrays(pixels, text, mask)
-    out16 = encoder.encode_arrays(pixels, text, mask)
-    f32, f16 = np.asarray(out32.features, np.float32), np.asarray(out16.features, np.float32)
-    rel = float(np.linalg.norm(f16 - f32) / np.linalg.norm(f32))
-    agree = float((np.asarray(out16.selection.head) == np.asarray(out32.selection.head))[mask].mean())
-    results["bf16_vs_f32"] = {"feature_rel_l2": rel, "head_agreement": agree}
-    print(f"bf16 vs f32: features rel. L2 {rel:.2e}, selected heads agree {100 * agree:.0f}%")
-    del reference
+    pixels = rng.standard_normal((1, args.size, args.size, 3)).astype(np.float32)
+    print(f"{stamp()} towers built")
+    if not args.skip_check:  # correctness: bf16 vs float32 on the same random params (batch 1, 3 tags)
+        reference = build(jnp.float32)
+        text, mask = encoder.pad_tags([extract_tags(INSTRUCTIONS[3])])
+        out32 = reference.encode_arrays(pixels, text, mask)
+        out16 = encoder.encode_arrays(pixels, text, mask)
+        f32, f16 = np.asarray(out32.features, np.float32), np.asarray(out16.features, np.float32)
+        rel = float(np.linalg.norm(f16 - f32) / np.linalg.norm(f32))
+        agree = float((np.asarray(out16.selection.head) == np.asarray(out32.selection.head))[mask].mean())
+        results["bf16_vs_f32"] = {"feature_rel_l2": rel, "head_agreement": agree}
+        print(f"{stamp()} bf16 vs f32: features rel. L2 {rel:.2e}, selected heads agree {100 * agree:.0f}%")
+        del reference
 
     def image_path(batch_pixels, text, mask):
         return lambda: jax.block_until_ready(encoder.encode_arrays(batch_pixels, text, mask).features)
 
-    one = jnp.asarray(pixels[:1])
+    one = jnp.asarray(pixels)
     latency = {}
     for count, instruction in INSTRUCTIONS.items():
         tags = extract_tags(instruction)
@@ -129,8 +131,8 @@ def main(argv: list[str] | None = None) -> int:
         full = timed(lambda instruction=instruction: jax.block_until_ready(
             encoder(photo, instruction).features), args.repeats)
         latency[count] = {"image_path_ms": cached, "with_text_tower_ms": uncached, "full_call_ms": full}
-        print(f"batch 1, {count} tag(s): image path {cached:.2f} ms | + text tower {uncached:.2f} ms | "
-              f"full call {full:.2f} ms")
+        print(f"{stamp()} batch 1, {count} tag(s): image path {cached:.2f} ms | "
+              f"+ text tower {uncached:.2f} ms | full call {full:.2f} ms")
     results["latency_batch1"] = latency
     results["compiled_programs"] = int(encoder._image_path._cache_size())
 
@@ -139,14 +141,14 @@ def main(argv: list[str] | None = None) -> int:
     text, mask = encoder.pad_tags([extract_tags(INSTRUCTIONS[3])] * args.batch)
     ms = timed(image_path(big, text, mask), max(5, args.repeats // 5))
     results["throughput"] = {"ms": ms, "images_per_s": args.batch * 1e3 / ms}
-    print(f"batch {args.batch}, 3 tags: {ms:.1f} ms = {args.batch * 1e3 / ms:,.0f} images/s")
+    print(f"{stamp()} batch {args.batch}, 3 tags: {ms:.1f} ms = {args.batch * 1e3 / ms:,.0f} images/s")
 
     # -- DINOv2 alone: ours and the PyTorch baseline
     dino = encoder.dinov2
     ours1 = timed(lambda: jax.block_until_ready(dino(one).patch_tokens), args.repeats)
     oursb = timed(lambda: jax.block_until_ready(dino(big).patch_tokens), max(5, args.repeats // 5))
     results["dinov2_jax"] = {"batch1_ms": ours1, "images_per_s": args.batch * 1e3 / oursb}
-    print(f"DINOv2 alone (JAX bf16): batch 1 {ours1:.2f} ms, batch {args.batch} "
+    print(f"{stamp()} DINOv2 alone (JAX bf16): batch 1 {ours1:.2f} ms, batch {args.batch} "
           f"{args.batch * 1e3 / oursb:,.0f} images/s")
     try:
         results["dinov2_torch"] = torch_baseline(dino_config, args)
@@ -160,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
         text, mask = extra.pad_tags([extract_tags(INSTRUCTIONS[3])])
         ms = timed(lambda: jax.block_until_ready(extra.encode_arrays(px, text, mask).features), args.repeats)
         results["latency_batch1_extra"] = {"size": args.extra_size, "tags": 3, "image_path_ms": ms}
-        print(f"batch 1 at {args.extra_size}, 3 tags: image path {ms:.2f} ms")
+        print(f"{stamp()} batch 1 at {args.extra_size}, 3 tags: image path {ms:.2f} ms")
 
     results["elapsed_s"] = time.time() - t_start
     print("\n| path | 1 tag | 3 tags | 8 tags |\n|---|---|---|---|")

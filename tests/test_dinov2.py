@@ -4,6 +4,7 @@ layout) and original facebookresearch state dicts, converted from the files, com
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
 
@@ -266,6 +267,11 @@ def test_facebookresearch_parity(registers, swiglu, sizes, photos, tmp_path):
     for photo, hw in sizes:
         images = photo_batch(photos, photo, hw)
         assert_parity(model, fb_outputs(reference, images), images, TOL_FP32, f"fb reg={registers} {hw}")
+    if not registers:  # negative control: the Hugging Face rule (size=, no offset) misses the tolerance
+        hf_rule = Dinov2Model(dataclasses.replace(config, interpolate_offset=0.0), params)
+        with jax.default_matmul_precision("highest"):
+            out = hf_rule(images)
+        assert rel_err(out.patch_tokens, fb_outputs(reference, images)["patch_tokens"]) > 10 * TOL_FP32
 
 
 def _fb_to_hf_state(fb_state: dict, depth: int) -> dict:

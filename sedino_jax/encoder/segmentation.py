@@ -303,7 +303,7 @@ def label_image(labels: np.ndarray) -> Image.Image:
     """A palette PNG whose pixel values are the labels (readable back as integers)."""
     if labels.max(initial=0) > 255:
         return Image.fromarray(labels.astype(np.uint16))
-    image = Image.fromarray(labels.astype(np.uint8), mode="P")
+    image = Image.fromarray(labels.astype(np.uint8))  # mode L; putpalette makes it P, values unchanged
     image.putpalette(palette(256).reshape(-1).tolist())
     return image
 
@@ -315,6 +315,8 @@ def overlay(image: np.ndarray, labels: np.ndarray, alpha: float = 0.5) -> np.nda
 
 def heatmap_overlay(image: np.ndarray, values: np.ndarray, alpha: float = 0.5) -> np.ndarray:
     """values (h, w), any range -> a blue-to-red heat map blended on the image (H, W, 3)."""
+    if not isinstance(image, np.ndarray) or image.ndim != 3:
+        raise ImageError(f"expected an RGB image (H, W, 3), got {getattr(image, 'shape', None)}")
     lo, hi = float(np.min(values)), float(np.max(values))
     scaled = (values - lo) / (hi - lo) if hi > lo else np.zeros_like(values)
     big = np.asarray(resize_bilinear(jnp.asarray(scaled[None], jnp.float32), image.shape[:2]))[0]
@@ -323,6 +325,4 @@ def heatmap_overlay(image: np.ndarray, values: np.ndarray, alpha: float = 0.5) -
     low = np.floor(position).astype(int).clip(0, len(anchors) - 2)
     frac = (position - low)[..., None]
     colours = anchors[low] * (1 - frac) + anchors[low + 1] * frac
-    if not isinstance(image, np.ndarray) or image.ndim != 3:
-        raise ImageError(f"expected an RGB image (H, W, 3), got {getattr(image, 'shape', None)}")
     return (image.astype(np.float32) * (1 - alpha) + colours * alpha).astype(np.uint8)

@@ -53,6 +53,8 @@ CORPUS = [
     ("Stacking the red cups", ["red cups"]),
     ("pick up the marker closest to the robot", ["marker", "robot"]),
     ("leave the lid open and rotate the jar 90 degrees", ["lid", "jar"]),
+    ("lift the green block lying on the tray", ["green block", "tray"]),
+    ("grab the spoon resting in the mixing bowl", ["spoon", "mixing bowl"]),
     # duplicates collapse, relational-only phrases drop
     ("move the bowl on the left next to the bowl on the right", ["bowl"]),
     ("fold the towel from bottom left to top right", ["towel"]),

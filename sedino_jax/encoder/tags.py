@@ -134,12 +134,14 @@ IRREGULAR_VERBS = {
     "found": "find", "kept": "keep", "came": "come", "led": "lead", "shook": "shake", "broke": "break",
     "broken": "break", "tore": "tear", "torn": "tear", "drew": "draw", "drawn": "draw", "wrote": "write",
     "written": "write", "stood": "stand", "sat": "sit", "lay": "lie", "drove": "drive", "wound": "wind",
+    "lying": "lie", "tying": "tie", "untying": "untie", "dying": "dye",
 }
 # -ing/-ed words that are nouns in robot scenes; never read as verbs
 NOUN_FORMS = frozenset(
     "ceiling building painting clothing dressing filling stuffing seasoning topping icing frosting "
     "wrapping packaging opening railing bedding ring string thing spring sling king wing pudding "
-    "towel lid sled bed shed seed weed reed bread thread".split()
+    "towel lid sled bed shed seed weed reed bread thread earring earrings tubing piping lining wiring "
+    "sibling dumpling dumplings sapling duckling seedling morning evening awning shortening".split()
 )
 _DOUBLE_CONSONANT = re.compile(r"([bcdfgklmnprstvz])\1$")
 
@@ -289,6 +291,9 @@ def _context_class(word: str, prev: str | None, nxt: str | None, nxt_word: str |
             return VERB
         if _is_inflected(word) and _is_object_start(nxt, nxt_word):
             return VERB
+    if (prev == CONTENT and word.endswith("ing") and len(word) > 5 and word not in NOUN_FORMS
+            and nxt == PREP):
+        return VERB  # an unlisted participle before a preposition: "the block resting on the plate"
     return CONTENT
 
 

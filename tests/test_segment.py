@@ -199,6 +199,7 @@ def test_encode_cli_prints_tags_heads_and_writes_heatmaps(checkpoints, photos, t
     (["segment", "{bad}", "--classes", "cat", "--out", "{out}"], "cannot decode"),
     (["segment", "{img}", "--classes", "", "--out", "{out}"], "empty name"),
     (["segment", "{img}", "--classes", "cat,dog,cat", "--out", "{out}"], "appears twice"),
+    (["segment", "{img}", "--classes-file", "{out}/missing.txt", "--out", "{out}"], "cannot read"),
     (["encode", "{img}", "--instruction", "   "], "empty instruction"),
     (["encode", "{bad}", "--instruction", "open the drawer"], "cannot decode"),
 ])

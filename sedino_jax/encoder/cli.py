@@ -137,10 +137,15 @@ def _segment(args: argparse.Namespace) -> int:
     from PIL import Image
 
     from sedino_jax.encoder.segmentation import Segmenter, label_image, load_image, overlay, parse_classes
+    from sedino_jax.errors import SedinoError
     from sedino_jax.towers.prompts import load_class_names
 
     image = load_image(args.image)
-    classes = load_class_names(args.classes_file) if args.classes_file else args.classes
+    try:
+        classes = load_class_names(args.classes_file) if args.classes_file else args.classes
+    except OSError as error:
+        reason = error.strerror or error
+        raise SedinoError(f"cannot read --classes-file {args.classes_file}: {reason}") from None
     classes = parse_classes(classes)  # a bad class list fails before the towers load
     encoder = _load_encoder(args)
     background = None if args.background < 0 else args.background

@@ -230,6 +230,9 @@ def test_vit_b_width_parity_bf16_and_hidden_states(photos, tmp_path_factory, tmp
     assert_parity(bf16, expected, images_224, TOL_BF16, "ViT-B width bf16")
     scanned = load_dinov2(out_dir, scan_layers=True)
     assert_parity(scanned, expected, images_224, TOL_FP32, "ViT-B width, scan over blocks")
+    with jax.default_matmul_precision("highest"):
+        hidden = scanned(images_224, hidden_layers=(1,)).hidden_states
+    assert list(hidden) == [1] and rel_err(hidden[1], expected["hidden_states"][1]) <= TOL_FP32
 
 
 # ------------------------------------------------------------------------------------------- facebookresearch
@@ -267,7 +270,10 @@ def test_facebookresearch_parity(registers, swiglu, sizes, photos, tmp_path):
     for photo, hw in sizes:
         images = photo_batch(photos, photo, hw)
         assert_parity(model, fb_outputs(reference, images), images, TOL_FP32, f"fb reg={registers} {hw}")
-    if not registers:  # negative control: the Hugging Face rule (size=, no offset) misses the tolerance
+    if registers:  # the CLI's --verify runs the facebookresearch reference on a photo
+        assert sedino_main(["convert", "dinov2", str(path), str(tmp_path / "out"), "--verify"]) == 0
+        assert (tmp_path / "out" / "config.json").is_file()
+    else:  # negative control: the Hugging Face rule (size=, no offset) misses the tolerance
         hf_rule = Dinov2Model(dataclasses.replace(config, interpolate_offset=0.0), params)
         with jax.default_matmul_precision("highest"):
             out = hf_rule(images)

@@ -441,7 +441,8 @@ def test_missing_source_and_offline_hub(tmp_path, monkeypatch):
     monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     with pytest.raises(
-        ConversionError, match="cannot fetch 'facebook/dinov2-base' from the Hugging Face Hub"
+        ConversionError,
+        match="'facebook/dinov2-base' is not a local path, and fetching it from the Hugging Face Hub failed",
     ):
         convert("facebook/dinov2-base")
 
@@ -483,3 +484,7 @@ def test_in_memory_v5_names_convert_like_hub_names(tmp_path):
     from_hub_names, _ = convert(tmp_path)
     from_memory_names, _ = convert(tmp_path / "in_memory.pth")
     jax.tree.map(np.testing.assert_array_equal, from_hub_names, from_memory_names)
+    sharded = tmp_path / "sharded"  # a sharded save_pretrained directory (index + several files)
+    model.save_pretrained(sharded, max_shard_size="50KB")
+    assert (sharded / "model.safetensors.index.json").is_file()
+    jax.tree.map(np.testing.assert_array_equal, from_hub_names, convert(sharded)[0])

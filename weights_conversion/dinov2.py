@@ -51,8 +51,9 @@ def _fetch_from_hub(repo_id: str) -> Path:
             )
     except Exception as error:  # offline, unknown repo, gated repo: all user-fixable
         raise ConversionError(
-            f"cannot fetch {repo_id!r} from the Hugging Face Hub ({type(error).__name__}: {error}). "
-            "Without Hub access, pass a local Hugging Face directory or a facebookresearch .pth file."
+            f"{repo_id!r} is not a local path, and fetching it from the Hugging Face Hub failed "
+            f"({type(error).__name__}: {error}). Without Hub access, pass a local Hugging Face directory "
+            "or a facebookresearch .pth file."
         ) from None
     return directory
 

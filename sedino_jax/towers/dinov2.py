@@ -25,7 +25,6 @@ import flax.linen as nn
 import flax.struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from sedino_jax.errors import ImageError, SedinoError
 from sedino_jax.towers import layers
@@ -416,8 +415,3 @@ def load_dinov2(path_or_source: Any, *, dtype: Any = jnp.float32, **kwargs) -> D
 
         params, config = convert(path_or_source)
     return Dinov2Model(config, params, dtype=dtype, **kwargs)
-
-
-def tokens_to_numpy(output: Dinov2Output) -> dict[str, np.ndarray]:
-    """The named outputs as numpy arrays (for printing and comparisons)."""
-    return {k: np.asarray(v) for k, v in dataclasses.asdict(output).items() if k != "hidden_states"}

@@ -1,4 +1,4 @@
-"""Environment throughput: MJX env steps/s (state only, 64x64 and 224x224 RGB) at 1,024 and 4,096 worlds, against
+"""Environment throughput: MJX env steps/s (state only, 64x64, 224x224 RGB) at 1,024 and 4,096 worlds, against
 CPU MuJoCo stepping the same scene on all cores (mujoco.rollout, open loop), measured in the same run.
 
     PYTHONPATH=. python3 bench/env.py              # on the GPU machine
@@ -36,6 +36,7 @@ def time_env(env_config, num_envs: int, steps: int, repeats: int) -> tuple[float
             actions = jax.random.uniform(k, (num_envs, 5), minval=-1, maxval=1)
             states = jax.vmap(env.step)(states, actions)
             return states, states.obs["rgb"][:, 0, 0, 0] if "rgb" in states.obs else states.reward
+
         return jax.lax.scan(body, states, jax.random.split(key, steps))
 
     t0 = time.perf_counter()
@@ -51,7 +52,7 @@ def time_env(env_config, num_envs: int, steps: int, repeats: int) -> tuple[float
 
 
 def time_cpu_mujoco(num_envs: int, steps: int, n_substeps: int) -> tuple[float, int]:
-    """(env steps/s, threads) of CPU MuJoCo: mujoco.rollout over all cores, arm servos holding the home pose."""
+    """(env steps/s, threads) of CPU MuJoCo: mujoco.rollout on all cores, servos holding the home pose."""
     import mujoco
     from mujoco import rollout
 
@@ -94,9 +95,11 @@ def expert_success(seeds: int) -> dict:
     per_suite = {}
     for k, suite in enumerate(SUITES):
         rows = [result["per_task"][str(10 * k + i)] for i in range(10)]
-        per_suite[suite] = {"success_rate": float(np.mean([r["success_rate"] for r in rows])),
-                            "per_task": [r["success_rate"] for r in rows],
-                            "mean_length": [round(r["mean_length"], 1) for r in rows]}
+        per_suite[suite] = {
+            "success_rate": float(np.mean([r["success_rate"] for r in rows])),
+            "per_task": [r["success_rate"] for r in rows],
+            "mean_length": [round(r["mean_length"], 1) for r in rows],
+        }
     result["per_suite"] = per_suite
     return result
 
@@ -109,46 +112,87 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--expert", type=int, default=0, metavar="SEEDS", help="also measure expert success")
     parser.add_argument("--skip-224-at", type=int, default=0, help="skip 224x224 at this many worlds or more")
+    parser.add_argument("--fast", action="store_true", help="also time 2 physics steps of 25 ms per env step")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     from sedino_jax.sim.env import EnvConfig
 
     worlds = [4] if args.smoke else [int(w) for w in args.worlds.split(",")]
     steps, repeats = (2, 1) if args.smoke else (args.steps, args.repeats)
-    variants = [("state only", None, (64, 64)), ("64x64 RGB", "agentview", (64, 64)),
-                ("224x224 RGB", "agentview", (224, 224))]
+    variants = [
+        ("state only", None, (64, 64), 0.01),
+        ("64x64 RGB", "agentview", (64, 64), 0.01),
+        ("224x224 RGB", "agentview", (224, 224), 0.01),
+    ]
+    if args.fast:  # 2 physics steps of 25 ms per control step
+        variants += [
+            ("state only, 2 x 25 ms", None, (64, 64), 0.025),
+            ("64x64 RGB, 2 x 25 ms", "agentview", (64, 64), 0.025),
+        ]
     if args.smoke:
-        variants[2] = ("32x32 RGB", "agentview", (32, 32))
+        variants = [("state only", None, (64, 64), 0.01), ("32x32 RGB", "agentview", (32, 32), 0.01)]
     print(f"devices: {jax.devices()}", flush=True)
-    rows = []
-    for n in worlds:
-        for name, camera, size in variants:
-            if args.skip_224_at and n >= args.skip_224_at and size == (224, 224):
-                continue
-            sps, compile_s = time_env(EnvConfig(camera=camera, image_size=size), n, steps, repeats)
-            rows.append({"variant": name, "worlds": n, "env_steps_per_s": sps, "compile_s": compile_s})
-            print(f"MJX {name:12s} {n:5d} worlds: {sps:10.0f} env steps/s (compile {compile_s:.0f} s)", flush=True)
+    out = {"rows": [], "n_substeps": EnvConfig().n_substeps, "device": str(jax.devices()[0])}
+
+    def save():
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(out, f, indent=2)
+
+    if args.expert:  # first: the figure that matters most if the run is cut short
+        res = expert_success(args.expert)
+        out["expert"] = {
+            k: v
+            for k, v in res.items()
+            if k in ("success_rate", "per_suite", "steps_per_second", "wall_s", "episodes")
+        }
+        print(json.dumps(out["expert"]["per_suite"]), flush=True)
+        print(
+            f"expert: {res['success_rate']:.4f} over {res['episodes']} episodes, "
+            f"{res['steps_per_second']:.0f} env steps/s, {res['wall_s']:.0f} s",
+            flush=True,
+        )
+        save()
     n_substeps = EnvConfig().n_substeps
     cpu_worlds = 64 if args.smoke else 1024
     cpu_sps, nthread = time_cpu_mujoco(cpu_worlds, 2 if args.smoke else 20, n_substeps)
-    rows.append({"variant": f"CPU MuJoCo rollout, {nthread} threads, state only", "worlds": cpu_worlds,
-                 "env_steps_per_s": cpu_sps})
-    print(f"CPU MuJoCo ({nthread} threads) {cpu_worlds} worlds: {cpu_sps:10.0f} env steps/s "
-          f"({n_substeps} physics steps each)", flush=True)
-    out = {"rows": rows, "n_substeps": n_substeps, "device": str(jax.devices()[0])}
-    if args.expert:
-        res = expert_success(args.expert)
-        out["expert"] = {k: v for k, v in res.items() if k in ("success_rate", "per_suite", "steps_per_second",
-                                                                 "wall_s", "episodes")}
-        print(json.dumps(out["expert"]["per_suite"]), flush=True)
-        print(f"expert: {res['success_rate']:.4f} over {res['episodes']} episodes, "
-              f"{res['steps_per_second']:.0f} env steps/s, {res['wall_s']:.0f} s", flush=True)
+    rows = out["rows"]
+    rows.append(
+        {
+            "variant": f"CPU MuJoCo rollout, {nthread} threads, state only",
+            "worlds": cpu_worlds,
+            "env_steps_per_s": cpu_sps,
+        }
+    )
+    print(
+        f"CPU MuJoCo ({nthread} threads) {cpu_worlds} worlds: {cpu_sps:10.0f} env steps/s "
+        f"({n_substeps} physics steps each)",
+        flush=True,
+    )
+    save()
+    for n in worlds:
+        for name, camera, size, timestep in variants:
+            if args.skip_224_at and n >= args.skip_224_at and size == (224, 224):
+                continue
+            config = EnvConfig(camera=camera, image_size=size, timestep=timestep)
+            sps, compile_s = time_env(config, n, steps, repeats)
+            rows.append(
+                {
+                    "variant": name,
+                    "worlds": n,
+                    "env_steps_per_s": sps,
+                    "compile_s": compile_s,
+                    "physics_steps_per_env_step": config.n_substeps,
+                }
+            )
+            print(
+                f"MJX {name:28s} {n:5d} worlds: {sps:10.0f} env steps/s (compile {compile_s:.0f} s)",
+                flush=True,
+            )
+            save()
     print("\n| variant | worlds | env steps/s |\n|---|---:|---:|")
     for r in rows:
         print(f"| {r['variant']} | {r['worlds']} | {r['env_steps_per_s']:,.0f} |")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=2)
 
 
 if __name__ == "__main__":

@@ -48,8 +48,18 @@ def test_scene_follows_the_mjx_rules():
     assert m.npair == len(scene.MOVABLE) * 3 + 4
     assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP
     # UR5e kinematics: the chain's joint offsets reproduce the DH lengths
-    pos = {n: m.body(n).pos for n in ("shoulder_link", "upper_arm_link", "forearm_link", "wrist_1_link",
-                                      "wrist_2_link", "wrist_3_link", "gripper")}
+    pos = {
+        n: m.body(n).pos
+        for n in (
+            "shoulder_link",
+            "upper_arm_link",
+            "forearm_link",
+            "wrist_1_link",
+            "wrist_2_link",
+            "wrist_3_link",
+            "gripper",
+        )
+    }
     assert pos["shoulder_link"][2] == pytest.approx(scene.UR5E_D1)
     assert pos["forearm_link"][2] == pytest.approx(scene.UR5E_A2)
     assert pos["wrist_1_link"][2] == pytest.approx(scene.UR5E_A3)
@@ -69,7 +79,7 @@ def test_suites_have_ten_instructed_tasks():
 
 def test_reset_is_deterministic_per_seed(env, vreset, batch):
     again = vreset(jax.random.split(jax.random.PRNGKey(7), 3), jnp.asarray([0, 20, 39]))
-    for a, b in zip(jax.tree.leaves(batch), jax.tree.leaves(again)):
+    for a, b in zip(jax.tree.leaves(batch), jax.tree.leaves(again), strict=False):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     other = vreset(jax.random.split(jax.random.PRNGKey(8), 3), jnp.asarray([0, 20, 39]))
     pos, _, _ = jax.vmap(env.slot_state)(batch.data)
@@ -82,9 +92,11 @@ def test_reset_is_deterministic_per_seed(env, vreset, batch):
 
 
 def test_step_is_deterministic_and_vmap_equals_a_loop(env, vstep, batch):
-    actions = jnp.asarray([[1.0, 0.2, -0.5, 0.3, -1.0], [-0.4, 0.8, 0.1, -1.0, 1.0], [0.0, -1.0, 0.9, 0.5, 0.2]])
+    actions = jnp.asarray(
+        [[1.0, 0.2, -0.5, 0.3, -1.0], [-0.4, 0.8, 0.1, -1.0, 1.0], [0.0, -1.0, 0.9, 0.5, 0.2]]
+    )
     s1, s2 = vstep(batch, actions), vstep(batch, actions)
-    for a, b in zip(jax.tree.leaves(s1), jax.tree.leaves(s2)):
+    for a, b in zip(jax.tree.leaves(s1), jax.tree.leaves(s2), strict=False):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     looped = jax.jit(lambda s, a: jax.lax.map(lambda sa: env.step(*sa), (s, a)))(batch, actions)
     np.testing.assert_allclose(np.asarray(s1.data.qpos), np.asarray(looped.data.qpos), atol=1e-5)
@@ -102,15 +114,16 @@ def test_out_of_range_actions_are_clipped(vstep, batch):
 
 
 def _hand_set(env, state, slot: str, xyz, drawer=None):
-    """A copy of `state` with one object teleported (qpos and body pose) and at rest; optional drawer opening."""
+    """A copy of `state` with one object teleported (qpos, body pose), at rest; optional drawer opening."""
     k = tasks.SLOTS.index(slot)
     adr, body = int(env.slot_qpos[k]), int(env.slot_bodies[k])
     data = state.data
-    qpos = data.qpos.at[adr:adr + 3].set(jnp.asarray(xyz, jnp.float32))
+    qpos = data.qpos.at[adr : adr + 3].set(jnp.asarray(xyz, jnp.float32))
     if drawer is not None:
         qpos = qpos.at[env.drawer_qpos].set(drawer)
-    data = data.replace(qpos=qpos, xpos=data.xpos.at[body].set(jnp.asarray(xyz, jnp.float32)),
-                        qvel=jnp.zeros_like(data.qvel))
+    data = data.replace(
+        qpos=qpos, xpos=data.xpos.at[body].set(jnp.asarray(xyz, jnp.float32)), qvel=jnp.zeros_like(data.qvel)
+    )
     return state.replace(data=data)
 
 
@@ -130,7 +143,9 @@ def test_success_predicates_on_hand_set_states(env, batch):
 
     drawer_task = _world(batch, 1)  # "open the drawer of the cabinet"
     assert not bool(jnp.all(env.goals_met(drawer_task)))
-    opened = _hand_set(env, drawer_task, "mug", np.asarray(drawer_task.data.xpos[env.slot_bodies[2]]), drawer=0.15)
+    opened = _hand_set(
+        env, drawer_task, "mug", np.asarray(drawer_task.data.xpos[env.slot_bodies[2]]), drawer=0.15
+    )
     assert bool(jnp.all(env.goals_met(opened)))
 
     long9 = _world(batch, 2)  # red box in the basket AND black bowl to the left of the plate
@@ -146,7 +161,7 @@ def test_success_predicates_on_hand_set_states(env, batch):
 
 @pytest.mark.slow
 def test_scripted_expert_succeeds(env):
-    """A few seeds per suite here; the 100-seed figures per task are measured on the GPU (bench/RESULTS.md)."""
+    """A few seeds per suite here; 100 seeds per task are measured on the GPU (bench/RESULTS.md)."""
     task_ids = jnp.asarray([3, 17, 20, 21, 26, 32])  # spatial, object, goal open/close drawer + mug, long
     rngs = jax.random.split(jax.random.PRNGKey(3), len(task_ids))
     out = jax.jit(rollout.episode_fn(env, "expert", 300))(rngs, task_ids)
@@ -200,3 +215,23 @@ def test_no_nan_after_1000_random_steps(env, vstep, batch):
             assert np.isfinite(np.asarray(leaf)).all()
     pos, _, _ = jax.vmap(env.slot_state)(state.data)
     assert np.all(np.abs(np.asarray(pos)) < 5.0)  # nothing flew away
+
+
+def test_episode_limit_and_auto_reset(env):
+    """After the step budget the world is done, truncated, and replaced by a fresh draw of the same task."""
+    from sedino_jax.sim.wrappers import wrap_for_training
+
+    batched = wrap_for_training(env, episode_length=2)
+    states = batched.reset(jax.random.split(jax.random.PRNGKey(1), 2), jnp.asarray([0, 25]))
+    step = jax.jit(batched.step)
+    zeros = jnp.zeros((2, 5))
+    s1 = step(states, zeros)
+    assert np.all(np.asarray(s1.done) == 0) and np.all(np.asarray(s1.info["step"]) == 1)
+    s2 = step(s1, zeros)
+    np.testing.assert_array_equal(np.asarray(s2.done), [1, 1])
+    np.testing.assert_array_equal(np.asarray(s2.info["truncated"]), [1, 1])
+    np.testing.assert_array_equal(np.asarray(s2.info["step"]), [0, 0])  # the fresh episode's counter
+    np.testing.assert_array_equal(np.asarray(s2.info["task_id"]), [0, 25])
+    before, _, _ = jax.vmap(env.slot_state)(states.data)
+    after, _, _ = jax.vmap(env.slot_state)(s2.data)
+    assert np.abs(np.asarray(before - after)).max() > 1e-3  # a new layout, not the cached first state

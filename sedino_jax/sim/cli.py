@@ -1,4 +1,4 @@
-"""`sedino env rollout`: run a policy on a suite in N parallel worlds; `sedino env tasks`: list instructions."""
+"""`sedino env rollout` (a policy, N parallel worlds), `sedino env tasks`, `sedino env picture`."""
 
 from __future__ import annotations
 
@@ -15,13 +15,19 @@ def register(subparsers) -> None:
     rollout.add_argument("--suite", choices=("spatial", "object", "goal", "long"), required=True)
     rollout.add_argument("--num-envs", type=int, default=16, help="worlds stepped in parallel (default 16)")
     rollout.add_argument("--policy", choices=("expert", "random"), default="expert")
-    rollout.add_argument("--episodes", type=int, default=None,
-                         help="episodes in total, tasks round-robin (default: one round of --num-envs)")
+    rollout.add_argument(
+        "--episodes",
+        type=int,
+        default=None,
+        help="episodes in total, tasks round-robin (default: one round of --num-envs)",
+    )
     rollout.add_argument("--seed", type=int, default=0)
     rollout.add_argument("--json", metavar="OUT", help="write success_rate, per_task, steps_per_second, ...")
     rollout.add_argument("--video", metavar="OUT.gif", help="GIF of the first worlds (agentview)")
     rollout.add_argument("--video-worlds", type=int, default=4)
-    rollout.add_argument("--demos", metavar="OUT.npz", help="save the episodes (proprio, actions, masks, task ids)")
+    rollout.add_argument(
+        "--demos", metavar="OUT.npz", help="save the episodes (proprio, actions, masks, task ids)"
+    )
     rollout.set_defaults(func=_rollout)
 
     picture = env_sub.add_parser("picture", help="save a grid of rendered worlds (RGB, segmentation, depth)")
@@ -59,19 +65,34 @@ def _picture(args: argparse.Namespace) -> int:
     task_ids = (jnp.arange(n) * max(1, env.num_tasks // n)) % env.num_tasks
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(args.seed), n), task_ids)
     agent, wrist = env.mj_model.camera("agentview").id, env.mj_model.camera("wrist").id
-    draw = jax.jit(jax.vmap(lambda d, c: (render.render(env, d, agent, size, c), render.render(env, d, wrist, size, c))))
+    draw = jax.jit(
+        jax.vmap(lambda d, c: (render.render(env, d, agent, size, c), render.render(env, d, wrist, size, c)))
+    )
     views, wrists = jax.device_get(draw(states.data, states.info["geom_rgb"]))
-    palette = (np.random.default_rng(0).uniform(0.2, 1.0, (len(scene.OBJECT_NAMES), 3)) * 255).astype(np.uint8)
+    palette = (np.random.default_rng(0).uniform(0.2, 1.0, (len(scene.OBJECT_NAMES), 3)) * 255).astype(
+        np.uint8
+    )
     palette[0] = 0
     rows = []
     for i in range(n):
         depth = views["depth"][i]  # near = bright, over the table's range of depths
         depth = np.where(depth > 0, 1.0 - np.clip((depth - 0.5) / 0.8, 0.0, 1.0), 0.0)
-        rows.append(np.concatenate([views["rgb"][i], wrists["rgb"][i], palette[views["segmentation"][i]],
-                                    np.repeat((depth[..., None] * 255).astype(np.uint8), 3, -1)], axis=1))
+        rows.append(
+            np.concatenate(
+                [
+                    views["rgb"][i],
+                    wrists["rgb"][i],
+                    palette[views["segmentation"][i]],
+                    np.repeat((depth[..., None] * 255).astype(np.uint8), 3, -1),
+                ],
+                axis=1,
+            )
+        )
     cols = 2
     rows += [np.zeros_like(rows[0])] * (-len(rows) % cols)
-    grid = np.concatenate([np.concatenate(rows[r:r + cols], axis=1) for r in range(0, len(rows), cols)], axis=0)
+    grid = np.concatenate(
+        [np.concatenate(rows[r : r + cols], axis=1) for r in range(0, len(rows), cols)], axis=0
+    )
     Image.fromarray(grid).save(args.out)
     for i, t in enumerate(np.asarray(task_ids)):
         print(f"world {i}: task {t}: {env.instructions[t]}")
@@ -90,13 +111,23 @@ def _rollout(args: argparse.Namespace) -> int:
         if path and os.path.dirname(path) and not os.path.isdir(os.path.dirname(path)):
             raise SedinoError(f"output folder {os.path.dirname(path)!r} does not exist")
     env = TabletopEnv(EnvConfig(suite=args.suite))
-    result = rollout.evaluate(env, args.policy, num_envs=args.num_envs, episodes=args.episodes, seed=args.seed,
-                              record=args.video_worlds if args.video else 0, demos=bool(args.demos))
+    result = rollout.evaluate(
+        env,
+        args.policy,
+        num_envs=args.num_envs,
+        episodes=args.episodes,
+        seed=args.seed,
+        record=args.video_worlds if args.video else 0,
+        demos=bool(args.demos),
+    )
     frames, demos = result.pop("_frames", None), result.pop("_demos", None)
     for t, row in result["per_task"].items():
         print(f"task {t:>2}: {row['success_rate']:.3f} over {row['episodes']:4d}  {row['instruction']}")
-    print(f"{args.suite} / {args.policy}: success {result['success_rate']:.3f} over {result['episodes']} episodes, "
-          f"{result['steps_per_second']:.0f} env steps/s on {result['device']}")
+    print(
+        f"{args.suite} / {args.policy}: success {result['success_rate']:.3f} "
+        f"over {result['episodes']} episodes, "
+        f"{result['steps_per_second']:.0f} env steps/s on {result['device']}"
+    )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=2)
@@ -105,8 +136,10 @@ def _rollout(args: argparse.Namespace) -> int:
         print(f"wrote {args.video}")
     if args.demos and demos:
         # (T, N, ...) per round for the per-step arrays, (N,) for task ids and success
-        stacked = {k: np.concatenate([d[k] for d in demos], axis=0 if k in ("task_id", "success") else 1)
-                   for k in demos[0]}
+        stacked = {
+            k: np.concatenate([d[k] for d in demos], axis=0 if k in ("task_id", "success") else 1)
+            for k in demos[0]
+        }
         np.savez_compressed(args.demos, **stacked)
         print(f"wrote {args.demos}")
     return 0

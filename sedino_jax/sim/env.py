@@ -1,7 +1,7 @@
 """The environment, MuJoCo Playground style: `reset(rng) -> State` and `step(state, action) -> State` are pure
 functions of one world; batch them with `jax.vmap` (see wrappers.py for auto-reset and episode limits).
 
-Action (5,) in [-1, 1] (clipped): end-effector delta position (x, y, z), delta yaw, gripper (-1 open, +1 close).
+Action (5,), clipped to [-1, 1]: end-effector delta position (x, y, z), delta yaw, gripper (-1 open, 1 shut).
 A differential-IK controller inside `step` turns the integrated end-effector target (position, yaw, gripper
 pointing down) into joint position targets for the arm's position servos, once per control period; the
 physics then runs `n_substeps` MJX steps.
@@ -54,7 +54,7 @@ class State:
     metrics: dict
     info: dict
 
-    def replace(self, **changes) -> "State":
+    def replace(self, **changes) -> State:
         return dataclasses.replace(self, **changes)
 
 
@@ -90,7 +90,9 @@ class TabletopEnv:
         from mujoco import mjx
 
         if config.camera is not None and config.camera not in CAMERAS:
-            raise SedinoError(f"unknown camera {config.camera!r}; expected one of {', '.join(CAMERAS)} or none")
+            raise SedinoError(
+                f"unknown camera {config.camera!r}; expected one of {', '.join(CAMERAS)} or none"
+            )
         h, w = config.image_size
         if not (1 <= h <= 224 and 1 <= w <= 224):
             raise SedinoError(f"image size {h}x{w} out of range; expected 1..224 per side")
@@ -141,8 +143,12 @@ class TabletopEnv:
             mujoco.mj_kinematics(m, d)
             mujoco.mj_comPos(m, d)
             mujoco.mj_jacSite(m, d, jacp, jacr, self.tcp_site)
-            err = np.concatenate([np.asarray(HOME_TCP) - d.site_xpos[self.tcp_site],
-                                  _rot_error_np(d.site_xmat[self.tcp_site].reshape(3, 3), R_DOWN)])
+            err = np.concatenate(
+                [
+                    np.asarray(HOME_TCP) - d.site_xpos[self.tcp_site],
+                    _rot_error_np(d.site_xmat[self.tcp_site].reshape(3, 3), R_DOWN),
+                ]
+            )
             jac = np.concatenate([jacp, jacr])[:, self.arm_dofs]
             q = q + jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(6), err)
         return q
@@ -182,8 +188,14 @@ class TabletopEnv:
 
     def goals_met(self, state: State) -> jax.Array:
         pos, _, vel = self.slot_state(state.data)
-        return tasks.goals_met(self.tables, state.info["task_id"], pos, vel, self.receptacle_xy(state.data),
-                               self.drawer_opening(state.data))
+        return tasks.goals_met(
+            self.tables,
+            state.info["task_id"],
+            pos,
+            vel,
+            self.receptacle_xy(state.data),
+            self.drawer_opening(state.data),
+        )
 
     # ---------------------------------------------------------------- API
     def reset(self, rng: jax.Array, task_id: jax.Array | int | None = None) -> State:
@@ -199,16 +211,22 @@ class TabletopEnv:
         rest_z = jnp.asarray([h[2] for _, h, _ in scene.MOVABLE.values()])
         for k in range(len(tasks.SLOTS)):
             adr = int(self.slot_qpos[k])
-            qpos = qpos.at[adr:adr + 3].set(jnp.concatenate([layout.slot_xy[k], rest_z[k:k + 1]]))
-            qpos = qpos.at[adr + 3:adr + 7].set(yaw_quat(layout.slot_yaw[k]))
+            qpos = qpos.at[adr : adr + 3].set(jnp.concatenate([layout.slot_xy[k], rest_z[k : k + 1]]))
+            qpos = qpos.at[adr + 3 : adr + 7].set(yaw_quat(layout.slot_yaw[k]))
         qpos = qpos.at[self.drawer_qpos].set(layout.drawer)
-        mocap_pos = jnp.zeros((self.mj_model.nmocap, 3)).at[self.receptacle_mocap, :2].set(
-            layout.receptacle_xy[: len(self.receptacle_mocap)])
+        mocap_pos = (
+            jnp.zeros((self.mj_model.nmocap, 3))
+            .at[self.receptacle_mocap, :2]
+            .set(layout.receptacle_xy[: len(self.receptacle_mocap)])
+        )
         ctrl = jnp.concatenate([jnp.asarray(self.home_qpos, jnp.float32), jnp.zeros(2)])
         data = mjx.make_data(self.mjx_model).replace(qpos=qpos, mocap_pos=mocap_pos, ctrl=ctrl)
         data = mjx.forward(self.mjx_model, data)
-        slot_rgb = jnp.where(jnp.asarray(self.slot_of_geom >= 0)[:, None],
-                             layout.colours[jnp.asarray(np.maximum(self.slot_of_geom, 0))], self.base_rgb)
+        slot_rgb = jnp.where(
+            jnp.asarray(self.slot_of_geom >= 0)[:, None],
+            layout.colours[jnp.asarray(np.maximum(self.slot_of_geom, 0))],
+            self.base_rgb,
+        )
         tcp_pos, tcp_yaw = self.tcp_pose(data)
         info = {
             "rng": rng,
@@ -241,21 +259,29 @@ class TabletopEnv:
         success = jnp.all(self.goals_met(state))
         info["success"] = success
         obs = self.observe(state)
-        return state.replace(obs=obs, reward=success.astype(jnp.float32), done=success.astype(jnp.float32),
-                             metrics={"success": success.astype(jnp.float32)}, info=info)
+        return state.replace(
+            obs=obs,
+            reward=success.astype(jnp.float32),
+            done=success.astype(jnp.float32),
+            metrics={"success": success.astype(jnp.float32)},
+            info=info,
+        )
 
     def observe(self, state: State) -> dict:
-        """proprio (12,) = TCP position, sin/cos yaw, gripper opening in [0, 1], arm joints; optional images."""
+        """proprio (12,) = TCP position, sin/cos yaw, gripper opening (0..1), arm joints; optional images."""
         data = state.data
         tcp_pos, tcp_yaw = self.tcp_pose(data)
         opening = 1.0 - jnp.mean(data.qpos[self.finger_qpos]) / scene.FINGER_OPEN_HALF_GAP
-        proprio = jnp.concatenate([tcp_pos, jnp.stack([jnp.sin(tcp_yaw), jnp.cos(tcp_yaw), opening]),
-                                   data.qpos[self.arm_qpos]])
+        proprio = jnp.concatenate(
+            [tcp_pos, jnp.stack([jnp.sin(tcp_yaw), jnp.cos(tcp_yaw), opening]), data.qpos[self.arm_qpos]]
+        )
         obs = {"proprio": proprio}
         if self.camera_id is not None:
             from sedino_jax.sim import render
 
-            obs.update(render.render(self, data, self.camera_id, self.config.image_size, state.info["geom_rgb"]))
+            obs.update(
+                render.render(self, data, self.camera_id, self.config.image_size, state.info["geom_rgb"])
+            )
         return obs
 
 

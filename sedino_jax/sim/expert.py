@@ -1,8 +1,9 @@
 """A scripted expert for every task, from the privileged simulator state: a small phase machine per goal.
 
-PLACE: hover over the object with the fingers across its narrow side, descend, close, lift, carry the object over
-its target point, lower it until it almost touches the table, open, retreat. If the fingers close on nothing
-while carrying, it starts the goal again. OPEN: straddle the drawer handle, close, pull, open, retreat.
+PLACE: hover over the object with the fingers across its narrow side, descend, close, lift, carry the object
+over its target point, lower it until it almost touches the table, open, retreat. If the fingers close on
+nothing while carrying, it starts the goal again. OPEN: straddle the drawer handle, close, pull, open,
+retreat.
 CLOSE: lower the closed fingers behind the handle and push. The expert commands the same 5-D actions as a
 policy; it reads only the simulator state (object poses, drawer joint, controller target).
 """
@@ -62,23 +63,34 @@ def act(env: TabletopEnv, state: State, es: ExpertState) -> tuple[jax.Array, Exp
     carry_xy = place_xy + held_offset[:2]
     lower_z = tcp[2] - (p_obj[2] - rest_z) + 0.008
     above = lambda xy, z: jnp.concatenate([xy, jnp.reshape(z, (1,))])  # noqa: E731
-    place_targets = jnp.stack([
-        above(p_obj[:2], HOVER_Z), above(p_obj[:2], grasp_z), above(p_obj[:2], grasp_z),
-        above(p_obj[:2] + held_offset[:2], CARRY_Z), above(carry_xy, CARRY_Z), above(carry_xy, lower_z),
-        tcp, above(tcp[:2], CARRY_Z)])
+    place_targets = jnp.stack(
+        [
+            above(p_obj[:2], HOVER_Z),
+            above(p_obj[:2], grasp_z),
+            above(p_obj[:2], grasp_z),
+            above(p_obj[:2] + held_offset[:2], CARRY_Z),
+            above(carry_xy, CARRY_Z),
+            above(carry_xy, lower_z),
+            tcp,
+            above(tcp[:2], CARRY_Z),
+        ]
+    )
     place_grip = jnp.asarray([-1, -1, 1, 1, 1, 1, -1, -1], jnp.float32)
     place_speed = jnp.asarray([1.0, 0.5, 0.0, 0.6, 1.0, 0.4, 0.0, 0.6])
     xy_err = lambda xy: jnp.linalg.norm(tcp[:2] - xy)  # noqa: E731
     yaw_ok = jnp.abs(_wrap(tcp_yaw - grasp_yaw, 2 * np.pi)) < 0.06
-    place_done = jnp.stack([
-        (xy_err(p_obj[:2]) < 0.008) & yaw_ok & (jnp.abs(tcp[2] - HOVER_Z) < 0.03),
-        (xy_err(p_obj[:2]) < 0.01) & (jnp.abs(tcp[2] - grasp_z) < 0.006),
-        es.timer >= CLOSE_STEPS,
-        tcp[2] > CARRY_Z - 0.02,
-        jnp.linalg.norm(p_obj[:2] - place_xy) < 0.01,
-        p_obj[2] - rest_z < 0.012,
-        es.timer >= OPEN_STEPS,
-        tcp[2] > CARRY_Z - 0.03])
+    place_done = jnp.stack(
+        [
+            (xy_err(p_obj[:2]) < 0.008) & yaw_ok & (jnp.abs(tcp[2] - HOVER_Z) < 0.03),
+            (xy_err(p_obj[:2]) < 0.01) & (jnp.abs(tcp[2] - grasp_z) < 0.006),
+            es.timer >= CLOSE_STEPS,
+            tcp[2] > CARRY_Z - 0.02,
+            jnp.linalg.norm(p_obj[:2] - place_xy) < 0.01,
+            p_obj[2] - rest_z < 0.012,
+            es.timer >= OPEN_STEPS,
+            tcp[2] > CARRY_Z - 0.03,
+        ]
+    )
     place_yaw = jnp.where(jnp.arange(8) < 6, grasp_yaw, info["target_yaw"])
     dropped = (es.phase >= 3) & (es.phase <= 5) & empty
 
@@ -86,28 +98,63 @@ def act(env: TabletopEnv, state: State, es: ExpertState) -> tuple[jax.Array, Exp
     handle = data.geom_xpos[env.handle_geom]
     opening = env.drawer_opening(data)
     shut_x = handle[0] + opening
-    open_targets = jnp.stack([
-        above(handle[:2], HOVER_Z), handle, handle, jnp.stack([shut_x - tasks.DRAWER_OPEN - 0.03, handle[1],
-                                                              handle[2]]), tcp, above(tcp[:2], HOVER_Z),
-        tcp, tcp])
+    open_targets = jnp.stack(
+        [
+            above(handle[:2], HOVER_Z),
+            handle,
+            handle,
+            jnp.stack([shut_x - tasks.DRAWER_OPEN - 0.03, handle[1], handle[2]]),
+            tcp,
+            above(tcp[:2], HOVER_Z),
+            tcp,
+            tcp,
+        ]
+    )
     open_grip = jnp.asarray([-1, -1, 1, 1, -1, -1, -1, -1], jnp.float32)
     open_speed = jnp.asarray([1.0, 0.5, 0.0, 0.4, 0.0, 0.6, 0.0, 0.0])
-    open_done = jnp.stack([
-        (xy_err(handle[:2]) < 0.006) & (jnp.abs(_wrap(tcp_yaw, 2 * np.pi)) < 0.05) & (jnp.abs(tcp[2] - HOVER_Z)
-                                                                                      < 0.03),
-        jnp.abs(tcp[2] - handle[2]) < 0.006, es.timer >= CLOSE_STEPS, opening > tasks.DRAWER_OPEN + 0.015,
-        es.timer >= OPEN_STEPS, tcp[2] > HOVER_Z - 0.03, True, True])
+    open_done = jnp.stack(
+        [
+            (xy_err(handle[:2]) < 0.006)
+            & (jnp.abs(_wrap(tcp_yaw, 2 * np.pi)) < 0.05)
+            & (jnp.abs(tcp[2] - HOVER_Z) < 0.03),
+            jnp.abs(tcp[2] - handle[2]) < 0.006,
+            es.timer >= CLOSE_STEPS,
+            opening > tasks.DRAWER_OPEN + 0.015,
+            es.timer >= OPEN_STEPS,
+            tcp[2] > HOVER_Z - 0.03,
+            True,
+            True,
+        ]
+    )
     behind = jnp.stack([handle[0] - 0.045, handle[1], handle[2]])
-    close_targets = jnp.stack([
-        above(behind[:2], HOVER_Z), behind, jnp.stack([shut_x + 0.02, handle[1], handle[2]]),
-        above(tcp[:2] - jnp.array([0.03, 0.0]), HOVER_Z), tcp, tcp, tcp, tcp])
+    close_targets = jnp.stack(
+        [
+            above(behind[:2], HOVER_Z),
+            behind,
+            jnp.stack([shut_x + 0.02, handle[1], handle[2]]),
+            above(tcp[:2] - jnp.array([0.03, 0.0]), HOVER_Z),
+            tcp,
+            tcp,
+            tcp,
+            tcp,
+        ]
+    )
     close_grip = jnp.ones(8, jnp.float32)
     close_speed = jnp.asarray([1.0, 0.6, 0.4, 0.6, 0.0, 0.0, 0.0, 0.0])
-    close_done = jnp.stack([
-        (xy_err(behind[:2]) < 0.008) & (jnp.abs(_wrap(tcp_yaw, 2 * np.pi)) < 0.05) & (jnp.abs(tcp[2] - HOVER_Z)
-                                                                                      < 0.03),
-        jnp.abs(tcp[2] - handle[2]) < 0.008, opening < tasks.DRAWER_CLOSED - 0.007, tcp[2] > HOVER_Z - 0.03,
-        True, True, True, True])
+    close_done = jnp.stack(
+        [
+            (xy_err(behind[:2]) < 0.008)
+            & (jnp.abs(_wrap(tcp_yaw, 2 * np.pi)) < 0.05)
+            & (jnp.abs(tcp[2] - HOVER_Z) < 0.03),
+            jnp.abs(tcp[2] - handle[2]) < 0.008,
+            opening < tasks.DRAWER_CLOSED - 0.007,
+            tcp[2] > HOVER_Z - 0.03,
+            True,
+            True,
+            True,
+            True,
+        ]
+    )
     n_phases = jnp.asarray([0, 8, 6, 4])[kind]
 
     p = jnp.minimum(es.phase, 7)
@@ -133,4 +180,6 @@ def act(env: TabletopEnv, state: State, es: ExpertState) -> tuple[jax.Array, Exp
     new_goal = jnp.where(goal_done & ~idle, es.goal + 1, es.goal)
     next_phase = jnp.where(goal_done, 0, next_phase)
     timer = jnp.where(next_phase == es.phase, es.timer + 1, 0)
-    return action, ExpertState(new_goal.astype(jnp.int32), next_phase.astype(jnp.int32), timer.astype(jnp.int32))
+    return action, ExpertState(
+        new_goal.astype(jnp.int32), next_phase.astype(jnp.int32), timer.astype(jnp.int32)
+    )

@@ -1,4 +1,4 @@
-"""Pure-JAX images by ray casting: one `mjx.ray` per pixel, vmapped over pixels (and over worlds by the caller).
+"""Pure-JAX images by ray casting: one `mjx.ray` per pixel, vmapped over pixels (and worlds by the caller).
 
 Returns RGB (Lambert shading of a directional light plus ambient, normals computed analytically from the hit
 geom's primitive), depth (distance along the camera axis, 0 where nothing is hit) and segmentation (object
@@ -33,15 +33,19 @@ def camera_rays(fovy_deg: float, height: int, width: int) -> np.ndarray:
 def _normals(geom_type: np.ndarray, size: jax.Array, local: jax.Array) -> jax.Array:
     """(N, 3) outward normals in the geoms' frames at local hit points (N, 3) of geoms of type (N,)."""
     sphere = local
-    capsule = local - jnp.stack([0 * local[:, 0], 0 * local[:, 1],
-                                 jnp.clip(local[:, 2], -size[:, 1], size[:, 1])], -1)
+    capsule = local - jnp.stack(
+        [0 * local[:, 0], 0 * local[:, 1], jnp.clip(local[:, 2], -size[:, 1], size[:, 1])], -1
+    )
     ellipsoid = local / jnp.maximum(size, 1e-6) ** 2
     scaled = jnp.abs(local) / jnp.maximum(size, 1e-6)
     face = jax.nn.one_hot(jnp.argmax(scaled, -1), 3) * jnp.sign(local)
     plane = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), local.shape)
     gt = geom_type[:, None]
-    normal = jnp.select([gt == 0, gt == 2, gt == 3, gt == 4, gt == 6], [plane, sphere, capsule, ellipsoid, face],
-                        default=plane)
+    normal = jnp.select(
+        [gt == 0, gt == 2, gt == 3, gt == 4, gt == 6],
+        [plane, sphere, capsule, ellipsoid, face],
+        default=plane,
+    )
     return normal / jnp.maximum(jnp.linalg.norm(normal, axis=-1, keepdims=True), 1e-9)
 
 
@@ -68,7 +72,9 @@ def render(env, data, camera_id: int, image_size: tuple[int, int], geom_rgb: jax
     xmat = data.geom_xmat[g]  # (P, 3, 3)
     local = jnp.einsum("pji,pj->pi", xmat, point - data.geom_xpos[g])
     geom_type = jnp.asarray(env.mj_model.geom_type)[g]
-    normal = jnp.einsum("pij,pj->pi", xmat, _normals(geom_type, jnp.asarray(env.mj_model.geom_size)[g], local))
+    normal = jnp.einsum(
+        "pij,pj->pi", xmat, _normals(geom_type, jnp.asarray(env.mj_model.geom_size)[g], local)
+    )
     normal = jnp.where(jnp.sum(normal * dirs, -1, keepdims=True) > 0, -normal, normal)  # face the camera
     shade = AMBIENT + DIFFUSE * jnp.clip(normal @ jnp.asarray(LIGHT_DIR, jnp.float32), 0.0, 1.0)
     rgb = jnp.where(hit[:, None], geom_rgb[g] * shade[:, None], jnp.asarray(SKY))

@@ -1,4 +1,4 @@
-"""Batched evaluation and demonstration collection: one jitted `lax.scan` over an episode for N worlds at once.
+"""Batched evaluation and demonstration collection: one jitted `lax.scan` per episode for N worlds.
 
 Episode e runs task e % num_tasks from seed `seed + e`; rounds of `num_envs` worlds run until `episodes`
 episodes are done. A world's episode ends at its task's first success or after the task's step budget.
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -22,17 +22,26 @@ POLICIES = ("expert", "random")
 
 
 def make_policy(env: TabletopEnv, name: str) -> tuple[Callable, Callable]:
-    """(init(state) -> policy_state, act(state, policy_state, rng) -> (action, policy_state)) for one world."""
+    """(init(state) -> pstate, act(state, pstate, rng) -> (action, pstate)), both for one world."""
     if name == "expert":
         return expert_lib.init, lambda state, ps, rng: expert_lib.act(env, state, ps)
     if name == "random":
-        return (lambda state: jnp.zeros(()),
-                lambda state, ps, rng: (jax.random.uniform(rng, (5,), minval=-1.0, maxval=1.0), ps))
+        return (
+            lambda state: jnp.zeros(()),
+            lambda state, ps, rng: (jax.random.uniform(rng, (5,), minval=-1.0, maxval=1.0), ps),
+        )
     raise SedinoError(f"unknown policy {name!r}; expected one of {', '.join(POLICIES)}")
 
 
-def episode_fn(env: TabletopEnv, policy: str, num_steps: int, record: int = 0, record_every: int = 2,
-               record_size: tuple[int, int] = (96, 96), demos: bool = False) -> Callable:
+def episode_fn(
+    env: TabletopEnv,
+    policy: str,
+    num_steps: int,
+    record: int = 0,
+    record_every: int = 2,
+    record_size: tuple[int, int] = (96, 96),
+    demos: bool = False,
+) -> Callable:
     """A jittable fn(rngs (N, 2), task_ids (N,)) -> dict with success (N,), length (N,), and optionally
     frames (T', record, H, W, 3) of the first `record` worlds from the agentview camera and demonstrations."""
     init, act = make_policy(env, policy)
@@ -66,8 +75,10 @@ def episode_fn(env: TabletopEnv, policy: str, num_steps: int, record: int = 0, r
                 out["frames"] = jax.lax.cond(
                     t % record_every == 0,
                     lambda: jax.vmap(lambda d, c: render.render(env, d, camera, record_size, c)["rgb"])(
-                        sub.data, sub.info["geom_rgb"]),
-                    lambda: jnp.zeros((record, *record_size, 3), jnp.uint8))
+                        sub.data, sub.info["geom_rgb"]
+                    ),
+                    lambda: jnp.zeros((record, *record_size, 3), jnp.uint8),
+                )
             if demos:
                 out.update(proprio=obs["proprio"], action=actions, active=~finished | newly)
             return (states, pstates, keys, finished, success, length), out
@@ -81,8 +92,16 @@ def episode_fn(env: TabletopEnv, policy: str, num_steps: int, record: int = 0, r
     return run
 
 
-def evaluate(env: TabletopEnv, policy: str = "expert", num_envs: int = 16, episodes: int | None = None,
-             seed: int = 0, record: int = 0, progress: bool = True, demos: bool = False) -> dict:
+def evaluate(
+    env: TabletopEnv,
+    policy: str = "expert",
+    num_envs: int = 16,
+    episodes: int | None = None,
+    seed: int = 0,
+    record: int = 0,
+    progress: bool = True,
+    demos: bool = False,
+) -> dict:
     """Success rate overall and per task, env steps per second (compile excluded), optional frames."""
     from tqdm import tqdm
 
@@ -102,7 +121,10 @@ def evaluate(env: TabletopEnv, policy: str = "expert", num_envs: int = 16, episo
         if compiled is None:
             t0 = time.perf_counter()
             compiled = run.lower(rngs, task_ids).compile()
-            bar.write(f"compiled the {num_envs}-world episode ({num_steps} steps) in {time.perf_counter() - t0:.1f} s")
+            bar.write(
+                f"compiled the {num_envs}-world episode ({num_steps} steps) "
+                f"in {time.perf_counter() - t0:.1f} s"
+            )
         t0 = time.perf_counter()
         out = jax.block_until_ready(compiled(rngs, task_ids))
         elapsed += time.perf_counter() - t0
@@ -112,18 +134,23 @@ def evaluate(env: TabletopEnv, policy: str = "expert", num_envs: int = 16, episo
         len_of.append(np.asarray(out["length"])[keep])
         if record and frames is None:
             frames = np.asarray(out["frames"])
-        if demos:
-            demo_rounds.append({k: np.asarray(out[k]) for k in ("proprio", "action", "active")} |
-                               {"task_id": np.asarray(task_ids), "success": np.asarray(out["success"])})
+        if demos:  # only the episodes asked for: (T, n, ...) per step, (n,) per episode
+            steps = {k: np.asarray(out[k])[:, keep] for k in ("proprio", "action", "active")}
+            demo_rounds.append(
+                steps | {"task_id": np.asarray(task_ids)[keep], "success": np.asarray(out["success"])[keep]}
+            )
         bar.set_postfix(success=f"{np.concatenate(succ_of).mean():.3f}")
     tasks_done, success, lengths = map(np.concatenate, (task_of, succ_of, len_of))
     per_task = {}
     for t in range(env.num_tasks):
         mask = tasks_done == t
         if mask.any():
-            per_task[str(t)] = {"instruction": env.instructions[t], "episodes": int(mask.sum()),
-                                "success_rate": float(success[mask].mean()),
-                                "mean_length": float(lengths[mask].mean())}
+            per_task[str(t)] = {
+                "instruction": env.instructions[t],
+                "episodes": int(mask.sum()),
+                "success_rate": float(success[mask].mean()),
+                "mean_length": float(lengths[mask].mean()),
+            }
     result = {
         "suite": env.config.suite,
         "policy": policy,
@@ -152,6 +179,6 @@ def save_gif(frames: np.ndarray, path: str, fps: int = 10) -> None:
     grid = np.zeros((t, rows * h, cols * w, 3), np.uint8)
     for i in range(n):
         r, c = divmod(i, cols)
-        grid[:, r * h:(r + 1) * h, c * w:(c + 1) * w] = frames[:, i]
+        grid[:, r * h : (r + 1) * h, c * w : (c + 1) * w] = frames[:, i]
     images = [Image.fromarray(f) for f in grid]
     images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)

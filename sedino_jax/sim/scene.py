@@ -1,8 +1,8 @@
 """The tabletop scene, written as MJCF by Python: a UR5e-kinematics arm with a parallel-jaw gripper, a table,
-movable objects (two bowls, a mug, two boxes) and static receptacles (a plate, a basket, a cabinet with a drawer).
+movable objects (two bowls, a mug, two boxes) and receptacles (a plate, a basket, a cabinet with a drawer).
 
 Design choices that keep MJX fast and the grasp honest (DESIGN.md §4):
-- every collision geom is a primitive and collisions come only from explicit `<pair>`s: finger capsules against
+- every collision geom is a primitive and collisions come only from explicit `<pair>`s: finger capsules vs.
   the movable objects' collision boxes, the drawer handle and the table plane; the objects against the table
   plane. The arm links, the plate, the basket walls and the cabinet are visual only (no contact rows), so
   receptacles are judged by geometric containment, and objects placed on them rest on the table plane.
@@ -85,22 +85,40 @@ def _look_at(pos: tuple, target: tuple) -> str:
 def _vis(name: str, kind: str, rgb: tuple, **attrs: str) -> str:
     """A render-only geom: no contacts (contype = conaffinity = 0), in the render group."""
     extra = " ".join(f'{k}="{v}"' for k, v in attrs.items())
-    return (f'<geom name="{name}" type="{kind}" rgba="{_v(*rgb, 1)}" contype="0" conaffinity="0" '
-            f'group="{RENDER_GROUP}" {extra}/>')
+    return (
+        f'<geom name="{name}" type="{kind}" rgba="{_v(*rgb, 1)}" contype="0" conaffinity="0" '
+        f'group="{RENDER_GROUP}" {extra}/>'
+    )
 
 
 def _bowl(name: str, half: tuple) -> str:
     """A hexagonal bowl: a thin base plate and a ring of six slanted wall boxes around its hull box."""
     r, _, hz = half
-    parts = [_vis(f"{name}_base", "box", (0.2, 0.2, 0.2), size=_v(r * 0.6, r * 0.6, 0.004), pos=_v(0, 0, -hz + 0.004))]
+    parts = [
+        _vis(
+            f"{name}_base",
+            "box",
+            (0.2, 0.2, 0.2),
+            size=_v(r * 0.6, r * 0.6, 0.004),
+            pos=_v(0, 0, -hz + 0.004),
+        )
+    ]
     for k in range(6):
         angle = np.pi / 6 + k * np.pi / 3
         c, s = np.cos(angle), np.sin(angle)
         # wall k: tangent to the hexagon's apothem r, tilted outwards by 20 degrees
         tilt = np.deg2rad(20)
         quat = _quat_mul(_axis_angle_quat((0, 0, 1), angle), _axis_angle_quat((0, 1, 0), -tilt))
-        parts.append(_vis(f"{name}_wall{k}", "box", (0.2, 0.2, 0.2), size=_v(0.004, r * 0.58, hz),
-                          pos=_v(c * (r - 0.006), s * (r - 0.006), 0), quat=_v(*quat)))
+        parts.append(
+            _vis(
+                f"{name}_wall{k}",
+                "box",
+                (0.2, 0.2, 0.2),
+                size=_v(0.004, r * 0.58, hz),
+                pos=_v(c * (r - 0.006), s * (r - 0.006), 0),
+                quat=_v(*quat),
+            )
+        )
     return "\n".join(parts)
 
 
@@ -112,26 +130,48 @@ def _axis_angle_quat(axis: tuple, angle: float) -> np.ndarray:
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     w1, x1, y1, z1 = a
     w2, x2, y2, z2 = b
-    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+    return np.array(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
 
 
 def _movable_body(name: str) -> str:
     category, half, mass = MOVABLE[name]
-    hull = (f'<geom name="{name}_hull" type="box" size="{_v(*half)}" mass="{mass}" contype="0" conaffinity="0" '
-            f'group="{COLLISION_GROUP}" rgba="1 1 1 0"/>')
+    hull = (
+        f'<geom name="{name}_hull" type="box" size="{_v(*half)}" mass="{mass}" contype="0" conaffinity="0" '
+        f'group="{COLLISION_GROUP}" rgba="1 1 1 0"/>'
+    )
     if category == "bowl":
         visual = _bowl(name, half)
     elif category == "mug":
         r, _, hz = half
-        visual = "\n".join([
-            _vis(f"{name}_body", "capsule", (0.2, 0.2, 0.2), size=_v(r, hz - r * 0.5), pos=_v(0, 0, r * 0.1)),
-            _vis(f"{name}_handle", "box", (0.2, 0.2, 0.2), size=_v(0.012, 0.005, hz * 0.6), pos=_v(r + 0.008, 0, 0)),
-        ])
+        visual = "\n".join(
+            [
+                _vis(
+                    f"{name}_body",
+                    "capsule",
+                    (0.2, 0.2, 0.2),
+                    size=_v(r, hz - r * 0.5),
+                    pos=_v(0, 0, r * 0.1),
+                ),
+                _vis(
+                    f"{name}_handle",
+                    "box",
+                    (0.2, 0.2, 0.2),
+                    size=_v(0.012, 0.005, hz * 0.6),
+                    pos=_v(r + 0.008, 0, 0),
+                ),
+            ]
+        )
     else:
         visual = _vis(f"{name}_visual", "box", (0.2, 0.2, 0.2), size=_v(*half))
     # The hull is the collision geom and also carries the mass; the visual geoms are massless.
-    return (f'<body name="{name}" pos="0 0 {half[2]}"><freejoint name="{name}_joint"/>{hull}\n{visual}</body>')
+    return f'<body name="{name}" pos="0 0 {half[2]}"><freejoint name="{name}_joint"/>{hull}\n{visual}</body>'
 
 
 def _cabinet() -> str:
@@ -150,13 +190,21 @@ def _cabinet() -> str:
         f'<body name="drawer" pos="0 0 {dz}">',
         f'<joint name="drawer_slide" type="slide" axis="-1 0 0" range="0 {DRAWER_TRAVEL}" limited="true" '
         'damping="4" armature="0.05"/>',
-        f'<inertial pos="0 0 0" mass="0.5" diaginertia="0.01 0.01 0.01"/>',
+        '<inertial pos="0 0 0" mass="0.5" diaginertia="0.01 0.01 0.01"/>',
         _vis("drawer_front", "box", dark, size=_v(t, hy - 2 * t, 0.05), pos=_v(-hx + t, 0, 0)),
         _vis("drawer_floor", "box", wood, size=_v(hx - 2 * t, hy - 2 * t, t), pos=_v(0, 0, -0.045)),
         # handle: a vertical bar standing off the front, gripped from above between the fingers
-        (f'<geom name="drawer_handle" type="box" size="0.008 0.008 0.025" pos="{-hx - 0.025} 0 0.0" '
-         f'rgba="{_v(*COLOURS["grey"], 1)}" contype="0" conaffinity="0" group="{RENDER_GROUP}"/>'),
-        _vis("drawer_handle_arm", "box", COLOURS["grey"], size=_v(0.012, 0.005, 0.005), pos=_v(-hx - 0.008, 0, 0.02)),
+        (
+            f'<geom name="drawer_handle" type="box" size="0.008 0.008 0.025" pos="{-hx - 0.025} 0 0.0" '
+            f'rgba="{_v(*COLOURS["grey"], 1)}" contype="0" conaffinity="0" group="{RENDER_GROUP}"/>'
+        ),
+        _vis(
+            "drawer_handle_arm",
+            "box",
+            COLOURS["grey"],
+            size=_v(0.012, 0.005, 0.005),
+            pos=_v(-hx - 0.008, 0, 0.02),
+        ),
         "</body>",
     ]
     return "\n".join(parts + drawer)
@@ -166,13 +214,15 @@ def _basket() -> str:
     hx, hy = BASKET_HALF
     h, t = BASKET_WALL_HEIGHT / 2, 0.006
     wicker = (0.70, 0.55, 0.35)
-    return "\n".join([
-        _vis("basket_floor", "box", (0.6, 0.46, 0.28), size=_v(hx, hy, 0.002), pos=_v(0, 0, 0.002)),
-        _vis("basket_wall_px", "box", wicker, size=_v(t, hy + t, h), pos=_v(hx + t, 0, h)),
-        _vis("basket_wall_nx", "box", wicker, size=_v(t, hy + t, h), pos=_v(-hx - t, 0, h)),
-        _vis("basket_wall_py", "box", wicker, size=_v(hx, t, h), pos=_v(0, hy + t, h)),
-        _vis("basket_wall_ny", "box", wicker, size=_v(hx, t, h), pos=_v(0, -hy - t, h)),
-    ])
+    return "\n".join(
+        [
+            _vis("basket_floor", "box", (0.6, 0.46, 0.28), size=_v(hx, hy, 0.002), pos=_v(0, 0, 0.002)),
+            _vis("basket_wall_px", "box", wicker, size=_v(t, hy + t, h), pos=_v(hx + t, 0, h)),
+            _vis("basket_wall_nx", "box", wicker, size=_v(t, hy + t, h), pos=_v(-hx - t, 0, h)),
+            _vis("basket_wall_py", "box", wicker, size=_v(hx, t, h), pos=_v(0, hy + t, h)),
+            _vis("basket_wall_ny", "box", wicker, size=_v(hx, t, h), pos=_v(0, -hy - t, h)),
+        ]
+    )
 
 
 def _arm() -> str:
@@ -182,8 +232,10 @@ def _arm() -> str:
     wrist_offset = UR5E_D4 - so + eo  # y offset to wrist_2 so that the total y offset equals d4
     joint = 'type="hinge" damping="2" armature="0.1"'
     f = FINGER_OPEN_HALF_GAP
-    finger_geom = (f'type="capsule" size="{FINGER_RADIUS} {FINGER_HALF_LENGTH}" rgba="{_v(*dark, 1)}" '
-                   f'contype="0" conaffinity="0" group="{RENDER_GROUP}" mass="0.05"')
+    finger_geom = (
+        f'type="capsule" size="{FINGER_RADIUS} {FINGER_HALF_LENGTH}" rgba="{_v(*dark, 1)}" '
+        f'contype="0" conaffinity="0" group="{RENDER_GROUP}" mass="0.05"'
+    )
     return f"""
 <body name="robot_base" pos="{_v(*ROBOT_BASE)}">
   {_vis("base_geom", "capsule", dark, size=_v(0.07, 0.03), pos=_v(0, 0, 0.04))}
@@ -204,7 +256,9 @@ def _arm() -> str:
         <body name="wrist_1_link" gravcomp="1" pos="0 0 {UR5E_A3}" quat="1 0 1 0">
           <inertial pos="0 0.127 0" mass="1.219" diaginertia="0.0026 0.0026 0.0021"/>
           <joint name="wrist_1" axis="0 1 0" {joint}/>
-          {_vis("wrist_1_geom", "capsule", blue, fromto=_v(0, -0.02, 0, 0, wrist_offset + 0.03, 0), size="0.04")}
+          {
+        _vis("wrist_1_geom", "capsule", blue, fromto=_v(0, -0.02, 0, 0, wrist_offset + 0.03, 0), size="0.04")
+    }
           <body name="wrist_2_link" gravcomp="1" pos="0 {wrist_offset} 0">
             <inertial pos="0 0 0.1" mass="1.219" diaginertia="0.0026 0.0026 0.0021"/>
             <joint name="wrist_2" axis="0 0 1" {joint}/>
@@ -220,16 +274,20 @@ def _arm() -> str:
                 <camera name="wrist" pos="0.06 0 0.05" xyaxes="0 1 0 1 0 0.3" fovy="80"/>
                 <site name="tcp" pos="0 0 0.135" size="0.005" rgba="1 0 0 0"/>
                 <body name="finger_left" gravcomp="1" pos="0 {f} 0.135">
-                  <joint name="finger_left" type="slide" axis="0 -1 0" range="0 {f}" limited="true" damping="3"
+                  <joint name="finger_left" type="slide" axis="0 -1 0" range="0 {f}" damping="3"
                          armature="0.02"/>
                   <geom name="finger_left_pad" {finger_geom}/>
-                  {_vis("finger_left_knuckle", "box", dark, size=_v(0.012, 0.008, 0.035), pos=_v(0, 0.004, -0.045))}
+                  {
+        _vis("finger_left_knuckle", "box", dark, size=_v(0.012, 0.008, 0.035), pos=_v(0, 0.004, -0.045))
+    }
                 </body>
                 <body name="finger_right" gravcomp="1" pos="0 {-f} 0.135">
-                  <joint name="finger_right" type="slide" axis="0 1 0" range="0 {f}" limited="true" damping="3"
+                  <joint name="finger_right" type="slide" axis="0 1 0" range="0 {f}" damping="3"
                          armature="0.02"/>
                   <geom name="finger_right_pad" {finger_geom}/>
-                  {_vis("finger_right_knuckle", "box", dark, size=_v(0.012, 0.008, 0.035), pos=_v(0, -0.004, -0.045))}
+                  {
+        _vis("finger_right_knuckle", "box", dark, size=_v(0.012, 0.008, 0.035), pos=_v(0, -0.004, -0.045))
+    }
                 </body>
               </body>
             </body>
@@ -258,16 +316,25 @@ def scene_xml(config: SceneConfig = SceneConfig()) -> str:
     pairs = []
     fr = _v(config.friction, config.friction, 0.005, 0.0001, 0.0001)
     for name in MOVABLE:
-        pairs.append(f'<pair geom1="table_plane" geom2="{name}_hull" condim="3" friction="1 1 0.005 0.0001 0.0001"/>')
+        pairs.append(
+            f'<pair geom1="table_plane" geom2="{name}_hull" condim="3" friction="1 1 0.005 0.0001 0.0001"/>'
+        )
         for side in ("left", "right"):
             pairs.append(f'<pair geom1="finger_{side}_pad" geom2="{name}_hull" condim="3" friction="{fr}"/>')
     for side in ("left", "right"):
         pairs.append(f'<pair geom1="finger_{side}_pad" geom2="drawer_handle" condim="3" friction="{fr}"/>')
         pairs.append(f'<pair geom1="table_plane" geom2="finger_{side}_pad" condim="1"/>')
     arm_actuators = "\n".join(
-        f'<position name="{j}" joint="{j}" kp="{kp}" kv="{kv}" ctrlrange="-6.2832 6.2832" forcerange="-{fmax} {fmax}"/>'
-        for j, kp, kv, fmax in zip(ARM_JOINTS, (2000, 2000, 1500, 500, 500, 500), (200, 200, 150, 50, 50, 50),
-                                   (150, 150, 150, 28, 28, 28)))
+        f'<position name="{j}" joint="{j}" kp="{kp}" kv="{kv}" ctrlrange="-6.2832 6.2832" '
+        f'forcerange="-{fmax} {fmax}"/>'
+        for j, kp, kv, fmax in zip(
+            ARM_JOINTS,
+            (2000, 2000, 1500, 500, 500, 500),
+            (200, 200, 150, 50, 50, 50),
+            (150, 150, 150, 28, 28, 28),
+            strict=False,
+        )
+    )
     agent_pos, agent_target = (0.62, 0.0, 0.58), (-0.08, 0.0, 0.0)
     side_pos = (0.35, -0.75, 0.55)
     return f"""<mujoco model="sedino_tabletop">
@@ -295,7 +362,7 @@ def scene_xml(config: SceneConfig = SceneConfig()) -> str:
     {movable}
     <body name="plate" mocap="true" pos="0 0 0">
       {_vis("plate_geom", "ellipsoid", COLOURS["white"], size=_v(PLATE_RADIUS, PLATE_RADIUS, 0.006))}
-      {_vis("plate_rim", "ellipsoid", (0.8, 0.8, 0.78), size=_v(PLATE_RADIUS * 0.7, PLATE_RADIUS * 0.7, 0.0075))}
+      {_vis("plate_rim", "ellipsoid", (0.8, 0.8, 0.78), size=_v(0.05, 0.05, 0.0075))}
     </body>
     <body name="basket" mocap="true" pos="0 0 0">{_basket()}</body>
     <!-- a static body, not mocap: MJX's kinematics does not carry a mocap body's pose to its children -->
@@ -327,9 +394,21 @@ def geom_object_ids(model) -> np.ndarray:
     import mujoco
 
     ids = np.zeros(model.ngeom, np.int32)
-    robot_bodies = {mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n) for n in (
-        "robot_base", "shoulder_link", "upper_arm_link", "forearm_link", "wrist_1_link", "wrist_2_link",
-        "wrist_3_link", "gripper", "finger_left", "finger_right")}
+    robot_bodies = {
+        mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n)
+        for n in (
+            "robot_base",
+            "shoulder_link",
+            "upper_arm_link",
+            "forearm_link",
+            "wrist_1_link",
+            "wrist_2_link",
+            "wrist_3_link",
+            "gripper",
+            "finger_left",
+            "finger_right",
+        )
+    }
     for g in range(model.ngeom):
         body = model.geom_bodyid[g]
         while model.body_parentid[body] != 0 and body not in robot_bodies:

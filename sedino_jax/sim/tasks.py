@@ -1,8 +1,8 @@
-"""Four task suites that mirror LIBERO's (spatial, object, goal, long): layouts, colours, language instructions,
+"""Four task suites that mirror LIBERO's (spatial, object, goal, long): layouts, colours, instructions,
 goals, randomised initial states from a seed, and success predicates computed from the simulator state.
 
 Every task has one or two goals; the task succeeds when all its goals hold at the same time. A goal is
-- PLACE: a movable object rests on the table inside a rectangle fixed to a receptacle (plate, basket, cabinet);
+- PLACE: a movable object rests on the table inside a rectangle fixed to a receptacle (plate, basket, ...);
 - OPEN / CLOSE: the cabinet's drawer is pulled out past `DRAWER_OPEN` / pushed in below `DRAWER_CLOSED`.
 Directions follow the robot's view: the robot stands at -x facing +x, so its left is +y.
 """
@@ -31,7 +31,11 @@ REST_SPEED = 0.05  # ... and it moves slower than this (m/s)
 # Grid of object spots on the table (x towards the far side, y to the robot's left).
 GRID_X = (-0.24, -0.11, 0.02)
 GRID_Y = (-0.26, -0.13, 0.0, 0.13, 0.26)
-SPOTS = {f"{r}{c}": (x, y) for r, x in zip("nmf", GRID_X) for c, y in zip("abcde", GRID_Y)}  # n=near, f=far
+SPOTS = {
+    f"{r}{c}": (x, y)
+    for r, x in zip("nmf", GRID_X, strict=False)
+    for c, y in zip("abcde", GRID_Y, strict=False)
+}  # n=near, f=far
 BASKET_SPOT, CABINET_SPOT = (0.17, -0.19), (0.19, 0.2)
 JITTER = 0.015  # uniform position jitter (m)
 YAW_JITTER = 0.35  # uniform yaw jitter of movable objects (rad)
@@ -93,18 +97,44 @@ def _spatial() -> list[Task]:
     ]
     tasks = []
     for relation, b1, b2, plate, mug, box1, box2 in rows:
-        layout = {"bowl_1": b1, "bowl_2": b2, "plate": plate, "mug": mug, "box_1": box1, "box_2": box2,
-                  "basket": BASKET_SPOT, "cabinet": CABINET_SPOT}
+        layout = {
+            "bowl_1": b1,
+            "bowl_2": b2,
+            "plate": plate,
+            "mug": mug,
+            "box_1": box1,
+            "box_2": box2,
+            "basket": BASKET_SPOT,
+            "cabinet": CABINET_SPOT,
+        }
         tasks.append(Task(pick.format(relation), (on_plate("bowl_1"),), layout, SPATIAL_COLOURS))
     return tasks
 
 
 def _object() -> list[Task]:
-    """Ten target objects (category x colour) with distractors in other colours; the target goes in the basket."""
-    spots = {"bowl_1": "na", "bowl_2": "ne", "mug": "mc", "box_1": "ma", "box_2": "me", "plate": "fc",
-             "basket": BASKET_SPOT, "cabinet": CABINET_SPOT}
-    targets = [("box_1", "red"), ("box_1", "green"), ("box_2", "blue"), ("box_2", "yellow"), ("mug", "white"),
-               ("mug", "orange"), ("bowl_1", "black"), ("bowl_1", "pink"), ("box_1", "purple"), ("bowl_1", "grey")]
+    """Ten target objects (category x colour) with distractors in other colours; target into the basket."""
+    spots = {
+        "bowl_1": "na",
+        "bowl_2": "ne",
+        "mug": "mc",
+        "box_1": "ma",
+        "box_2": "me",
+        "plate": "fc",
+        "basket": BASKET_SPOT,
+        "cabinet": CABINET_SPOT,
+    }
+    targets = [
+        ("box_1", "red"),
+        ("box_1", "green"),
+        ("box_2", "blue"),
+        ("box_2", "yellow"),
+        ("mug", "white"),
+        ("mug", "orange"),
+        ("bowl_1", "black"),
+        ("bowl_1", "pink"),
+        ("box_1", "purple"),
+        ("bowl_1", "grey"),
+    ]
     tasks = []
     for k, (slot, colour) in enumerate(targets):
         others = [c for c in OBJECT_COLOURS if c != colour]
@@ -116,14 +146,29 @@ def _object() -> list[Task]:
         if slot == "bowl_1":
             colours["bowl_2"] = others[(k + 3) % len(others)]
         category = scene.MOVABLE[slot][0]
-        tasks.append(Task(f"pick up the {colour} {category} and place it in the basket", (in_basket(slot),), spots,
-                          colours, shuffle=True))
+        tasks.append(
+            Task(
+                f"pick up the {colour} {category} and place it in the basket",
+                (in_basket(slot),),
+                spots,
+                colours,
+                shuffle=True,
+            )
+        )
     return tasks
 
 
 GOAL_COLOURS = {"bowl_1": "black", "bowl_2": "white", "mug": "yellow", "box_1": "red", "box_2": "blue"}
-GOAL_LAYOUT = {"bowl_1": "mc", "bowl_2": "na", "mug": "ne", "box_1": "ma", "box_2": "fb", "plate": "nc",
-               "basket": BASKET_SPOT, "cabinet": CABINET_SPOT}
+GOAL_LAYOUT = {
+    "bowl_1": "mc",
+    "bowl_2": "na",
+    "mug": "ne",
+    "box_1": "ma",
+    "box_2": "fb",
+    "plate": "nc",
+    "basket": BASKET_SPOT,
+    "cabinet": CABINET_SPOT,
+}
 
 
 def _goal() -> list[Task]:
@@ -146,34 +191,56 @@ def _goal() -> list[Task]:
 def _long() -> list[Task]:
     """Two-stage tasks in the goal suite's scene, with the movable objects shuffled per seed."""
     rows = [
-        ("put both the red box and the blue box in the basket",
-         (in_basket("box_1", (0.0, 0.05)), in_basket("box_2", (0.0, -0.05)))),
-        ("put the black bowl on the plate and put the red box in the basket",
-         (on_plate("bowl_1"), in_basket("box_1"))),
+        (
+            "put both the red box and the blue box in the basket",
+            (in_basket("box_1", (0.0, 0.05)), in_basket("box_2", (0.0, -0.05))),
+        ),
+        (
+            "put the black bowl on the plate and put the red box in the basket",
+            (on_plate("bowl_1"), in_basket("box_1")),
+        ),
         ("open the drawer of the cabinet and put the yellow mug on the plate", (Goal(OPEN), on_plate("mug"))),
-        ("close the drawer of the cabinet and put the black bowl in the basket",
-         (Goal(CLOSE), in_basket("bowl_1"))),
-        ("put both the black bowl and the yellow mug in the basket",
-         (in_basket("bowl_1", (0.0, 0.05)), in_basket("mug", (0.0, -0.05)))),
-        ("put the yellow mug on the plate and put the blue box in the basket",
-         (on_plate("mug"), in_basket("box_2"))),
-        ("put the red box on the plate and close the drawer of the cabinet", (on_plate("box_1"), Goal(CLOSE))),
-        ("open the drawer of the cabinet and put the blue box in the basket", (Goal(OPEN), in_basket("box_2"))),
-        ("put the white bowl on the plate and put the yellow mug in the basket",
-         (on_plate("bowl_2"), in_basket("mug"))),
-        ("put the red box in the basket and put the black bowl to the left of the plate",
-         (in_basket("box_1"), beside("bowl_1", "plate", (0.0, 0.14)))),
+        (
+            "close the drawer of the cabinet and put the black bowl in the basket",
+            (Goal(CLOSE), in_basket("bowl_1")),
+        ),
+        (
+            "put both the black bowl and the yellow mug in the basket",
+            (in_basket("bowl_1", (0.0, 0.05)), in_basket("mug", (0.0, -0.05))),
+        ),
+        (
+            "put the yellow mug on the plate and put the blue box in the basket",
+            (on_plate("mug"), in_basket("box_2")),
+        ),
+        (
+            "put the red box on the plate and close the drawer of the cabinet",
+            (on_plate("box_1"), Goal(CLOSE)),
+        ),
+        (
+            "open the drawer of the cabinet and put the blue box in the basket",
+            (Goal(OPEN), in_basket("box_2")),
+        ),
+        (
+            "put the white bowl on the plate and put the yellow mug in the basket",
+            (on_plate("bowl_2"), in_basket("mug")),
+        ),
+        (
+            "put the red box in the basket and put the black bowl to the left of the plate",
+            (in_basket("box_1"), beside("bowl_1", "plate", (0.0, 0.14))),
+        ),
     ]
     layout = dict(GOAL_LAYOUT, plate="nb", bowl_2="nd")
-    return [Task(text, goals, layout, GOAL_COLOURS, shuffle=True, drawer=(0.06, 0.09), max_steps=300)
-            for text, goals in rows]
+    return [
+        Task(text, goals, layout, GOAL_COLOURS, shuffle=True, drawer=(0.06, 0.09), max_steps=300)
+        for text, goals in rows
+    ]
 
 
 _BUILDERS = {"spatial": _spatial, "object": _object, "goal": _goal, "long": _long}
 
 
 def suite_tasks(suite: str) -> list[Task]:
-    """The tasks of a suite; "all" is the four suites concatenated (task 10 * k + i is task i of SUITES[k])."""
+    """The tasks of a suite; "all" = the four suites in a row (task 10 k + i is task i of SUITES[k])."""
     if suite == "all":
         return [t for name in SUITES for t in _BUILDERS[name]()]
     if suite not in _BUILDERS:
@@ -205,7 +272,9 @@ def suite_tables(suite: str) -> SuiteTables:
     tasks = suite_tasks(suite)
     names = SLOTS + RECEPTACLES
     positions = np.array([[_xy(t.layout[n]) for n in names] for t in tasks], np.float32)
-    for t, p in zip(tasks, positions):  # the fixed layouts must keep objects apart (the grid spacing)
+    for t, p in zip(
+        tasks, positions, strict=False
+    ):  # the fixed layouts must keep objects apart (the grid spacing)
         d = np.linalg.norm(p[:, None] - p[None], axis=-1) + np.eye(len(names))
         assert d[:6, :6].min() > 0.11, (t.instruction, d)
     colours = np.array([[scene.COLOURS[t.colours[s]] for s in SLOTS] for t in tasks], np.float32)
@@ -236,17 +305,20 @@ class Layout(NamedTuple):
 
 
 def sample_layout(tables: SuiteTables, task_id: jax.Array, rng: jax.Array) -> Layout:
-    """The randomised initial state of task `task_id` from `rng`: jittered spots (shuffled where the task says)."""
+    """The randomised initial state of task `task_id` from `rng`: jittered spots (maybe shuffled)."""
     k_perm, k_jit, k_yaw, k_drawer = jax.random.split(rng, 4)
     positions = tables.positions[task_id]  # (S + R, 2)
     n_slots = len(SLOTS)
     # shuffle: the movable objects and the plate swap spots
     movers = positions[: n_slots + 1]
-    perm = jnp.where(tables.shuffle[task_id], jax.random.permutation(k_perm, n_slots + 1), jnp.arange(n_slots + 1))
+    perm = jnp.where(
+        tables.shuffle[task_id], jax.random.permutation(k_perm, n_slots + 1), jnp.arange(n_slots + 1)
+    )
     positions = positions.at[: n_slots + 1].set(movers[perm])
     movable = jnp.arange(positions.shape[0]) < positions.shape[0] - 1  # the cabinet is fixed
-    positions = positions + movable[:, None] * jax.random.uniform(k_jit, positions.shape, minval=-JITTER,
-                                                                  maxval=JITTER)
+    positions = positions + movable[:, None] * jax.random.uniform(
+        k_jit, positions.shape, minval=-JITTER, maxval=JITTER
+    )
     lo, hi = tables.drawer[task_id]
     return Layout(
         slot_xy=positions[:n_slots],
@@ -257,24 +329,38 @@ def sample_layout(tables: SuiteTables, task_id: jax.Array, rng: jax.Array) -> La
     )
 
 
-def goal_regions(tables: SuiteTables, task_id: jax.Array, receptacle_xy: jax.Array) -> tuple[jax.Array, jax.Array]:
+def goal_regions(
+    tables: SuiteTables, task_id: jax.Array, receptacle_xy: jax.Array
+) -> tuple[jax.Array, jax.Array]:
     """(G, 2) region centres in world xy and (G, 2) half extents for the task's goals."""
     centres = receptacle_xy[tables.goal_ref[task_id]] + tables.goal_offset[task_id]
     return centres, tables.goal_half[task_id]
 
 
-def goals_met(tables: SuiteTables, task_id: jax.Array, slot_pos: jax.Array, slot_vel: jax.Array,
-              receptacle_xy: jax.Array, drawer: jax.Array) -> jax.Array:
+def goals_met(
+    tables: SuiteTables,
+    task_id: jax.Array,
+    slot_pos: jax.Array,
+    slot_vel: jax.Array,
+    receptacle_xy: jax.Array,
+    drawer: jax.Array,
+) -> jax.Array:
     """(G,) bool: which goals hold (NONE goals always hold). slot_pos (S, 3), slot_vel (S, 3) world frame."""
     rest_z = jnp.asarray([h[2] for _, h, _ in scene.MOVABLE.values()])  # (S,)
     centres, half = goal_regions(tables, task_id, receptacle_xy)
     obj = tables.goal_obj[task_id]
     pos, vel = slot_pos[obj], slot_vel[obj]  # (G, 3)
     inside = jnp.all(jnp.abs(pos[:, :2] - centres) <= half, axis=-1)
-    resting = (jnp.abs(pos[:, 2] - rest_z[obj]) < REST_TOLERANCE) & (jnp.linalg.norm(vel, axis=-1) < REST_SPEED)
+    resting = (jnp.abs(pos[:, 2] - rest_z[obj]) < REST_TOLERANCE) & (
+        jnp.linalg.norm(vel, axis=-1) < REST_SPEED
+    )
     kind = tables.goal_kind[task_id]
     return jnp.select(
         [kind == PLACE, kind == OPEN, kind == CLOSE],
-        [inside & resting, jnp.broadcast_to(drawer > DRAWER_OPEN, kind.shape),
-         jnp.broadcast_to(drawer < DRAWER_CLOSED, kind.shape)],
-        default=True)
+        [
+            inside & resting,
+            jnp.broadcast_to(drawer > DRAWER_OPEN, kind.shape),
+            jnp.broadcast_to(drawer < DRAWER_CLOSED, kind.shape),
+        ],
+        default=True,
+    )

@@ -19,13 +19,15 @@ import json
 import os
 import re
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from sedino_jax.errors import ConversionError, SedinoError
-from sedino_jax.towers.dinov2 import INTERPOLATION_RULES, Dinov2Config, swiglu_hidden_dim
 from weights_conversion.state_dict import StateDict, check_state_dict, read_state_dict, strip_prefix
+
+if TYPE_CHECKING:
+    from sedino_jax.towers.dinov2 import Dinov2Config
 
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 _HF_MODEL_TYPES = {"dinov2": "hf", "dinov2_with_registers": "hf-registers"}
@@ -92,6 +94,8 @@ def load_source(source: str | os.PathLike) -> tuple[str, StateDict, dict | None,
 
 
 def config_from_hf(hf: dict) -> Dinov2Config:
+    from sedino_jax.towers.dinov2 import INTERPOLATION_RULES, Dinov2Config, swiglu_hidden_dim  # jax: lazily
+
     model_type = hf.get("model_type")
     if model_type not in _HF_MODEL_TYPES:
         raise ConversionError(
@@ -254,6 +258,8 @@ def _unchunk(state: StateDict) -> StateDict:
 
 def config_from_facebookresearch(state: StateDict, *, num_heads: int | None = None) -> Dinov2Config:
     """Infer the variant from tensor shapes (width, depth, patch, grid, FFN kind, registers)."""
+    from sedino_jax.towers.dinov2 import INTERPOLATION_RULES, Dinov2Config
+
     for key in ("cls_token", "pos_embed", "patch_embed.proj.weight"):
         if key not in state:
             raise ConversionError(f"not a facebookresearch DINOv2 state dict: {key!r} is missing")

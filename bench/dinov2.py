@@ -6,7 +6,7 @@
 Random weights (perturbed so no block is near identity). PyTorch: eager (no torch.compile), the default
 attention (SDPA), bf16 autocast. JAX: bf16 compute, float32 LayerNorm/softmax, variants below. Each figure:
 median over repeats after warm-up, `block_until_ready` / `cuda.synchronize` around every call. Output
-includes `attn_logits` (B, 12, 257, 257) float32 for the last block. First a parity check at batch 2.
+includes `attn_logits` (B, 12, 257, 257) float32 for the last block. First a parity check at batch 1.
 """
 
 from __future__ import annotations
@@ -81,17 +81,17 @@ def main() -> None:
     params, config = convert_state("hf", state, hf_config)
     assert isinstance(config, Dinov2Config)
 
-    # -- parity at batch 2 (float32 highest vs PyTorch float32; bf16 variants vs the same)
+    # -- parity at batch 1 (float32 highest vs PyTorch float32; bf16 variants vs the same)
     rng = np.random.default_rng(0)
-    images = rng.normal(size=(2, size, size, 3)).astype(np.float32)
+    images = rng.normal(size=(1, size, size, 3)).astype(np.float32)  # batch 1: reuses its compile
     with torch.no_grad():
         ref = model(pixel_values=torch.from_numpy(images.transpose(0, 3, 1, 2).copy()).to(device))
     ref_tokens = ref.last_hidden_state.float().cpu().numpy()
     with jax.default_matmul_precision("highest"):
-        out = Dinov2Model(config, params)(images)
+        out = Dinov2Model(config, params, scan_layers=True)(images)  # scan: compiles in seconds
     print(
         f"parity fp32 (highest) vs PyTorch fp32: cls {rel_err(out.cls_token, ref_tokens[:, 0]):.2e}, "
-        f"patches {rel_err(out.patch_tokens.reshape(2, -1, config.hidden_size), ref_tokens[:, 1:]):.2e}"
+        f"patches {rel_err(out.patch_tokens.reshape(1, -1, config.hidden_size), ref_tokens[:, 1:]):.2e}"
     )
 
     variants = {
@@ -111,7 +111,7 @@ def main() -> None:
     out = m(images)
     print(
         f"parity {name} vs PyTorch fp32: cls {rel_err(out.cls_token, ref_tokens[:, 0]):.2e}, patches "
-        f"{rel_err(out.patch_tokens.reshape(2, -1, config.hidden_size), ref_tokens[:, 1:]):.2e}"
+        f"{rel_err(out.patch_tokens.reshape(1, -1, config.hidden_size), ref_tokens[:, 1:]):.2e}"
     )
 
     # -- throughput

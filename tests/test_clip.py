@@ -245,6 +245,19 @@ def test_openai_and_open_clip_files(small_hf, photos, tmp_path, layout):
     _check_parity(model, hf, photos)
 
 
+def test_position_embedding_interpolation(small_hf):
+    hf, directory = small_hf
+    model = load_clip(directory)
+    for shape in [(48, 40), (37, 45)]:  # non-square; 37x45 is not a multiple of the 8px patch
+        x = np.random.default_rng(0).standard_normal((2, *shape, 3)).astype(np.float32)
+        with torch.no_grad():
+            ref = hf.get_image_features(pixel_values=torch.from_numpy(x.transpose(0, 3, 1, 2).copy()),
+                                        interpolate_pos_encoding=True).pooler_output.numpy()
+        assert _rel(model.encode_image(x, interpolate_pos_encoding=True), ref) < 1e-5
+    with pytest.raises(ImageError, match="interpolate_pos_encoding=True"):
+        model.encode_image(np.zeros((1, 48, 40, 3), np.float32))
+
+
 # ----------------------------------------------------------------------------------------- preprocessing
 @pytest.mark.parametrize("size", [224, 336])
 def test_preprocessing_equals_hf_image_processor(photos, size):

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sedino_jax.errors import ImageError, SedinoError
-from sedino_jax.towers.layers import dot_product_attention
+from sedino_jax.towers.layers import dot_product_attention, resize_bicubic
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
@@ -265,7 +265,11 @@ class TextTower(nn.Module):
 
 
 class VisionTower(nn.Module):
-    """images (B, S, S, C) normalised -> (pooled (B, D), out).
+    """images (B, H, W, C) normalised -> (pooled (B, D), out).
+
+    At the config's image size the position embeddings are used as they are; at any other size they are
+    resized bicubically to the patch grid exactly as Hugging Face's `interpolate_pos_encoding=True`
+    (PyTorch bicubic, align_corners=False, float32).
 
     out["tokens"]: (B, 1 + N, D) the encoder's last hidden states ([CLS, patches], before `post_layernorm`,
     as Hugging Face's `last_hidden_state`); out["patch_tokens"]: (B, h, w, D) the same without CLS.
@@ -284,6 +288,9 @@ class VisionTower(nn.Module):
         x = x.reshape(batch, h * w, width)
         cls = self.param("class_embedding", nn.initializers.normal(0.02), (width,))
         positions = self.param("position_embedding", nn.initializers.normal(0.01), (cfg.grid**2 + 1, width))
+        if (h, w) != (cfg.grid, cfg.grid):
+            grid = positions[1:].reshape(cfg.grid, cfg.grid, width)
+            positions = jnp.concatenate([positions[:1], resize_bicubic(grid, (h, w)).reshape(h * w, width)])
         x = jnp.concatenate([jnp.broadcast_to(cls.astype(self.dtype), (batch, 1, width)), x], axis=1)
         x = x + positions.astype(self.dtype)  # (B, 1 + N, D)
         x = _layer_norm(cfg.layer_norm_eps, self.dtype, "pre_ln")(x)
@@ -435,14 +442,18 @@ class ClipModel:
         """texts -> projected, un-normalised text features float32 (B, P)."""
         return self.encode_text_ids(self.tokenize(texts))
 
-    def image_tower(self, images: np.ndarray) -> tuple[jax.Array, jax.Array]:
+    def image_tower(self, images: np.ndarray, *, interpolate_pos_encoding: bool = False):
         """images (B, S, S, 3) -> (pooled (B, Dv) post-LN CLS before projection, tokens (B, 1 + N, Dv))."""
-        _, pooled, tokens = self._batched(self._image_fn, self._check_images(images))
+        images = self._check_images(images, interpolate_pos_encoding)
+        _, pooled, tokens = self._batched(self._image_fn, images)
         return pooled, tokens
 
-    def encode_image(self, images: np.ndarray) -> jax.Array:
-        """Normalised images NHWC (B, S, S, 3) (see `preprocess`) -> projected image features (B, P)."""
-        return self._batched(self._image_fn, self._check_images(images))[0]
+    def encode_image(self, images: np.ndarray, *, interpolate_pos_encoding: bool = False) -> jax.Array:
+        """Normalised images NHWC (B, S, S, 3) (see `preprocess`) -> projected image features (B, P).
+
+        Other sizes need `interpolate_pos_encoding=True` (as in Hugging Face): the position embeddings are
+        then resized to the (H // patch, W // patch) grid."""
+        return self._batched(self._image_fn, self._check_images(images, interpolate_pos_encoding))[0]
 
     def preprocess(self, images: Sequence[Any]) -> np.ndarray:
         """uint8 RGB arrays / PIL images -> (B, S, S, 3) as Hugging Face's `CLIPImageProcessor`."""
@@ -462,13 +473,20 @@ class ClipModel:
             )
         return ids.astype(np.int32)
 
-    def _check_images(self, images) -> np.ndarray:
+    def _check_images(self, images, interpolate_pos_encoding: bool = False) -> np.ndarray:
         images = np.asarray(images) if not isinstance(images, jax.Array) else images
-        s, c = self.config.vision.image_size, self.config.vision.num_channels
+        vision = self.config.vision
+        s, c = vision.image_size, vision.num_channels
+        if interpolate_pos_encoding and images.ndim == 4 and images.shape[-1] == c:
+            if min(images.shape[1:3]) < vision.patch_size:
+                raise ImageError(
+                    f"images {tuple(images.shape)} are smaller than one patch ({vision.patch_size}px)"
+                )
+            return np.asarray(images, np.float32)
         if images.ndim != 4 or tuple(images.shape[1:]) != (s, s, c):
             raise ImageError(
-                f"CLIP takes normalised images (B, {s}, {s}, {c}) (NHWC; see .preprocess), "
-                f"got {tuple(images.shape)}"
+                f"CLIP takes normalised images (B, {s}, {s}, {c}) (NHWC; see .preprocess; other sizes "
+                f"with interpolate_pos_encoding=True), got {tuple(images.shape)}"
             )
         return np.asarray(images, np.float32)
 

@@ -118,31 +118,12 @@ def main() -> None:
         return text, image, text_out, image_out, compile_s
 
     results, errors = [], {}
-    # Reference features: PyTorch fp32 (TF32 off) and JAX fp32 at highest precision.
+    # Reference features: PyTorch fp32 (TF32 off); JAX fp32 at highest precision is checked last.
     torch.backends.cuda.matmul.allow_tf32 = False
     torch.backends.cudnn.allow_tf32 = False
     with torch.inference_mode():
         ref_text = hf.get_text_features(input_ids=ids_t).pooler_output.float().cpu().numpy()
         ref_image = hf.get_image_features(pixel_values=images_t).pooler_output.float().cpu().numpy()
-    with jax.default_matmul_precision("highest"):
-        _, _, text_hi, image_hi, _ = jax_fns(jnp.float32, "xla")
-    errors["jax fp32 (highest) vs torch fp32"] = (_rel(text_hi, ref_text), _rel(image_hi, ref_image))
-
-    variants = [("fp32", jnp.float32, "xla"), ("bf16", jnp.bfloat16, None),
-                ("bf16 xla-attn", jnp.bfloat16, "xla")]
-    for name, dtype, attention in variants:
-        try:
-            text, image, text_out, image_out, compile_s = jax_fns(dtype, attention)
-        except Exception as error:  # e.g. a cuDNN attention shape it does not take
-            print(f"jax {name}: failed: {type(error).__name__}: {str(error)[:300]}")
-            continue
-        errors[f"jax {name} vs torch fp32"] = (_rel(text_out, ref_text), _rel(image_out, ref_image))
-        t_text = _median_seconds(lambda text=text: text(params, ids_j).block_until_ready(), args.repeats)
-        t_image = _median_seconds(lambda image=image: image(params, images_j).block_until_ready(),
-                                  args.repeats)
-        results.append((f"jax {name}", args.batch / t_text, args.batch / t_image, compile_s))
-        print(f"jax {name}: {results[-1][1]:.0f} texts/s, {results[-1][2]:.0f} images/s "
-              f"(compile {compile_s:.1f} s)")
 
     def sync():
         if device == "cuda":
@@ -173,6 +154,27 @@ def main() -> None:
         t_image = _median_seconds(run_image, args.repeats)
         results.append((f"torch {name}", args.batch / t_text, args.batch / t_image, float("nan")))
         print(f"torch {name}: {results[-1][1]:.0f} texts/s, {results[-1][2]:.0f} images/s")
+
+    # Most informative first: a run cut short by its time limit still printed these lines.
+    variants = [("bf16", jnp.bfloat16, None), ("fp32", jnp.float32, "xla"),
+                ("bf16 xla-attn", jnp.bfloat16, "xla")]
+    for name, dtype, attention in variants:
+        try:
+            text, image, text_out, image_out, compile_s = jax_fns(dtype, attention)
+        except Exception as error:  # e.g. a cuDNN attention shape it does not take
+            print(f"jax {name}: failed: {type(error).__name__}: {str(error)[:300]}")
+            continue
+        errors[f"jax {name} vs torch fp32"] = (_rel(text_out, ref_text), _rel(image_out, ref_image))
+        t_text = _median_seconds(lambda text=text: text(params, ids_j).block_until_ready(), args.repeats)
+        t_image = _median_seconds(lambda image=image: image(params, images_j).block_until_ready(),
+                                  args.repeats)
+        results.append((f"jax {name}", args.batch / t_text, args.batch / t_image, compile_s))
+        print(f"jax {name}: {results[-1][1]:.0f} texts/s, {results[-1][2]:.0f} images/s "
+              f"(compile {compile_s:.1f} s)")
+
+    with jax.default_matmul_precision("highest"):
+        _, _, text_hi, image_hi, _ = jax_fns(jnp.float32, "xla")
+    errors["jax fp32 (highest) vs torch fp32"] = (_rel(text_hi, ref_text), _rel(image_hi, ref_image))
 
     print(f"\nCLIP ViT-B/16 random weights, batch {args.batch}, {card}, median of {args.repeats}")
     print(f"{'variant':24s} {'texts/s':>10s} {'images/s':>10s} {'compile s':>10s}")

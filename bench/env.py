@@ -170,26 +170,17 @@ def main() -> None:
         flush=True,
     )
     save()
-    for n in worlds:
-        for name, camera, size, timestep in variants:
-            if args.skip_224_at and n >= args.skip_224_at and size == (224, 224):
-                continue
-            config = EnvConfig(camera=camera, image_size=size, timestep=timestep)
-            sps, compile_s = time_env(config, n, steps, repeats)
-            rows.append(
-                {
-                    "variant": name,
-                    "worlds": n,
-                    "env_steps_per_s": sps,
-                    "compile_s": compile_s,
-                    "physics_steps_per_env_step": config.n_substeps,
-                }
-            )
-            print(
-                f"MJX {name:28s} {n:5d} worlds: {sps:10.0f} env steps/s (compile {compile_s:.0f} s)",
-                flush=True,
-            )
-            save()
+    # the headline pair first (64x64 RGB and state only at the smallest size), 224x224 last
+    jobs = sorted(((n, v) for n in worlds for v in variants), key=lambda j: (j[1][2] == (224, 224), j[0]))
+    for n, (name, camera, size, timestep) in jobs:
+        if args.skip_224_at and n >= args.skip_224_at and size == (224, 224):
+            continue
+        config = EnvConfig(camera=camera, image_size=size, timestep=timestep)
+        sps, compile_s = time_env(config, n, steps, repeats)
+        rows.append({"variant": name, "worlds": n, "env_steps_per_s": sps, "compile_s": compile_s,
+                     "physics_steps_per_env_step": config.n_substeps})
+        print(f"MJX {name:28s} {n:5d} worlds: {sps:10.0f} env steps/s (compile {compile_s:.0f} s)", flush=True)
+        save()
     print("\n| variant | worlds | env steps/s |\n|---|---:|---:|")
     for r in rows:
         print(f"| {r['variant']} | {r['worlds']} | {r['env_steps_per_s']:,.0f} |")

@@ -177,9 +177,16 @@ def main() -> None:
             continue
         config = EnvConfig(camera=camera, image_size=size, timestep=timestep)
         sps, compile_s = time_env(config, n, steps, repeats)
-        rows.append({"variant": name, "worlds": n, "env_steps_per_s": sps, "compile_s": compile_s,
-                     "physics_steps_per_env_step": config.n_substeps})
-        print(f"MJX {name:28s} {n:5d} worlds: {sps:10.0f} env steps/s (compile {compile_s:.0f} s)", flush=True)
+        rows.append(
+            {
+                "variant": name,
+                "worlds": n,
+                "env_steps_per_s": sps,
+                "compile_s": compile_s,
+                "physics_steps_per_env_step": config.n_substeps,
+            }
+        )
+        print(f"MJX {name:28s} {n:5d} worlds: {sps:10.0f} env steps/s (compile {compile_s:.0f} s)")
         save()
     print("\n| variant | worlds | env steps/s |\n|---|---:|---:|")
     for r in rows:

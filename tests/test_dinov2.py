@@ -17,7 +17,7 @@ import transformers
 
 from sedino_jax import load_dinov2
 from sedino_jax.cli import main as sedino_main
-from sedino_jax.errors import ConversionError, ImageError
+from sedino_jax.errors import ConversionError, ImageError, SedinoError
 from sedino_jax.towers.dinov2 import Dinov2Model
 from sedino_jax.towers.preprocessing import preprocess
 from weights_conversion.dinov2 import convert
@@ -406,6 +406,8 @@ def test_bad_images(small_hf):
         model(np.zeros((1, 3, 224, 224), np.float32))
     with pytest.raises(ImageError, match=r"images\[None\]"):
         model(np.zeros((224, 224, 3), np.float32))
+    with pytest.raises(SedinoError, match=r"hidden_layers \[5\] out of range: this model has 2 blocks"):
+        model(np.zeros((1, 28, 28, 3), np.float32), hidden_layers=(5,))
     with pytest.raises(ImageError, match="multiples of the patch size"):  # the pure function checks too
         model.module.apply({"params": model.params}, jnp.zeros((1, 100, 112, 3)))
 

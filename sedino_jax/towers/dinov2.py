@@ -378,16 +378,26 @@ class Dinov2Model:
 
     def __call__(self, images: Any, *, hidden_layers: tuple[int, ...] = ()) -> Dinov2Output:
         check_images(images, self.config)
-        layers_ = tuple(sorted({int(i) % (self.config.num_layers + 1) for i in hidden_layers}))
-        bad = [
-            i for i in hidden_layers if not -(self.config.num_layers + 1) <= int(i) <= self.config.num_layers
-        ]
-        if bad:
-            raise SedinoError(
-                f"hidden_layers {bad} out of range: this model has {self.config.num_layers} blocks "
-                f"(0 = embeddings, {self.config.num_layers} = last block, negatives count back)"
-            )
-        return self._forward({"params": self.params}, jnp.asarray(images, jnp.float32), hidden_layers=layers_)
+        n = self.config.num_layers
+        if hidden_layers:
+            bad = [i for i in hidden_layers if not -(n + 1) <= int(i) <= n]
+            if bad:
+                raise SedinoError(
+                    f"hidden_layers {bad} out of range: this model has {n} blocks "
+                    f"(0 = embeddings, {n} = last block, negatives count back)"
+                )
+            hidden_layers = tuple(sorted({int(i) % (n + 1) for i in hidden_layers}))
+        if not (isinstance(images, jax.Array) and images.dtype == jnp.float32):
+            images = jnp.asarray(images, jnp.float32)
+        return self._forward(self._variables, images, hidden_layers=tuple(hidden_layers))
+
+    @property
+    def params(self) -> Any:
+        return self._variables["params"]
+
+    @params.setter
+    def params(self, value: Any) -> None:
+        self._variables = {"params": value}
 
     @classmethod
     def random(cls, config: Dinov2Config, *, seed: int = 0, **kwargs) -> Dinov2Model:

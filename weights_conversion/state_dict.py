@@ -15,7 +15,6 @@ import zipfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
-import ml_dtypes
 import numpy as np
 
 from sedino_jax.errors import ConversionError
@@ -26,7 +25,7 @@ _SAFETENSORS_DTYPES = {
     "F64": np.float64,
     "F32": np.float32,
     "F16": np.float16,
-    "BF16": ml_dtypes.bfloat16,
+    "BF16": "bfloat16",  # resolved through ml_dtypes on first use (a slow import, kept off CLI start-up)
     "I64": np.int64,
     "I32": np.int32,
     "I16": np.int16,
@@ -37,8 +36,17 @@ _SAFETENSORS_DTYPES = {
 _HF_WEIGHT_FILES = ("model.safetensors", "pytorch_model.bin")
 
 
+def _numpy_dtype(name: str):
+    dtype = _SAFETENSORS_DTYPES[name]
+    if dtype == "bfloat16":
+        import ml_dtypes
+
+        dtype = ml_dtypes.bfloat16
+    return dtype
+
+
 def _as_float32(array: np.ndarray) -> np.ndarray:
-    if np.issubdtype(array.dtype, np.floating) or array.dtype == ml_dtypes.bfloat16:
+    if np.issubdtype(array.dtype, np.floating) or array.dtype.name == "bfloat16":
         return np.asarray(array, dtype=np.float32)
     return np.asarray(array)
 
@@ -60,7 +68,7 @@ def read_safetensors(path: str | os.PathLike) -> StateDict:
         if info["dtype"] not in _SAFETENSORS_DTYPES:
             raise ConversionError(f"{path}: tensor {name!r} has unsupported dtype {info['dtype']}")
         start, end = info["data_offsets"]
-        array = np.frombuffer(body[start:end], dtype=_SAFETENSORS_DTYPES[info["dtype"]])
+        array = np.frombuffer(body[start:end], dtype=_numpy_dtype(info["dtype"]))
         state[name] = _as_float32(array.reshape(info["shape"]))
     return state
 

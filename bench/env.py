@@ -112,6 +112,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--expert", type=int, default=0, metavar="SEEDS", help="also measure expert success")
     parser.add_argument("--skip-224-at", type=int, default=0, help="skip 224x224 at this many worlds or more")
+    parser.add_argument("--expert-after", type=int, default=2, help="run the expert after this many timings")
     parser.add_argument("--fast", action="store_true", help="also time 2 physics steps of 25 ms per env step")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
@@ -139,7 +140,7 @@ def main() -> None:
             with open(args.json, "w") as f:
                 json.dump(out, f, indent=2)
 
-    if args.expert:  # first: the figure that matters most if the run is cut short
+    def run_expert():
         res = expert_success(args.expert)
         out["expert"] = {
             k: v
@@ -153,6 +154,7 @@ def main() -> None:
             flush=True,
         )
         save()
+
     n_substeps = EnvConfig().n_substeps
     cpu_worlds = 64 if args.smoke else 1024
     cpu_sps, nthread = time_cpu_mujoco(cpu_worlds, 2 if args.smoke else 20, n_substeps)
@@ -172,7 +174,9 @@ def main() -> None:
     save()
     # the headline pair first (64x64 RGB and state only at the smallest size), 224x224 last
     jobs = sorted(((n, v) for n in worlds for v in variants), key=lambda j: (j[1][2] == (224, 224), j[0]))
-    for n, (name, camera, size, timestep) in jobs:
+    for k, (n, (name, camera, size, timestep)) in enumerate(jobs):
+        if args.expert and k == args.expert_after:
+            run_expert()
         if args.skip_224_at and n >= args.skip_224_at and size == (224, 224):
             continue
         config = EnvConfig(camera=camera, image_size=size, timestep=timestep)
@@ -188,6 +192,8 @@ def main() -> None:
         )
         print(f"MJX {name:28s} {n:5d} worlds: {sps:10.0f} env steps/s (compile {compile_s:.0f} s)")
         save()
+    if args.expert and len(jobs) <= args.expert_after:
+        run_expert()
     print("\n| variant | worlds | env steps/s |\n|---|---:|---:|")
     for r in rows:
         print(f"| {r['variant']} | {r['worlds']} | {r['env_steps_per_s']:,.0f} |")

@@ -46,6 +46,10 @@ def main() -> None:
     parser.add_argument("--smoke", action="store_true", help="tiny config on CPU, 2 repeats")
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--jax-variants", default="bf16,fp32,bf16 xla-attn",
+                        help="comma list; each costs two compiles (~20-30 s each for ViT-B on a GPU)")
+    parser.add_argument("--skip-highest", action="store_true",
+                        help="skip the JAX fp32 'highest'-precision parity check (two more compiles)")
     args = parser.parse_args()
 
     import torch
@@ -158,7 +162,8 @@ def main() -> None:
     # Most informative first: a run cut short by its time limit still printed these lines.
     variants = [("bf16", jnp.bfloat16, None), ("fp32", jnp.float32, "xla"),
                 ("bf16 xla-attn", jnp.bfloat16, "xla")]
-    for name, dtype, attention in variants:
+    wanted = {v.strip() for v in args.jax_variants.split(",")}
+    for name, dtype, attention in [v for v in variants if v[0] in wanted]:
         try:
             text, image, text_out, image_out, compile_s = jax_fns(dtype, attention)
         except Exception as error:  # e.g. a cuDNN attention shape it does not take
@@ -172,9 +177,10 @@ def main() -> None:
         print(f"jax {name}: {results[-1][1]:.0f} texts/s, {results[-1][2]:.0f} images/s "
               f"(compile {compile_s:.1f} s)")
 
-    with jax.default_matmul_precision("highest"):
-        _, _, text_hi, image_hi, _ = jax_fns(jnp.float32, "xla")
-    errors["jax fp32 (highest) vs torch fp32"] = (_rel(text_hi, ref_text), _rel(image_hi, ref_image))
+    if not args.skip_highest:
+        with jax.default_matmul_precision("highest"):
+            _, _, text_hi, image_hi, _ = jax_fns(jnp.float32, "xla")
+        errors["jax fp32 (highest) vs torch fp32"] = (_rel(text_hi, ref_text), _rel(image_hi, ref_image))
 
     print(f"\nCLIP ViT-B/16 random weights, batch {args.batch}, {card}, median of {args.repeats}")
     print(f"{'variant':24s} {'texts/s':>10s} {'images/s':>10s} {'compile s':>10s}")

@@ -17,6 +17,7 @@ SUBCOMMAND_MODULES = [
     "weights_conversion.cli",  # convert
     "sedino_jax.sim.cli",  # env
     "sedino_jax.encoder.cli",  # tags, encode, segment
+    "sedino_jax.demo",  # demo
 ]
 
 

@@ -22,12 +22,15 @@ import argparse
 import json
 import re
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from sedino_jax.errors import ConversionError
-from sedino_jax.towers.clip import ClipConfig, ClipTextConfig, ClipVisionConfig
 from weights_conversion.state_dict import StateDict, check_state_dict, read_state_dict, strip_prefix
+
+if TYPE_CHECKING:  # the towers import flax; `sedino --help` registers this module and must stay fast
+    from sedino_jax.towers.clip import ClipConfig
 
 # Buffers and metadata some checkpoints carry: not weights.
 _HF_IGNORED = ("text_model.embeddings.position_ids", "vision_model.embeddings.position_ids")
@@ -151,6 +154,8 @@ def _count_blocks(state: StateDict, prefix: str) -> int:
 
 def infer_openai_config(state: StateDict, hidden_act: str = "quick_gelu") -> ClipConfig:
     """The config of an OpenAI-layout CLIP ViT from its tensor shapes (OpenAI's `build_model` rules)."""
+    from sedino_jax.towers.clip import ClipConfig, ClipTextConfig, ClipVisionConfig
+
     if any(k.startswith("visual.layer1.") for k in state):
         raise ConversionError("this is a ResNet CLIP (visual.layer1...): only ViT CLIP models are supported")
     needed = ("visual.conv1.weight", "visual.positional_embedding", "token_embedding.weight",
@@ -284,6 +289,8 @@ def load_source(source, *, hidden_act: str | None = None) -> tuple[StateDict, Cl
                 "(a full CLIPModel with both towers)"
             )
         from transformers import CLIPConfig
+
+        from sedino_jax.towers.clip import ClipConfig
 
         config = ClipConfig.from_hf(CLIPConfig.from_pretrained(path))
         if hidden_act is not None:

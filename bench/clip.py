@@ -17,28 +17,12 @@ import argparse
 import functools
 import json
 import os
-import statistics
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-
-def _median_seconds(fn, repeats: int) -> float:
-    fn()
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
-
-
-def _rel(a, b) -> float:
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    return float(np.max(np.abs(a - b)) / np.max(np.abs(b)))
+from benchutil import median_seconds, rel_err
 
 
 def main() -> None:
@@ -151,11 +135,11 @@ def main() -> None:
 
         if autocast:
             errors["torch bf16 autocast vs torch fp32"] = (
-                _rel(run_text().float().cpu().numpy(), ref_text),
-                _rel(run_image().float().cpu().numpy(), ref_image),
+                rel_err(run_text().float().cpu().numpy(), ref_text),
+                rel_err(run_image().float().cpu().numpy(), ref_image),
             )
-        t_text = _median_seconds(run_text, args.repeats)
-        t_image = _median_seconds(run_image, args.repeats)
+        t_text = median_seconds(run_text, args.repeats)
+        t_image = median_seconds(run_image, args.repeats)
         results.append((f"torch {name}", args.batch / t_text, args.batch / t_image, float("nan")))
         print(f"torch {name}: {results[-1][1]:.0f} texts/s, {results[-1][2]:.0f} images/s")
 
@@ -169,9 +153,9 @@ def main() -> None:
         except Exception as error:  # e.g. a cuDNN attention shape it does not take
             print(f"jax {name}: failed: {type(error).__name__}: {str(error)[:300]}")
             continue
-        errors[f"jax {name} vs torch fp32"] = (_rel(text_out, ref_text), _rel(image_out, ref_image))
-        t_text = _median_seconds(lambda text=text: text(params, ids_j).block_until_ready(), args.repeats)
-        t_image = _median_seconds(lambda image=image: image(params, images_j).block_until_ready(),
+        errors[f"jax {name} vs torch fp32"] = (rel_err(text_out, ref_text), rel_err(image_out, ref_image))
+        t_text = median_seconds(lambda text=text: text(params, ids_j).block_until_ready(), args.repeats)
+        t_image = median_seconds(lambda image=image: image(params, images_j).block_until_ready(),
                                   args.repeats)
         results.append((f"jax {name}", args.batch / t_text, args.batch / t_image, compile_s))
         print(f"jax {name}: {results[-1][1]:.0f} texts/s, {results[-1][2]:.0f} images/s "
@@ -180,7 +164,8 @@ def main() -> None:
     if not args.skip_highest:
         with jax.default_matmul_precision("highest"):
             _, _, text_hi, image_hi, _ = jax_fns(jnp.float32, "xla")
-        errors["jax fp32 (highest) vs torch fp32"] = (_rel(text_hi, ref_text), _rel(image_hi, ref_image))
+        errors["jax fp32 (highest) vs torch fp32"] = (rel_err(text_hi, ref_text),
+                                                      rel_err(image_hi, ref_image))
 
     print(f"\nCLIP ViT-B/16 random weights, batch {args.batch}, {card}, median of {args.repeats}")
     print(f"{'variant':24s} {'texts/s':>10s} {'images/s':>10s} {'compile s':>10s}")

@@ -12,7 +12,6 @@ includes `attn_logits` (B, 12, 257, 257) float32 for the last block. First a par
 from __future__ import annotations
 
 import argparse
-import statistics
 import subprocess
 import time
 
@@ -21,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import torch
 import transformers
+from benchutil import median_seconds, rel_err
 
 from sedino_jax.towers.dinov2 import Dinov2Config, Dinov2Model
 from weights_conversion.dinov2 import convert_state
@@ -38,23 +38,6 @@ def hf_model(smoke: bool, device: str) -> tuple[torch.nn.Module, dict]:
             else:
                 p.add_(0.02 * torch.randn_like(p))
     return model.to(device), hf_config.to_dict()
-
-
-def time_calls(fn, repeats: int, warmup: int = 3) -> float:
-    """Median seconds per call; `fn` must block until its result is ready."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
-
-
-def rel_err(a, b) -> float:
-    a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
-    return float(np.abs(a - b).max() / np.abs(b).max())
 
 
 def main() -> None:
@@ -127,7 +110,7 @@ def main() -> None:
             if gpu:
                 torch.cuda.synchronize()
 
-        t = time_calls(torch_call, reps)
+        t = median_seconds(torch_call, reps, warmup=3)
         rows.append((batch, "PyTorch HF eager, bf16 autocast", t))
         print(f"batch {batch:4d}  {rows[-1][1]:38s} {t * 1e3:8.2f} ms {batch / t:9.0f} img/s")
         x = jax.device_put(jnp.asarray(rng.normal(size=(batch, size, size, 3)), jnp.float32))
@@ -139,7 +122,7 @@ def main() -> None:
             start = time.perf_counter()
             jax_call()  # compile
             print(f"  (compile + first call {name}: {time.perf_counter() - start:.1f} s)")
-            t = time_calls(jax_call, reps)
+            t = median_seconds(jax_call, reps, warmup=3)
             rows.append((batch, name, t))
             print(f"batch {batch:4d}  {'JAX ' + name:38s} {t * 1e3:8.2f} ms {batch / t:9.0f} img/s")
 

@@ -20,29 +20,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import sys
 import time
 
 import numpy as np
+from benchutil import median_seconds
 
 INSTRUCTIONS = {  # 1, 3 and 8 tags
     1: "open the microwave",
     3: "put the black bowl in the bottom drawer of the cabinet and close it",
     8: "put the red mug, the spoon, the fork, the knife, the plate, the napkin and the cup in the basket",
 }
-
-
-def timed(fn, repeats: int, warmup: int = 2) -> float:
-    """Median wall time (ms) of fn() (which must block until its result is ready)."""
-    for _ in range(warmup):
-        fn()
-    samples = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        samples.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(samples)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -117,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         tags = extract_tags(instruction)
         assert len(tags) == count, (instruction, tags)
         text, mask = encoder.pad_tags([tags])
-        cached = timed(image_path(one, text, mask), args.repeats)
+        cached = 1e3 * median_seconds(image_path(one, text, mask), args.repeats)
 
         def with_text(tags=tags):
             features = encoder.clip.encode_text(tags)  # tokenise + CLIP text tower, no cache
@@ -127,8 +115,8 @@ def main(argv: list[str] | None = None) -> int:
             m[0, : len(tags)] = True
             jax.block_until_ready(encoder.encode_arrays(one, t, m).features)
 
-        uncached = timed(with_text, args.repeats)
-        full = timed(lambda instruction=instruction: jax.block_until_ready(
+        uncached = 1e3 * median_seconds(with_text, args.repeats)
+        full = 1e3 * median_seconds(lambda instruction=instruction: jax.block_until_ready(
             encoder(photo, instruction).features), args.repeats)
         latency[count] = {"image_path_ms": cached, "with_text_tower_ms": uncached, "full_call_ms": full}
         print(f"{stamp()} batch 1, {count} tag(s): image path {cached:.2f} ms | "
@@ -139,14 +127,15 @@ def main(argv: list[str] | None = None) -> int:
     # -- throughput at batch B (3 tags per image, cached text)
     big = jnp.asarray(rng.standard_normal((args.batch, args.size, args.size, 3)).astype(np.float32))
     text, mask = encoder.pad_tags([extract_tags(INSTRUCTIONS[3])] * args.batch)
-    ms = timed(image_path(big, text, mask), max(5, args.repeats // 5))
+    ms = 1e3 * median_seconds(image_path(big, text, mask), max(5, args.repeats // 5))
     results["throughput"] = {"ms": ms, "images_per_s": args.batch * 1e3 / ms}
     print(f"{stamp()} batch {args.batch}, 3 tags: {ms:.1f} ms = {args.batch * 1e3 / ms:,.0f} images/s")
 
     # -- DINOv2 alone: ours and the PyTorch baseline
     dino = encoder.dinov2
-    ours1 = timed(lambda: jax.block_until_ready(dino(one).patch_tokens), args.repeats)
-    oursb = timed(lambda: jax.block_until_ready(dino(big).patch_tokens), max(5, args.repeats // 5))
+    ours1 = 1e3 * median_seconds(lambda: jax.block_until_ready(dino(one).patch_tokens), args.repeats)
+    oursb = 1e3 * median_seconds(lambda: jax.block_until_ready(dino(big).patch_tokens),
+                                 max(5, args.repeats // 5))
     results["dinov2_jax"] = {"batch1_ms": ours1, "images_per_s": args.batch * 1e3 / oursb}
     print(f"{stamp()} DINOv2 alone (JAX bf16): batch 1 {ours1:.2f} ms, batch {args.batch} "
           f"{args.batch * 1e3 / oursb:,.0f} images/s")
@@ -160,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
                               max_tags=8)
         px = jnp.asarray(rng.standard_normal((1, args.extra_size, args.extra_size, 3)).astype(np.float32))
         text, mask = extra.pad_tags([extract_tags(INSTRUCTIONS[3])])
-        ms = timed(lambda: jax.block_until_ready(extra.encode_arrays(px, text, mask).features), args.repeats)
+        ms = 1e3 * median_seconds(
+            lambda: jax.block_until_ready(extra.encode_arrays(px, text, mask).features), args.repeats)
         results["latency_batch1_extra"] = {"size": args.extra_size, "tags": 3, "image_path_ms": ms}
         print(f"{stamp()} batch 1 at {args.extra_size}, 3 tags: image path {ms:.2f} ms")
 
@@ -200,8 +190,8 @@ def torch_baseline(dino_config, args) -> dict:
 
     one = torch.randn(1, 3, args.size, args.size, device=dev)
     big = torch.randn(args.batch, 3, args.size, args.size, device=dev)
-    ms1 = timed(run(one), args.repeats)
-    msb = timed(run(big), max(5, args.repeats // 5))
+    ms1 = 1e3 * median_seconds(run(one), args.repeats)
+    msb = 1e3 * median_seconds(run(big), max(5, args.repeats // 5))
     result = {"batch1_ms": ms1, "images_per_s": args.batch * 1e3 / msb, "autocast_bf16": cuda}
     print(f"DINOv2 alone (PyTorch HF, {'bf16 autocast' if cuda else 'fp32 CPU'}): batch 1 {ms1:.2f} ms, "
           f"batch {args.batch} {args.batch * 1e3 / msb:,.0f} images/s")

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from sedino_jax.sim import render, rollout, scene, tasks
-from sedino_jax.sim.env import EnvConfig, TabletopEnv
+from sedino_jax.sim.env import EnvConfig, State, TabletopEnv
 
 
 @pytest.fixture(scope="module")
@@ -217,21 +217,35 @@ def test_no_nan_after_1000_random_steps(env, vstep, batch):
     assert np.all(np.abs(np.asarray(pos)) < 5.0)  # nothing flew away
 
 
-def test_episode_limit_and_auto_reset(env):
-    """After the step budget the world is done, truncated, and replaced by a fresh draw of the same task."""
+class _CountingEnv:
+    """A tiny pure-JAX env with the TabletopEnv interface: the wrappers' logic without MJX compile time."""
+
+    def reset(self, rng, task_id=None):
+        task_id = jnp.asarray(0 if task_id is None else task_id, jnp.int32)
+        step, success = jnp.zeros((), jnp.int32), jnp.zeros((), bool)
+        info = {"rng": rng, "task_id": task_id, "step": step, "success": success}
+        return State(jax.random.uniform(rng, (3,)), {}, jnp.zeros(()), jnp.zeros(()), {}, info)
+
+    def step(self, state, action):
+        info = dict(state.info, step=state.info["step"] + 1)
+        return state.replace(data=state.data + action, info=info)
+
+
+def test_episode_limit_and_auto_reset():
+    """After the step budget a world is done and truncated, then replaced by a fresh draw of the same task."""
     from sedino_jax.sim.wrappers import wrap_for_training
 
-    batched = wrap_for_training(env, episode_length=2)
+    batched = wrap_for_training(_CountingEnv(), episode_length=2)
     states = batched.reset(jax.random.split(jax.random.PRNGKey(1), 2), jnp.asarray([0, 25]))
     step = jax.jit(batched.step)
-    zeros = jnp.zeros((2, 5))
-    s1 = step(states, zeros)
-    assert np.all(np.asarray(s1.done) == 0) and np.all(np.asarray(s1.info["step"]) == 1)
-    s2 = step(s1, zeros)
+    ones = jnp.ones((2, 3))
+    s1 = step(states, ones)
+    np.testing.assert_array_equal(np.asarray(s1.done), [0, 0])
+    np.testing.assert_allclose(np.asarray(s1.data), np.asarray(states.data) + 1, rtol=1e-6)
+    s2 = step(s1, ones)
     np.testing.assert_array_equal(np.asarray(s2.done), [1, 1])
     np.testing.assert_array_equal(np.asarray(s2.info["truncated"]), [1, 1])
     np.testing.assert_array_equal(np.asarray(s2.info["step"]), [0, 0])  # the fresh episode's counter
     np.testing.assert_array_equal(np.asarray(s2.info["task_id"]), [0, 25])
-    before, _, _ = jax.vmap(env.slot_state)(states.data)
-    after, _, _ = jax.vmap(env.slot_state)(s2.data)
-    assert np.abs(np.asarray(before - after)).max() > 1e-3  # a new layout, not the cached first state
+    assert np.all(np.asarray(s2.data) < 1.0)  # a fresh uniform draw, not the stepped data (>= 2)
+    assert np.abs(np.asarray(s2.data - states.data)).max() > 1e-3  # and not the cached first state

@@ -19,6 +19,9 @@ from sedino_jax.sim import expert as expert_lib
 from sedino_jax.sim.env import TabletopEnv
 
 POLICIES = ("expert", "random")
+# On XLA:CPU (jaxlib 0.10.2, 2 cores) a vmapped step over 40 worlds never returned (all threads parked on a
+# futex) while 10 worlds ran; until that is understood, CPU rollouts run rounds of at most this many worlds.
+CPU_MAX_WORLDS = 8
 
 
 def make_policy(env: TabletopEnv, name: str) -> tuple[Callable, Callable]:
@@ -108,6 +111,9 @@ def evaluate(
     episodes = num_envs if episodes is None else episodes
     if num_envs < 1 or episodes < 1:
         raise SedinoError(f"--num-envs and --episodes must be >= 1 (got {num_envs}, {episodes})")
+    if jax.default_backend() == "cpu" and num_envs > CPU_MAX_WORLDS:
+        print(f"note: on CPU the worlds run in rounds of {CPU_MAX_WORLDS} (XLA:CPU hang, see rollout.py)")
+        num_envs = CPU_MAX_WORLDS
     num_steps = int(np.max(np.asarray(env.tables.max_steps)))
     run = jax.jit(episode_fn(env, policy, num_steps, record=min(record, num_envs), demos=demos))
     rounds = math.ceil(episodes / num_envs)

@@ -55,10 +55,11 @@ class AutoResetWrapper(Wrapper):
         fresh = self.env.reset(k_reset, state.info["task_id"])
         done = state.done > 0
         chosen = jax.tree.map(lambda new, old: jnp.where(done, new, old), fresh, state)
-        # keep the finished step's reward/done visible to the learner; the data is already the fresh world's
+        # the finished step's reward, done, success and truncation stay visible; the data is the fresh world's
         info = dict(chosen.info, rng=rng)
-        for key in state.info:
-            info.setdefault(key, state.info[key])
+        for key in ("success", "truncated"):
+            if key in state.info:
+                info[key] = state.info[key]
         return chosen.replace(reward=state.reward, done=state.done, metrics=state.metrics, info=info)
 
 

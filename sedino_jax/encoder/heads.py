@@ -38,7 +38,8 @@ def cls_patch_logits(attn_logits: jax.Array, num_register_tokens: int) -> jax.Ar
     return attn_logits[:, :, 0, 1 + num_register_tokens :]
 
 
-def _normalize(x: jax.Array, axis: int = -1) -> jax.Array:
+def l2_normalize(x: jax.Array, axis: int = -1) -> jax.Array:
+    """x / ‖x‖ along `axis`, safe at zero (eps 1e-8)."""
     return x / jnp.maximum(jnp.linalg.norm(x, axis=axis, keepdims=True), _EPS)
 
 
@@ -59,12 +60,12 @@ def head_similarities(
     """s_i for every head. patches (P, D), logits (H, P), tag (D,) -> (H,), all in float32."""
     patches = patches.astype(jnp.float32)
     attention = jax.nn.softmax(logits.astype(jnp.float32), axis=-1)  # (H, P)
-    tag = _normalize(tag.astype(jnp.float32))
+    tag = l2_normalize(tag.astype(jnp.float32))
     if mode == "embedding":
         embeddings = attention @ patches  # (H, D)
-        return _normalize(embeddings) @ tag
+        return l2_normalize(embeddings) @ tag
     if mode == "patch":
-        patch_cosines = _normalize(patches) @ tag  # (P,)
+        patch_cosines = l2_normalize(patches) @ tag  # (P,)
         return attention @ patch_cosines
     raise ValueError(f"unknown head-similarity mode {mode!r}; expected one of {MODES}")
 
@@ -83,7 +84,7 @@ def select_heads_one(
     attention = jax.nn.softmax(logits[best].astype(jnp.float32))  # (P,)
     weights = jnp.where(confident, num_patches * attention, jnp.ones_like(attention))
     valid = jnp.asarray(valid, bool)
-    dense = _normalize(patches.astype(jnp.float32)) @ _normalize(tag.astype(jnp.float32))  # (P,)
+    dense = l2_normalize(patches.astype(jnp.float32)) @ l2_normalize(tag.astype(jnp.float32))  # (P,)
     return TagSelection(
         head=jnp.where(valid, best, -1),
         similarities=jnp.where(valid, sims, 0.0),

@@ -25,7 +25,7 @@ import numpy as np
 from PIL import Image
 
 from sedino_jax.encoder.aligner import apply_aligner
-from sedino_jax.encoder.heads import cls_patch_logits
+from sedino_jax.encoder.heads import cls_patch_logits, l2_normalize
 from sedino_jax.errors import ImageError, SedinoError
 
 PAMR_DILATIONS = (1, 2, 4, 8, 12, 24)
@@ -98,7 +98,7 @@ def background_clean(mask: jax.Array, patches: jax.Array, logits: jax.Array, tex
     v = patches.reshape(h * w, -1).astype(jnp.float32)  # (P, D)
     logits = logits.astype(jnp.float32)
     head_embed = logits @ v / v.shape[0]  # (H, D): raw logits as weights, as Talk2DINO does here
-    head_embed = head_embed / jnp.maximum(jnp.linalg.norm(head_embed, axis=-1, keepdims=True), 1e-8)
+    head_embed = l2_normalize(head_embed)
     head_weights = jax.nn.softmax(text @ head_embed.T, axis=-1)  # (C, H), rows sum to 1
     attn = jax.nn.softmax(head_weights @ logits, axis=-1)  # (C, P) class attention over patches
     lo, hi = attn.min(), attn.max()
@@ -214,8 +214,8 @@ class Segmenter:
             patches = out.patch_tokens[0].astype(jnp.float32)  # (h, w, D)
             logits = cls_patch_logits(out.attn_logits, registers)[0]  # (H, P)
             text = apply_aligner(aligner_params, class_text, aligner_config)  # (C, Syn, D)
-            text = text / jnp.maximum(jnp.linalg.norm(text, axis=-1, keepdims=True), 1e-8)
-            unit = patches / jnp.maximum(jnp.linalg.norm(patches, axis=-1, keepdims=True), 1e-8)
+            text = l2_normalize(text)
+            unit = l2_normalize(patches)
             cos = jnp.einsum("hwd,csd->cshw", unit, text)
             cos = jnp.where(synonym_mask[:, :, None, None], cos, -jnp.inf).max(axis=1)  # (C, h, w)
             if cfg.activation == "sigmoid":
@@ -224,7 +224,7 @@ class Segmenter:
                 mask = jax.nn.softmax(cos / cfg.temperature, axis=0)
             if cfg.bg_clean:
                 mean_text = (text * synonym_mask[..., None]).sum(1)
-                mean_text = mean_text / jnp.maximum(jnp.linalg.norm(mean_text, axis=-1, keepdims=True), 1e-8)
+                mean_text = l2_normalize(mean_text)
                 mask = background_clean(mask, patches, logits, mean_text, cfg.lambda_bg)
             return resize_bilinear(mask, window.shape[1:3])
 

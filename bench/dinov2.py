@@ -46,7 +46,9 @@ def main() -> None:
         "--smoke", action="store_true", help="tiny model and sizes on CPU (checks the script)"
     )
     parser.add_argument("--batches", default=None, help="comma-separated batch sizes (default 1,64,256)")
-    parser.add_argument("--all-variants", action="store_true", help="also XLA attention and fp32 params")
+    parser.add_argument(
+        "--all-variants", action="store_true", help="also bf16 residual, XLA attention, fp32 params"
+    )
     args = parser.parse_args()
     gpu = torch.cuda.is_available() and not args.smoke
     device = "cuda" if gpu else "cpu"
@@ -80,9 +82,11 @@ def main() -> None:
     variants = {
         "unrolled, cuDNN attn, bf16 params": dict(param_dtype=jnp.bfloat16),
         "scan, cuDNN attn, bf16 params": dict(param_dtype=jnp.bfloat16, scan_layers=True),
-        "unrolled, cuDNN, bf16 residual": dict(param_dtype=jnp.bfloat16, residual_dtype=jnp.bfloat16),
     }
-    if args.all_variants:
+    if args.all_variants:  # each unrolled variant costs ~26 s of GPU autotuning per batch size
+        variants["unrolled, cuDNN, bf16 residual"] = dict(
+            param_dtype=jnp.bfloat16, residual_dtype=jnp.bfloat16
+        )
         variants["unrolled, XLA attn, bf16 params"] = dict(param_dtype=jnp.bfloat16, attention_impl="xla")
         variants["unrolled, cuDNN, fp32 params"] = dict(param_dtype=jnp.float32)
     if not gpu:

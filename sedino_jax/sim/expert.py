@@ -1,7 +1,8 @@
 """A scripted expert for every task, from the privileged simulator state: a small phase machine per goal.
 
 PLACE: hover over the object with the fingers across its narrow side, descend, close, lift, carry the object
-over its target point, lower it until it almost touches the table, open, retreat. If the fingers close on
+over its target point, lower it until it almost touches the table (or, when something under it holds it up,
+such as a plate, for at most LOWER_MAX_STEPS), open, retreat. If the fingers close on
 nothing while carrying, it starts the goal again. OPEN: straddle the drawer handle, close, pull, open,
 retreat.
 CLOSE: lower the closed fingers behind the handle and push. The expert commands the same 5-D actions as a
@@ -22,6 +23,7 @@ from sedino_jax.sim.env import State, TabletopEnv
 HOVER_Z, CARRY_Z = 0.15, 0.17
 GRASP_MIN_Z = 0.03  # lowest TCP height: the finger tips then clear the table by ~2 mm
 CLOSE_STEPS, OPEN_STEPS = 6, 4
+LOWER_MAX_STEPS = 30  # ~2.5x a free descent: a bowl resting on a plate's rim never gets within 12 mm of rest
 
 
 class ExpertState(NamedTuple):
@@ -86,7 +88,7 @@ def act(env: TabletopEnv, state: State, es: ExpertState) -> tuple[jax.Array, Exp
             es.timer >= CLOSE_STEPS,
             tcp[2] > CARRY_Z - 0.02,
             jnp.linalg.norm(p_obj[:2] - place_xy) < 0.01,
-            p_obj[2] - rest_z < 0.012,
+            (p_obj[2] - rest_z < 0.012) | (es.timer >= LOWER_MAX_STEPS),
             es.timer >= OPEN_STEPS,
             tcp[2] > CARRY_Z - 0.03,
         ]

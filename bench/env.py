@@ -114,6 +114,7 @@ def main() -> None:
     parser.add_argument("--skip-224-at", type=int, default=0, help="skip 224x224 at this many worlds or more")
     parser.add_argument("--expert-after", type=int, default=2, help="run the expert after this many timings")
     parser.add_argument("--fast", action="store_true", help="also time 2 physics steps of 25 ms per env step")
+    parser.add_argument("--variants", default=None, help='comma list of names to time, e.g. "64x64 RGB"')
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     from sedino_jax.sim.env import EnvConfig
@@ -132,6 +133,9 @@ def main() -> None:
         ]
     if args.smoke:
         variants = [("state only", None, (64, 64), 0.01), ("32x32 RGB", "agentview", (32, 32), 0.01)]
+    if args.variants:  # in the order given, so a run cut short has timed the first ones
+        by_name = {v[0]: v for v in variants}
+        variants = [by_name[name.strip()] for name in args.variants.split(",")]
     print(f"devices: {jax.devices()}", flush=True)
     out = {"rows": [], "n_substeps": EnvConfig().n_substeps, "device": str(jax.devices()[0])}
 
@@ -148,6 +152,8 @@ def main() -> None:
             if k in ("success_rate", "per_suite", "steps_per_second", "wall_s", "episodes")
         }
         print(json.dumps(out["expert"]["per_suite"]), flush=True)
+        worst = min(min(v["per_task"]) for v in res["per_suite"].values())
+        print(f"expert: lowest per-task success {worst:.2f}", flush=True)
         print(
             f"expert: {res['success_rate']:.4f} over {res['episodes']} episodes, "
             f"{res['steps_per_second']:.0f} env steps/s, {res['wall_s']:.0f} s",

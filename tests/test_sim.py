@@ -162,11 +162,11 @@ def test_success_predicates_on_hand_set_states(env, batch):
 @pytest.mark.slow
 def test_scripted_expert_succeeds(env):
     """A few seeds per suite here; 100 seeds per task are measured on the GPU (bench/RESULTS.md). The last
-    world is a layout where the bowl lands on the plate's rim and never settles to within 12 mm of its rest
-    height: the expert used to keep pushing down until the episode ran out (it must open after a while)."""
+    world is a layout where the bowl, set down on the plate, never gets within 12 mm of its table rest height:
+    the expert used to keep pushing down until the episode ran out (it must open after a while)."""
     task_ids = jnp.asarray([3, 17, 20, 21, 26, 32, 38])  # spatial, object, goal drawer + mug, long x 2
     rngs = jax.random.split(jax.random.PRNGKey(3), len(task_ids) - 1)
-    rngs = jnp.concatenate([rngs, jax.random.fold_in(jax.random.PRNGKey(7000), 68)[None]])  # bowl on rim
+    rngs = jnp.concatenate([rngs, jax.random.fold_in(jax.random.PRNGKey(7000), 68)[None]])  # bowl stalls
     out = jax.jit(rollout.episode_fn(env, "expert", 300))(rngs, task_ids)
     assert np.asarray(out["success"]).all(), np.asarray(out["success"])
     assert np.all(np.asarray(out["length"]) < np.asarray(env.tables.max_steps)[np.asarray(task_ids)])

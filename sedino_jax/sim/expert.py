@@ -23,7 +23,7 @@ from sedino_jax.sim.env import State, TabletopEnv
 HOVER_Z, CARRY_Z = 0.15, 0.17
 GRASP_MIN_Z = 0.03  # lowest TCP height: the finger tips then clear the table by ~2 mm
 CLOSE_STEPS, OPEN_STEPS = 6, 4
-LOWER_MAX_STEPS = 30  # ~2.5x a free descent: a bowl resting on a plate's rim never gets within 12 mm of rest
+LOWER_MAX_STEPS = 30  # ~2.5x a free descent; a bowl set on a plate can stay >= 12 mm above its rest height
 
 
 class ExpertState(NamedTuple):

@@ -1,7 +1,11 @@
 #!/usr/bin/env bash
 # Every GPU benchmark in one device call (< 600 s), each stage under its own time limit so that a slow stage
 # cannot starve the next; logs and JSON go to $OUT. Needs the MuJoCo wheels in wheels/ (carry=["wheels"]) for
-# the environment stage; see bench/run_env_device.sh. Usage: bash bench/run_all_device.sh
+# the environment stage (the GPU machine has no MuJoCo and no network). Fetch them once, where pip works:
+#   pip download --only-binary=:all: --python-version 3.12 --platform manylinux_2_28_x86_64 --no-deps -d wheels \
+#     mujoco==4.0.1 mujoco-core==4.0.1 mujoco-studio==4.0.1 mujoco-studio-wasm==4.0.1 mujoco-mjx==3.17.0 \
+#     glfw pyopengl trimesh 'websockets>=13'
+# Usage: bash bench/run_all_device.sh   (stage limits: T_DINOV2, T_CLIP, T_SEDINO, T_ENV seconds)
 set -o pipefail
 OUTDIR=${OUT:-/tmp}
 export PYTHONUNBUFFERED=1 PYTHONPATH=. JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=2

@@ -2,6 +2,7 @@
 
     PYTHONUNBUFFERED=1 PYTHONPATH=. python3 bench/dinov2.py            # GPU: batch 1, 64, 256 at 224, bf16
     PYTHONPATH=. python bench/dinov2.py --smoke                         # CPU: tiny sizes, checks the script
+    PYTHONPATH=. python3 bench/dinov2.py --batches 256 --variants unrolled,bf16-residual   # what to try next
 
 Random weights (perturbed so no block is near identity). PyTorch: eager (no torch.compile), the default
 attention (SDPA), bf16 autocast. JAX: bf16 compute, float32 LayerNorm/softmax, variants below. Each figure:
@@ -24,6 +25,18 @@ from benchutil import median_seconds, rel_err
 
 from sedino_jax.towers.dinov2 import Dinov2Config, Dinov2Model
 from weights_conversion.dinov2 import convert_state
+
+# key -> (name, Dinov2Model kwargs); each unrolled variant costs ~26 s of GPU autotuning per batch size
+VARIANTS = {
+    "unrolled": ("unrolled, cuDNN attn, bf16 params", dict(param_dtype=jnp.bfloat16)),
+    "scan": ("scan, cuDNN attn, bf16 params", dict(param_dtype=jnp.bfloat16, scan_layers=True)),
+    "bf16-residual": (
+        "unrolled, cuDNN, bf16 residual",
+        dict(param_dtype=jnp.bfloat16, residual_dtype=jnp.bfloat16),
+    ),
+    "xla-attn": ("unrolled, XLA attn, bf16 params", dict(param_dtype=jnp.bfloat16, attention_impl="xla")),
+    "fp32-params": ("unrolled, cuDNN, fp32 params", dict(param_dtype=jnp.float32)),
+}
 
 
 def hf_model(smoke: bool, device: str) -> tuple[torch.nn.Module, dict]:
@@ -49,7 +62,14 @@ def main() -> None:
     parser.add_argument(
         "--all-variants", action="store_true", help="also bf16 residual, XLA attention, fp32 params"
     )
+    parser.add_argument(
+        "--variants", default=None, help=f"comma list of {', '.join(VARIANTS)} (default: the first two)"
+    )
     args = parser.parse_args()
+    keys = args.variants.split(",") if args.variants else list(VARIANTS)[: None if args.all_variants else 2]
+    unknown = sorted(set(keys) - set(VARIANTS))
+    if unknown:
+        parser.error(f"unknown --variants {unknown}; expected some of {', '.join(VARIANTS)}")
     gpu = torch.cuda.is_available() and not args.smoke
     device = "cuda" if gpu else "cpu"
     batches = [int(b) for b in (args.batches or ("1,2" if args.smoke else "1,64,256")).split(",")]
@@ -79,16 +99,7 @@ def main() -> None:
         f"patches {rel_err(out.patch_tokens.reshape(1, -1, config.hidden_size), ref_tokens[:, 1:]):.2e}"
     )
 
-    variants = {
-        "unrolled, cuDNN attn, bf16 params": dict(param_dtype=jnp.bfloat16),
-        "scan, cuDNN attn, bf16 params": dict(param_dtype=jnp.bfloat16, scan_layers=True),
-    }
-    if args.all_variants:  # each unrolled variant costs ~26 s of GPU autotuning per batch size
-        variants["unrolled, cuDNN, bf16 residual"] = dict(
-            param_dtype=jnp.bfloat16, residual_dtype=jnp.bfloat16
-        )
-        variants["unrolled, XLA attn, bf16 params"] = dict(param_dtype=jnp.bfloat16, attention_impl="xla")
-        variants["unrolled, cuDNN, fp32 params"] = dict(param_dtype=jnp.float32)
+    variants = dict(VARIANTS[k] for k in keys)
     if not gpu:
         for kwargs in variants.values():
             kwargs.pop("attention_impl", None)

@@ -25,3 +25,53 @@ def rel_err(a, b) -> float:
     """max |a - b| / max |b|, in float64."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     return float(np.max(np.abs(a - b)) / np.max(np.abs(b)))
+
+
+def gpu_kernel_table(fn: Callable[[], object], log_dir: str, repeats: int = 3, top: int = 30) -> list[dict]:
+    """Per-kernel GPU time of `fn()` (blocking) from a JAX profiler trace: [{name, ms, calls, share}].
+
+    Runs `fn` `repeats` times under `jax.profiler.trace`, reads the Perfetto trace it writes and sums the
+    durations of device-side events by kernel name (XLA fusion names, cuBLAS/cuDNN kernel names).
+    """
+    import glob
+    import gzip
+    import json
+    from collections import defaultdict
+
+    import jax
+
+    fn()
+    with jax.profiler.trace(log_dir, create_perfetto_trace=True):
+        for _ in range(repeats):
+            fn()
+    path = sorted(glob.glob(f"{log_dir}/**/perfetto_trace.json.gz", recursive=True))[-1]
+    with gzip.open(path) as f:
+        trace = json.load(f)
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    device_pids = {
+        e["pid"]
+        for e in events
+        if e.get("ph") == "M" and e.get("name") == "process_name" and "GPU" in str(e["args"].get("name", ""))
+    }
+    threads = {
+        (e["pid"], e.get("tid")): str(e["args"].get("name", ""))
+        for e in events
+        if e.get("ph") == "M" and e.get("name") == "thread_name" and e.get("pid") in device_pids
+    }
+    # a GPU's trace has one line per CUDA stream plus summary lines (XLA Modules / Ops) over the same time
+    streams = {k for k, name in threads.items() if name.startswith("Stream")} or set(threads)
+    print(f"trace lines on the GPU: {sorted(set(threads.values()))}")
+    totals, calls = defaultdict(float), defaultdict(int)
+    for e in events:
+        if e.get("ph") == "X" and (e.get("pid"), e.get("tid")) in streams:
+            totals[e["name"]] += e.get("dur", 0.0) / 1e3 / repeats  # ms per call
+            calls[e["name"]] += 1
+    total = sum(totals.values()) or 1.0
+    rows = sorted(
+        ({"name": n, "ms": t, "calls": calls[n] / repeats, "share": t / total} for n, t in totals.items()),
+        key=lambda r: -r["ms"],
+    )
+    print(f"GPU kernels per call: {total:.2f} ms in {sum(calls.values()) / repeats:.0f} launches")
+    for r in rows[:top]:
+        print(f"  {r['ms']:8.3f} ms {r['share']:6.1%} x{r['calls']:<5.0f} {r['name'][:110]}")
+    return rows

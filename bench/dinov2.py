@@ -13,6 +13,7 @@ includes `attn_logits` (B, 12, 257, 257) float32 for the last block. First a par
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import time
 
@@ -21,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import torch
 import transformers
-from benchutil import median_seconds, rel_err
+from benchutil import gpu_kernel_table, median_seconds, rel_err
 
 from sedino_jax.towers.dinov2 import Dinov2Config, Dinov2Model
 from weights_conversion.dinov2 import convert_state
@@ -36,6 +37,16 @@ VARIANTS = {
     ),
     "xla-attn": ("unrolled, XLA attn, bf16 params", dict(param_dtype=jnp.bfloat16, attention_impl="xla")),
     "fp32-params": ("unrolled, cuDNN, fp32 params", dict(param_dtype=jnp.float32)),
+    "split-qkv": ("unrolled, cuDNN, split q/k/v matmuls", dict(param_dtype=jnp.bfloat16, split_qkv=True)),
+    "gelu-tanh": ("unrolled, cuDNN, tanh GELU", dict(param_dtype=jnp.bfloat16, gelu_approximate=True)),
+    "split-bf16res": (
+        "unrolled, cuDNN, split q/k/v, bf16 residual",
+        dict(param_dtype=jnp.bfloat16, split_qkv=True, residual_dtype=jnp.bfloat16),
+    ),
+    "all": (
+        "unrolled, cuDNN, split q/k/v, bf16 residual, tanh GELU",
+        dict(param_dtype=jnp.bfloat16, split_qkv=True, residual_dtype=jnp.bfloat16, gelu_approximate=True),
+    ),
 }
 
 
@@ -64,6 +75,15 @@ def main() -> None:
     )
     parser.add_argument(
         "--variants", default=None, help=f"comma list of {', '.join(VARIANTS)} (default: the first two)"
+    )
+    parser.add_argument(
+        "--profile",
+        default=None,
+        metavar="DIR",
+        help="profile each variant at the largest batch, traces in DIR",
+    )
+    parser.add_argument(
+        "--hlo", default=None, metavar="DIR", help="write each variant's optimised HLO to DIR"
     )
     args = parser.parse_args()
     keys = args.variants.split(",") if args.variants else list(VARIANTS)[: None if args.all_variants else 2]
@@ -104,14 +124,6 @@ def main() -> None:
         for kwargs in variants.values():
             kwargs.pop("attention_impl", None)
     models = {name: Dinov2Model(config, params, dtype=jnp.bfloat16, **kw) for name, kw in variants.items()}
-    # parity of the main bf16 variant only: each first compile on a GPU autotunes its GEMMs (~25 s)
-    name, m = next(iter(models.items()))
-    out = m(images)
-    print(
-        f"parity {name} vs PyTorch fp32: cls {rel_err(out.cls_token, ref_tokens[:, 0]):.2e}, patches "
-        f"{rel_err(out.patch_tokens.reshape(1, -1, config.hidden_size), ref_tokens[:, 1:]):.2e}"
-    )
-
     # -- throughput
     rows = []
     autocast = torch.autocast(device_type=device, dtype=torch.bfloat16)
@@ -128,7 +140,12 @@ def main() -> None:
         t = median_seconds(torch_call, reps, warmup=3)
         rows.append((batch, "PyTorch HF eager, bf16 autocast", t))
         print(f"batch {batch:4d}  {rows[-1][1]:38s} {t * 1e3:8.2f} ms {batch / t:9.0f} img/s")
-        x = jax.device_put(jnp.asarray(rng.normal(size=(batch, size, size, 3)), jnp.float32))
+        x_host = rng.normal(size=(batch, size, size, 3)).astype(np.float32)
+        x = jax.device_put(jnp.asarray(x_host))
+        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
+        with torch.no_grad():
+            ref_b = model(pixel_values=torch.from_numpy(x_host.transpose(0, 3, 1, 2).copy()).to(device))
+        ref_b = ref_b.last_hidden_state.float().cpu().numpy()  # (B, T, D) float32 reference
         for name, m in models.items():
 
             def jax_call(m=m, x=x):
@@ -139,7 +156,22 @@ def main() -> None:
             print(f"  (compile + first call {name}: {time.perf_counter() - start:.1f} s)")
             t = median_seconds(jax_call, reps, warmup=3)
             rows.append((batch, name, t))
-            print(f"batch {batch:4d}  {'JAX ' + name:38s} {t * 1e3:8.2f} ms {batch / t:9.0f} img/s")
+            out = m(x)
+            err = rel_err(out.patch_tokens.reshape(batch, -1, config.hidden_size), ref_b[:, 1:])
+            print(
+                f"batch {batch:4d}  {'JAX ' + name:38s} {t * 1e3:8.2f} ms {batch / t:9.0f} img/s  "
+                f"(patches vs PyTorch fp32 {err:.1e}, cls {rel_err(out.cls_token, ref_b[:, 0]):.1e})"
+            )
+            if args.hlo:
+                os.makedirs(args.hlo, exist_ok=True)
+                hlo = m._forward.lower(m._variables, x, hidden_layers=()).compile().as_text()
+                with open(
+                    f"{args.hlo}/{name.replace(' ', '_').replace(',', '').replace('/', '')}_b{batch}.txt", "w"
+                ) as f:
+                    f.write(hlo)
+            if args.profile and batch == max(batches):
+                print(f"  profile of {name}, batch {batch}:")
+                gpu_kernel_table(jax_call, f"{args.profile}/{len(rows)}", repeats=3, top=25)
 
     print("\n| batch | implementation | ms / batch | images/s | vs PyTorch |")
     print("|---:|---|---:|---:|---:|")

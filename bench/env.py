@@ -22,7 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def time_env(env_config, num_envs: int, steps: int, repeats: int) -> tuple[float, float]:
+def time_env(
+    env_config, num_envs: int, steps: int, repeats: int, profile_dir: str | None = None
+) -> tuple[float, float]:
     """(env steps/s, compile s) of jit(vmap(step)) under lax.scan with random actions."""
     from sedino_jax.sim.env import TabletopEnv
 
@@ -48,6 +50,12 @@ def time_env(env_config, num_envs: int, steps: int, repeats: int) -> tuple[float
         t0 = time.perf_counter()
         jax.block_until_ready(compiled(states, jax.random.PRNGKey(2 + r)))
         times.append(time.perf_counter() - t0)
+    if profile_dir:
+        from benchutil import gpu_kernel_table
+
+        gpu_kernel_table(
+            lambda: jax.block_until_ready(compiled(states, jax.random.PRNGKey(1))), profile_dir, 1, 15
+        )
     return num_envs * steps / statistics.median(times), compile_s
 
 
@@ -115,26 +123,38 @@ def main() -> None:
     parser.add_argument("--expert-after", type=int, default=2, help="run the expert after this many timings")
     parser.add_argument("--fast", action="store_true", help="also time 2 physics steps of 25 ms per env step")
     parser.add_argument("--variants", default=None, help='comma list of names to time, e.g. "64x64 RGB"')
+    parser.add_argument("--profile", default=None, metavar="DIR", help="GPU kernel table of each timing")
+    parser.add_argument("--cpu-worlds", default="1024", help="CPU MuJoCo baseline sizes ('' to skip)")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     from sedino_jax.sim.env import EnvConfig
 
     worlds = [4] if args.smoke else [int(w) for w in args.worlds.split(",")]
     steps, repeats = (2, 1) if args.smoke else (args.steps, args.repeats)
+    # name -> camera, image size, physics timestep, ray caster (render.RAY_CASTERS)
     variants = [
-        ("state only", None, (64, 64), 0.01),
-        ("64x64 RGB", "agentview", (64, 64), 0.01),
-        ("224x224 RGB", "agentview", (224, 224), 0.01),
+        ("state only", None, (64, 64), 0.01, "fused"),
+        ("64x64 RGB", "agentview", (64, 64), 0.01, "fused"),
+        ("224x224 RGB", "agentview", (224, 224), 0.01, "fused"),
+        ("64x64 RGB (mjx.ray)", "agentview", (64, 64), 0.01, "mjx"),
+        ("224x224 RGB (mjx.ray)", "agentview", (224, 224), 0.01, "mjx"),
     ]
     if args.fast:  # 2 physics steps of 25 ms per control step
         variants += [
-            ("state only, 2 x 25 ms", None, (64, 64), 0.025),
-            ("64x64 RGB, 2 x 25 ms", "agentview", (64, 64), 0.025),
+            ("state only, 2 x 25 ms", None, (64, 64), 0.025, "fused"),
+            ("64x64 RGB, 2 x 25 ms", "agentview", (64, 64), 0.025, "fused"),
         ]
     if args.smoke:
-        variants = [("state only", None, (64, 64), 0.01), ("32x32 RGB", "agentview", (32, 32), 0.01)]
+        variants = [
+            ("state only", None, (64, 64), 0.01, "fused"),
+            ("32x32 RGB", "agentview", (32, 32), 0.01, "fused"),
+            ("32x32 RGB (mjx.ray)", "agentview", (32, 32), 0.01, "mjx"),
+        ]
     if args.variants:  # in the order given, so a run cut short has timed the first ones
         by_name = {v[0]: v for v in variants}
+        unknown = [n for n in args.variants.split(",") if n.strip() not in by_name]
+        if unknown:
+            parser.error(f"unknown --variants {unknown}; expected some of {list(by_name)}")
         variants = [by_name[name.strip()] for name in args.variants.split(",")]
     print(f"devices: {jax.devices()}", flush=True)
     out = {"rows": [], "n_substeps": EnvConfig().n_substeps, "device": str(jax.devices()[0])}
@@ -162,31 +182,32 @@ def main() -> None:
         save()
 
     n_substeps = EnvConfig().n_substeps
-    cpu_worlds = 64 if args.smoke else 1024
-    cpu_sps, nthread = time_cpu_mujoco(cpu_worlds, 2 if args.smoke else 20, n_substeps)
     rows = out["rows"]
-    rows.append(
-        {
-            "variant": f"CPU MuJoCo rollout, {nthread} threads, state only",
-            "worlds": cpu_worlds,
-            "env_steps_per_s": cpu_sps,
-        }
-    )
-    print(
-        f"CPU MuJoCo ({nthread} threads) {cpu_worlds} worlds: {cpu_sps:10.0f} env steps/s "
-        f"({n_substeps} physics steps each)",
-        flush=True,
-    )
-    save()
+    for cpu_worlds in [64] if args.smoke else [int(w) for w in args.cpu_worlds.split(",") if w]:
+        cpu_sps, nthread = time_cpu_mujoco(cpu_worlds, 2 if args.smoke else 20, n_substeps)
+        rows.append(
+            {
+                "variant": f"CPU MuJoCo rollout, {nthread} threads, state only",
+                "worlds": cpu_worlds,
+                "env_steps_per_s": cpu_sps,
+            }
+        )
+        print(
+            f"CPU MuJoCo ({nthread} threads) {cpu_worlds} worlds: {cpu_sps:10.0f} env steps/s "
+            f"({n_substeps} physics steps each)",
+            flush=True,
+        )
+        save()
     # the headline pair first (64x64 RGB and state only at the smallest size), 224x224 last
     jobs = sorted(((n, v) for n in worlds for v in variants), key=lambda j: (j[1][2] == (224, 224), j[0]))
-    for k, (n, (name, camera, size, timestep)) in enumerate(jobs):
+    for k, (n, (name, camera, size, timestep, caster)) in enumerate(jobs):
         if args.expert and k == args.expert_after:
             run_expert()
         if args.skip_224_at and n >= args.skip_224_at and size == (224, 224):
             continue
-        config = EnvConfig(camera=camera, image_size=size, timestep=timestep)
-        sps, compile_s = time_env(config, n, steps, repeats)
+        config = EnvConfig(camera=camera, image_size=size, timestep=timestep, ray_caster=caster)
+        profile = args.profile and f"{args.profile}/{k}"
+        sps, compile_s = time_env(config, n, steps, repeats, profile)
         rows.append(
             {
                 "variant": name,

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sedino_jax.errors import SedinoError
-from sedino_jax.sim import scene, tasks
+from sedino_jax.sim import render, scene, tasks
 
 CAMERAS = ("agentview", "wrist", "sideview")
 HOME_TCP = (-0.17, 0.0, 0.25)
@@ -34,6 +34,7 @@ class EnvConfig:
     yaw_scale: float = 0.15  # radians per step at |action| = 1
     camera: str | None = None  # None: proprioception only; else render this camera every step
     image_size: tuple[int, int] = (64, 64)  # (height, width)
+    ray_caster: str = "fused"  # a key of render.RAY_CASTERS ("mjx": mjx.ray per pixel, the slow reference)
     workspace_lo: tuple = (-0.35, -0.42, 0.02)
     workspace_hi: tuple = (0.3, 0.42, 0.4)
 
@@ -92,6 +93,10 @@ class TabletopEnv:
         if config.camera is not None and config.camera not in CAMERAS:
             raise SedinoError(
                 f"unknown camera {config.camera!r}; expected one of {', '.join(CAMERAS)} or none"
+            )
+        if config.ray_caster not in render.RAY_CASTERS:
+            raise SedinoError(
+                f"unknown ray caster {config.ray_caster!r}; expected one of {', '.join(render.RAY_CASTERS)}"
             )
         h, w = config.image_size
         if not (1 <= h <= 224 and 1 <= w <= 224):
@@ -277,10 +282,11 @@ class TabletopEnv:
         )
         obs = {"proprio": proprio}
         if self.camera_id is not None:
-            from sedino_jax.sim import render
-
+            cfg = self.config
             obs.update(
-                render.render(self, data, self.camera_id, self.config.image_size, state.info["geom_rgb"])
+                render.render(
+                    self, data, self.camera_id, cfg.image_size, state.info["geom_rgb"], cfg.ray_caster
+                )
             )
         return obs
 

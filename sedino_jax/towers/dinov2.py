@@ -25,6 +25,7 @@ import flax.linen as nn
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from sedino_jax.errors import ImageError, SedinoError
 from sedino_jax.towers import layers
@@ -165,11 +166,39 @@ def _dense(x: jax.Array, p: dict, dtype: Any) -> jax.Array:
     return jnp.dot(x.astype(dtype), p["kernel"].astype(dtype)) + p["bias"].astype(dtype)
 
 
-def _ffn(x: jax.Array, p: dict, ffn: str, dtype: Any) -> jax.Array:
+def gelu(x: jax.Array, approximate: bool = False) -> jax.Array:
+    """GELU in float32 as PyTorch writes it, x/2 · (1 + erf(x/√2)), returned in x's dtype.
+
+    (jax.nn.gelu's exact form goes through erfc, which XLA splits into two passes over the activations on a
+    GPU; this one fuses with the bias add into one.) `approximate`: the tanh form, not DINOv2's.
+    """
+    if approximate:
+        return jax.nn.gelu(x, approximate=True)
+    y = x.astype(jnp.float32)
+    return (0.5 * y * (1.0 + jax.lax.erf(y * np.float32(1 / np.sqrt(2))))).astype(x.dtype)
+
+
+def _ffn(x: jax.Array, p: dict, ffn: str, dtype: Any, gelu_approximate: bool = False) -> jax.Array:
     if ffn == "swiglu":
         gate, up = jnp.split(_dense(x, p["w12"], dtype), 2, axis=-1)  # (B, T, F) each; the gate comes first
         return _dense(jax.nn.silu(gate) * up, p["w3"], dtype)
-    return _dense(jax.nn.gelu(_dense(x, p["fc1"], dtype), approximate=False), p["fc2"], dtype)
+    return _dense(gelu(_dense(x, p["fc1"], dtype), gelu_approximate), p["fc2"], dtype)  # (B, T, F) hidden
+
+
+def _split_attention_params(p: dict) -> tuple[dict, jax.Array, jax.Array, dict]:
+    """(q dense, k kernel, v kernel, output dense) with the k and v biases folded away, for fused attention.
+
+    softmax(q·(k + b_k)) = softmax(q·k): b_k adds a constant to each query's row of logits. Softmax rows
+    sum to one, so b_v passes through the attention unchanged and joins the output projection's bias:
+    (a + b_v) W_o + b_o = a W_o + (b_v W_o + b_o). What is left is one bias pass, on q, and three
+    matmuls whose outputs are contiguous, instead of a fused qkv matmul and a copy of each strided slice.
+    """
+    kernel, bias, out = p["qkv"]["kernel"], p["qkv"]["bias"], p["out"]
+    w_q, w_k, w_v = jnp.split(kernel, 3, axis=1)
+    b_q, _, b_v = jnp.split(bias, 3)
+    hi = jax.lax.Precision.HIGHEST
+    out_bias = out["bias"] + jnp.dot(b_v.astype(jnp.float32), out["kernel"].astype(jnp.float32), precision=hi)
+    return {"kernel": w_q, "bias": b_q}, w_k, w_v, {"kernel": out["kernel"], "bias": out_bias}
 
 
 def block(
@@ -180,6 +209,8 @@ def block(
     dtype: Any,
     explicit_logits: bool = False,
     attention_impl: str | None = None,
+    split_qkv: bool = False,
+    gelu_approximate: bool = False,
 ) -> tuple[jax.Array, dict]:
     """One pre-norm ViT block with LayerScale. x (B, T, D) -> (x, {"attn_logits": (B, H, T, T)}).
 
@@ -188,22 +219,33 @@ def block(
     """
     batch, tokens, width = x.shape
     heads, head_dim = config.num_heads, config.head_dim
+    heads_shape = (batch, tokens, heads, head_dim)
     h = _layer_norm(x, p["norm1"], config.layer_norm_eps)
-    qkv = _dense(h, p["attn"]["qkv"], dtype).reshape(batch, tokens, 3, heads, head_dim)
-    q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]  # (B, T, H, Dh)
-    out = {}
+    out, out_proj = {}, p["attn"]["out"]
+    if split_qkv and not explicit_logits:
+        q_proj, w_k, w_v, out_proj = _split_attention_params(p["attn"])
+        q = _dense(h, q_proj, dtype).reshape(heads_shape)
+        k = jnp.dot(h.astype(dtype), w_k.astype(dtype)).reshape(heads_shape)
+        v = jnp.dot(h.astype(dtype), w_v.astype(dtype)).reshape(heads_shape)
+    else:
+        qkv = _dense(h, p["attn"]["qkv"], dtype).reshape(batch, tokens, 3, heads, head_dim)
+        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]  # (B, T, H, Dh) each
     if explicit_logits:
         logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32)
         logits = logits * head_dim**-0.5  # (B, H, T, T), like PyTorch: (q @ k^T) * scale
-        probs = jax.nn.softmax(logits, axis=-1).astype(dtype)
-        attn = jnp.einsum("bhqk,bkhd->bqhd", probs, v)  # (B, T, H, Dh)
         out["attn_logits"] = logits
+        if layers.attention_implementation(dtype, attention_impl) == "cudnn":
+            # the fused kernel beats a softmax and a second einsum over (B, H, T, T)
+            attn = layers.dot_product_attention(q, k, v, implementation="cudnn")
+        else:
+            probs = jax.nn.softmax(logits, axis=-1).astype(dtype)
+            attn = jnp.einsum("bhqk,bkhd->bqhd", probs, v)  # (B, T, H, Dh)
     else:
         attn = layers.dot_product_attention(q, k, v, implementation=attention_impl)
-    attn = _dense(attn.reshape(batch, tokens, width), p["attn"]["out"], dtype)
+    attn = _dense(attn.reshape(batch, tokens, width), out_proj, dtype)
     residual = x.dtype
     x = x + (attn.astype(jnp.float32) * p["ls1"]).astype(residual)
-    h = _ffn(_layer_norm(x, p["norm2"], config.layer_norm_eps), p["mlp"], config.ffn, dtype)
+    h = _ffn(_layer_norm(x, p["norm2"], config.layer_norm_eps), p["mlp"], config.ffn, dtype, gelu_approximate)
     x = x + (h.astype(jnp.float32) * p["ls2"]).astype(residual)
     return x, out
 
@@ -235,6 +277,8 @@ class Dinov2(nn.Module):
     scan_layers: bool = False  # lax.scan over blocks (faster compile) instead of unrolled
     attention_impl: str | None = None  # None: cuDNN on NVIDIA GPUs for 16-bit compute, XLA otherwise
     residual_dtype: Any = jnp.float32  # bfloat16 halves the residual stream's memory traffic (less exact)
+    split_qkv: bool = False  # q, k, v from three matmuls, k/v biases folded (see _split_attention_params)
+    gelu_approximate: bool = False  # tanh GELU (fuses into the matmul on GPUs; DINOv2 was trained with erf)
 
     def _init_blocks(self, rng: jax.Array) -> dict:
         c = self.config
@@ -298,7 +342,14 @@ class Dinov2(nn.Module):
 
         wanted = sorted({i % (c.num_layers + 1) for i in hidden_layers})
         hidden = {0: x} if 0 in wanted else {}
-        run_block = functools.partial(block, config=c, dtype=self.dtype, attention_impl=self.attention_impl)
+        run_block = functools.partial(
+            block,
+            config=c,
+            dtype=self.dtype,
+            attention_impl=self.attention_impl,
+            split_qkv=self.split_qkv,
+            gelu_approximate=self.gelu_approximate,
+        )
         body_layers = c.num_layers - 1  # all but the last, which forms explicit logits
         if self.scan_layers and body_layers > 0:
             keep = any(0 < i <= body_layers for i in wanted)
@@ -361,6 +412,8 @@ class Dinov2Model:
         scan_layers: bool = False,
         attention_impl: str | None = None,
         residual_dtype: Any = jnp.float32,
+        split_qkv: bool = False,
+        gelu_approximate: bool = False,
     ):
         self.config = config
         self.dtype = jnp.dtype(dtype)
@@ -370,6 +423,8 @@ class Dinov2Model:
             scan_layers=scan_layers,
             attention_impl=attention_impl,
             residual_dtype=residual_dtype,
+            split_qkv=split_qkv,
+            gelu_approximate=gelu_approximate,
         )
         params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params)
         kernel_dtype = self.dtype if param_dtype is None else jnp.dtype(param_dtype)

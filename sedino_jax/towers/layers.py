@@ -4,6 +4,7 @@ bicubic resampling that matches PyTorch (position-embedding interpolation)."""
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -13,6 +14,13 @@ import numpy as np
 @functools.cache
 def _cudnn_available() -> bool:
     return any(d.platform == "gpu" for d in jax.devices())
+
+
+def attention_implementation(dtype: Any, implementation: str | None = None) -> str:
+    """The implementation `dot_product_attention` uses for inputs of `dtype` ("cudnn" or "xla")."""
+    if implementation is not None:
+        return implementation
+    return "cudnn" if (jnp.dtype(dtype) in (jnp.bfloat16, jnp.float16) and _cudnn_available()) else "xla"
 
 
 def dot_product_attention(
@@ -29,8 +37,7 @@ def dot_product_attention(
     is the single largest speed-up on H100/H200) and plain XLA elsewhere (CPU, TPU, float32, where XLA's
     result is the exact reference).
     """
-    if implementation is None:
-        implementation = "cudnn" if (q.dtype in (jnp.bfloat16, jnp.float16) and _cudnn_available()) else "xla"
+    implementation = attention_implementation(q.dtype, implementation)
     return jax.nn.dot_product_attention(q, k, v, is_causal=is_causal, implementation=implementation)
 
 

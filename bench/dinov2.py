@@ -38,14 +38,9 @@ VARIANTS = {
     "xla-attn": ("unrolled, XLA attn, bf16 params", dict(param_dtype=jnp.bfloat16, attention_impl="xla")),
     "fp32-params": ("unrolled, cuDNN, fp32 params", dict(param_dtype=jnp.float32)),
     "split-qkv": ("unrolled, cuDNN, split q/k/v matmuls", dict(param_dtype=jnp.bfloat16, split_qkv=True)),
-    "gelu-tanh": ("unrolled, cuDNN, tanh GELU", dict(param_dtype=jnp.bfloat16, gelu_approximate=True)),
     "split-bf16res": (
         "unrolled, cuDNN, split q/k/v, bf16 residual",
         dict(param_dtype=jnp.bfloat16, split_qkv=True, residual_dtype=jnp.bfloat16),
-    ),
-    "all": (
-        "unrolled, cuDNN, split q/k/v, bf16 residual, tanh GELU",
-        dict(param_dtype=jnp.bfloat16, split_qkv=True, residual_dtype=jnp.bfloat16, gelu_approximate=True),
     ),
 }
 

@@ -11,8 +11,8 @@ stage() { echo "== $(date -u +%T) $1"; }
 quiet() { grep -v "Failed to import"; }
 stage dinov2
 timeout "${T_DINOV2:-270}" python3 bench/dinov2.py --batches "${DINOV2_BATCHES:-1,64,256}" \
-  --variants "${DINOV2_VARIANTS:-unrolled,split-qkv,split-bf16res,gelu-tanh}" --profile /tmp/prof_dinov2 \
-  --hlo "$OUTDIR/hlo" 2>&1 | quiet | tee "$OUTDIR/dinov2.log"
+  --variants "${DINOV2_VARIANTS:-unrolled,split-bf16res}" --profile /tmp/prof_dinov2 \
+  2>&1 | quiet | tee "$OUTDIR/dinov2.log"
 stage env
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site wheels/*.whl 2>&1 | tail -2
 env_bench() { PYTHONPATH=.:/tmp/site timeout "$1" python3 bench/env.py --steps 10 --repeats 3 "${@:2}" 2>&1 | quiet; }

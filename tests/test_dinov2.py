@@ -18,7 +18,7 @@ import transformers
 from sedino_jax import load_dinov2
 from sedino_jax.cli import main as sedino_main
 from sedino_jax.errors import ConversionError, ImageError, SedinoError
-from sedino_jax.towers.dinov2 import Dinov2Model
+from sedino_jax.towers.dinov2 import Dinov2Model, gelu
 from sedino_jax.towers.preprocessing import preprocess
 from weights_conversion.dinov2 import convert
 from weights_conversion.dinov2_reference import FacebookDinoVisionTransformer
@@ -228,11 +228,28 @@ def test_vit_b_width_parity_bf16_and_hidden_states(photos, tmp_path_factory, tmp
     assert bf16.params["blocks"]["attn"]["qkv"]["kernel"].dtype == jnp.bfloat16
     assert bf16.params["blocks"]["norm1"]["scale"].dtype == jnp.float32  # LayerNorm params stay float32
     assert_parity(bf16, expected, images_224, TOL_BF16, "ViT-B width bf16")
+    # the throughput settings: q, k, v from three matmuls with the k and v biases folded away (exact in
+    # float32), then with a bfloat16 residual stream as well
+    split = load_dinov2(out_dir, split_qkv=True)
+    assert_parity(split, expected, images_224, TOL_FP32, "ViT-B width, split q/k/v, folded biases")
+    fast = load_dinov2(out_dir, dtype=jnp.bfloat16, split_qkv=True, residual_dtype=jnp.bfloat16)
+    assert_parity(fast, expected, images_224, TOL_BF16, "ViT-B width, bf16 residual, split q/k/v")
     scanned = load_dinov2(out_dir, scan_layers=True)
     assert_parity(scanned, expected, images_224, TOL_FP32, "ViT-B width, scan over blocks")
     with jax.default_matmul_precision("highest"):
         hidden = scanned(images_224, hidden_layers=(1,)).hidden_states
     assert list(hidden) == [1] and rel_err(hidden[1], expected["hidden_states"][1]) <= TOL_FP32
+
+
+def test_gelu_is_pytorchs_exact_gelu():
+    """The one-pass erf form equals torch's exact GELU in float32 to 1e-6 (float32 rounding at the scale of
+    the activations); for x < -3.8 XLA's float32 erf is -1, so GELU gives 0 where torch gives ~1e-7."""
+    x = np.concatenate([np.linspace(-12, 12, 20001), np.random.default_rng(0).normal(size=5000) * 3])
+    x = x.astype(np.float32)
+    expected = torch.nn.functional.gelu(torch.from_numpy(x)).numpy()
+    np.testing.assert_allclose(np.asarray(gelu(jnp.asarray(x))), expected, rtol=2e-6, atol=1e-6)
+    bf16 = gelu(jnp.asarray(x, jnp.bfloat16))
+    assert bf16.dtype == jnp.bfloat16
 
 
 # ------------------------------------------------------------------------------------------- facebookresearch

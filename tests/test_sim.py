@@ -10,6 +10,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from sedino_jax.errors import SedinoError
 from sedino_jax.sim import render, rollout, scene, tasks
 from sedino_jax.sim.env import EnvConfig, State, TabletopEnv
 
@@ -205,6 +206,63 @@ def test_ray_cast_images_match_cpu_mj_ray(env, batch, camera):
     if miss.any():
         np.testing.assert_allclose(rgb[miss], np.tile(render.SKY * 255, (miss.sum(), 1)), atol=1.0)
     assert rgb[~miss].std() > 5  # shaded, coloured geometry
+
+
+PRIMITIVES = {
+    "plane": (mujoco.mjtGeom.mjGEOM_PLANE, [(0.3, 0.4, 0.1), (0.0, 0.0, 0.1)]),
+    "sphere": (mujoco.mjtGeom.mjGEOM_SPHERE, [(0.2, 0.0, 0.0)]),
+    "capsule": (mujoco.mjtGeom.mjGEOM_CAPSULE, [(0.1, 0.25, 0.0)]),
+    "ellipsoid": (mujoco.mjtGeom.mjGEOM_ELLIPSOID, [(0.3, 0.15, 0.08)]),
+    "box": (mujoco.mjtGeom.mjGEOM_BOX, [(0.2, 0.05, 0.12), (0.02, 0.3, 0.3)]),
+}
+
+
+@pytest.mark.parametrize("name", list(PRIMITIVES))
+def test_ray_primitive_tests_match_mju_ray_geom(name):
+    """The fused caster's closed-form tests against MuJoCo's own, on rays from outside and inside each
+    primitive, in random poses: the same hits and misses, the same distances."""
+    geom_type, sizes = PRIMITIVES[name]
+    rng = np.random.default_rng(int(geom_type))
+    for size in sizes:
+        size = np.asarray(size)
+        quat = rng.normal(size=4)
+        mat = np.zeros(9)
+        mujoco.mju_quat2Mat(mat, quat / np.linalg.norm(quat))
+        pos = rng.normal(size=3) * 0.1
+        n = 400
+        pnt = pos + rng.normal(size=(n, 3)) * 0.4  # some start inside
+        target = pos + rng.normal(size=(n, 3)) * 0.15  # most rays pass near the geom
+        vec = target - pnt
+        vec /= np.linalg.norm(vec, axis=-1, keepdims=True)
+        vec[: n // 4] = rng.normal(size=(n // 4, 3))  # and some go anywhere, not unit length
+        expected = np.array(
+            [mujoco.mju_rayGeom(pos, mat, size, pnt[i], vec[i], geom_type) for i in range(n)]
+        )
+        rot = mat.reshape(3, 3)
+        got = np.asarray(render.ray_geom(int(geom_type), size, (pnt - pos) @ rot, vec @ rot))  # geom frame
+        got = np.where(np.isinf(got), -1.0, got)
+        hit = expected >= 0
+        assert 0.1 < hit.mean() < 0.95, hit.mean()  # both outcomes are exercised
+        same = (got >= 0) == hit
+        assert same.mean() >= 0.995, (name, size, np.flatnonzero(~same))
+        both = same & hit
+        np.testing.assert_allclose(got[both], expected[both], rtol=1e-4, atol=1e-5)
+
+
+def test_fused_ray_caster_equals_mjx_ray(env, batch):
+    """The default caster and the `mjx.ray` reference give the same images of the same worlds."""
+    cam = env.mj_model.camera("agentview").id
+    draw = {
+        caster: jax.jit(jax.vmap(lambda d, c, caster=caster: render.render(env, d, cam, (20, 24), c, caster)))
+        for caster in render.RAY_CASTERS
+    }
+    images = {caster: fn(batch.data, batch.info["geom_rgb"]) for caster, fn in draw.items()}
+    fused, reference = jax.device_get(images["fused"]), jax.device_get(images["mjx"])
+    assert (fused["segmentation"] == reference["segmentation"]).mean() >= 0.999
+    same = fused["segmentation"] == reference["segmentation"]
+    np.testing.assert_allclose(fused["depth"][same], reference["depth"][same], atol=1e-4)
+    with pytest.raises(SedinoError, match="unknown ray caster 'warp'"):
+        TabletopEnv(EnvConfig(camera="agentview", ray_caster="warp"))
 
 
 @pytest.mark.slow

@@ -136,6 +136,18 @@ def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
+def ray_geom(geom_type: int, size: jax.Array, pnt: jax.Array, vec: jax.Array) -> jax.Array:
+    """Distance along `vec` (..., 3) from `pnt` (..., 3) to a primitive of `size` (3,) at the origin of its
+    own frame (inf for a miss): the test the fused caster runs per (pixel, geom), as `mju_rayGeom`."""
+    if geom_type not in _HIT:
+        raise SedinoError(f"no ray test for geom type {geom_type}; expected one of {sorted(_HIT)}")
+    size = jnp.asarray(size, jnp.float32)
+    pnt, vec = jnp.asarray(pnt, jnp.float32), jnp.asarray(vec, jnp.float32)
+    return _HIT[geom_type](
+        [size[i] for i in range(3)], [pnt[..., i] for i in range(3)], [vec[..., i] for i in range(3)]
+    )
+
+
 def cast_rays(
     mj_model, data, origin: jax.Array, cam_mat: jax.Array, dirs_cam: np.ndarray
 ) -> tuple[jax.Array, jax.Array]:

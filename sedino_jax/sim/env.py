@@ -94,10 +94,7 @@ class TabletopEnv:
             raise SedinoError(
                 f"unknown camera {config.camera!r}; expected one of {', '.join(CAMERAS)} or none"
             )
-        if config.ray_caster not in render.RAY_CASTERS:
-            raise SedinoError(
-                f"unknown ray caster {config.ray_caster!r}; expected one of {', '.join(render.RAY_CASTERS)}"
-            )
+        render.check_ray_caster(config.ray_caster)
         h, w = config.image_size
         if not (1 <= h <= 224 and 1 <= w <= 224):
             raise SedinoError(f"image size {h}x{w} out of range; expected 1..224 per side")

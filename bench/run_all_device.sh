@@ -12,7 +12,7 @@ export PYTHONUNBUFFERED=1 PYTHONPATH=. JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 stage() { echo "== $(date -u +%T) $1"; }
 stage dinov2
-timeout "${T_DINOV2:-160}" python3 bench/dinov2.py 2>&1 | grep -v "Failed to import" | tee "$OUTDIR/dinov2.log"
+timeout "${T_DINOV2:-220}" python3 bench/dinov2.py --variants unrolled,split-bf16res 2>&1 | grep -v "Failed to import" | tee "$OUTDIR/dinov2.log"
 stage clip
 timeout "${T_CLIP:-100}" python3 bench/clip.py --repeats 15 --jax-variants bf16 --skip-highest 2>&1 | tee "$OUTDIR/clip.log"
 stage sedino

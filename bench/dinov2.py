@@ -2,7 +2,7 @@
 
     PYTHONUNBUFFERED=1 PYTHONPATH=. python3 bench/dinov2.py            # GPU: batch 1, 64, 256 at 224, bf16
     PYTHONPATH=. python bench/dinov2.py --smoke                         # CPU: tiny sizes, checks the script
-    PYTHONPATH=. python3 bench/dinov2.py --batches 256 --variants unrolled,bf16-residual   # what to try next
+    PYTHONPATH=. python3 bench/dinov2.py --batches 256 --variants unrolled,split-bf16res --profile /tmp/p
 
 Random weights (perturbed so no block is near identity). PyTorch: eager (no torch.compile), the default
 attention (SDPA), bf16 autocast. JAX: bf16 compute, float32 LayerNorm/softmax, variants below. Each figure:
@@ -66,7 +66,7 @@ def main() -> None:
     )
     parser.add_argument("--batches", default=None, help="comma-separated batch sizes (default 1,64,256)")
     parser.add_argument(
-        "--all-variants", action="store_true", help="also bf16 residual, XLA attention, fp32 params"
+        "--all-variants", action="store_true", help="every variant in VARIANTS (default: the first two)"
     )
     parser.add_argument(
         "--variants", default=None, help=f"comma list of {', '.join(VARIANTS)} (default: the first two)"
@@ -122,6 +122,7 @@ def main() -> None:
     # -- throughput
     rows = []
     autocast = torch.autocast(device_type=device, dtype=torch.bfloat16)
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False  # a float32 reference
     for batch in batches:
         reps = repeats(batch, 10) if gpu else 3
         pixels = torch.randn(batch, 3, size, size, device=device)
@@ -137,7 +138,6 @@ def main() -> None:
         print(f"batch {batch:4d}  {rows[-1][1]:38s} {t * 1e3:8.2f} ms {batch / t:9.0f} img/s")
         x_host = rng.normal(size=(batch, size, size, 3)).astype(np.float32)
         x = jax.device_put(jnp.asarray(x_host))
-        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
         with torch.no_grad():
             ref_b = model(pixel_values=torch.from_numpy(x_host.transpose(0, 3, 1, 2).copy()).to(device))
         ref_b = ref_b.last_hidden_state.float().cpu().numpy()  # (B, T, D) float32 reference

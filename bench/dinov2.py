@@ -42,6 +42,11 @@ VARIANTS = {
         "unrolled, cuDNN, split q/k/v, bf16 residual",
         dict(param_dtype=jnp.bfloat16, split_qkv=True, residual_dtype=jnp.bfloat16),
     ),
+    "xla-mlp": ("unrolled, cuDNN, XLA fc1+GELU", dict(param_dtype=jnp.bfloat16, mlp_impl="xla")),
+    "split-bf16res-xla-mlp": (
+        "unrolled, cuDNN, split q/k/v, bf16 residual, XLA fc1+GELU",
+        dict(param_dtype=jnp.bfloat16, split_qkv=True, residual_dtype=jnp.bfloat16, mlp_impl="xla"),
+    ),
 }
 
 
@@ -118,6 +123,7 @@ def main() -> None:
     if not gpu:
         for kwargs in variants.values():
             kwargs.pop("attention_impl", None)
+            kwargs.pop("mlp_impl", None)
     models = {name: Dinov2Model(config, params, dtype=jnp.bfloat16, **kw) for name, kw in variants.items()}
     # -- throughput
     rows = []

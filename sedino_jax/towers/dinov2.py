@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sedino_jax.errors import ImageError, SedinoError
-from sedino_jax.towers import layers
+from sedino_jax.towers import kernels, layers
 
 # width, depth, heads; head_dim is 64 in every released DINOv2
 VARIANTS = {"S": (384, 12, 6), "B": (768, 12, 12), "L": (1024, 24, 16), "g": (1536, 40, 24)}
@@ -177,11 +177,18 @@ def gelu(x: jax.Array) -> jax.Array:
     return (0.5 * y * (1.0 + jax.lax.erf(y * np.float32(1 / np.sqrt(2))))).astype(x.dtype)
 
 
-def _ffn(x: jax.Array, p: dict, ffn: str, dtype: Any) -> jax.Array:
+def _ffn(x: jax.Array, p: dict, ffn: str, dtype: Any, mlp_impl: str | None = None) -> jax.Array:
     if ffn == "swiglu":
         gate, up = jnp.split(_dense(x, p["w12"], dtype), 2, axis=-1)  # (B, T, F) each; the gate comes first
         return _dense(jax.nn.silu(gate) * up, p["w3"], dtype)
-    return _dense(gelu(_dense(x, p["fc1"], dtype)), p["fc2"], dtype)  # (B, T, F) hidden
+    fc1 = p["fc1"]
+    if kernels.mlp_implementation(dtype, mlp_impl) == "pallas" and kernels.dense_gelu_supported(
+        *fc1["kernel"].shape
+    ):
+        hidden = kernels.dense_gelu(x.astype(dtype), fc1["kernel"], fc1["bias"])  # (B, T, F), one pass
+    else:
+        hidden = gelu(_dense(x, fc1, dtype))  # (B, T, F)
+    return _dense(hidden, p["fc2"], dtype)
 
 
 def _split_attention_params(p: dict) -> tuple[dict, jax.Array, jax.Array, dict]:
@@ -209,6 +216,7 @@ def block(
     explicit_logits: bool = False,
     attention_impl: str | None = None,
     split_qkv: bool = False,
+    mlp_impl: str | None = None,
 ) -> tuple[jax.Array, dict]:
     """One pre-norm ViT block with LayerScale. x (B, T, D) -> (x, {"attn_logits": (B, H, T, T)}).
 
@@ -243,7 +251,7 @@ def block(
     attn = _dense(attn.reshape(batch, tokens, width), out_proj, dtype)
     residual = x.dtype
     x = x + (attn.astype(jnp.float32) * p["ls1"]).astype(residual)
-    h = _ffn(_layer_norm(x, p["norm2"], config.layer_norm_eps), p["mlp"], config.ffn, dtype)
+    h = _ffn(_layer_norm(x, p["norm2"], config.layer_norm_eps), p["mlp"], config.ffn, dtype, mlp_impl)
     x = x + (h.astype(jnp.float32) * p["ls2"]).astype(residual)
     return x, out
 
@@ -276,6 +284,7 @@ class Dinov2(nn.Module):
     attention_impl: str | None = None  # None: cuDNN on NVIDIA GPUs for 16-bit compute, XLA otherwise
     residual_dtype: Any = jnp.float32  # bfloat16 halves the residual stream's memory traffic (less exact)
     split_qkv: bool = False  # q, k, v from three matmuls, k/v biases folded (see _split_attention_params)
+    mlp_impl: str | None = None  # None: the fused Pallas fc1+GELU on NVIDIA GPUs for 16-bit compute, else XLA
 
     def _init_blocks(self, rng: jax.Array) -> dict:
         c = self.config
@@ -345,6 +354,7 @@ class Dinov2(nn.Module):
             dtype=self.dtype,
             attention_impl=self.attention_impl,
             split_qkv=self.split_qkv,
+            mlp_impl=self.mlp_impl,
         )
         body_layers = c.num_layers - 1  # all but the last, which forms explicit logits
         if self.scan_layers and body_layers > 0:
@@ -409,6 +419,7 @@ class Dinov2Model:
         attention_impl: str | None = None,
         residual_dtype: Any = jnp.float32,
         split_qkv: bool = False,
+        mlp_impl: str | None = None,
     ):
         self.config = config
         self.dtype = jnp.dtype(dtype)
@@ -419,6 +430,7 @@ class Dinov2Model:
             attention_impl=attention_impl,
             residual_dtype=residual_dtype,
             split_qkv=split_qkv,
+            mlp_impl=mlp_impl,
         )
         params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params)
         kernel_dtype = self.dtype if param_dtype is None else jnp.dtype(param_dtype)
@@ -462,7 +474,7 @@ def load_dinov2(path_or_source: Any, *, dtype: Any = jnp.float32, **kwargs) -> D
     (a Hugging Face directory, a facebookresearch `.pth`, a Hub id), converted in memory.
 
     kwargs: `param_dtype` (matmul weights; default: `dtype`), `scan_layers`, `attention_impl`,
-    `residual_dtype` (see `Dinov2`).
+    `residual_dtype`, `split_qkv`, `mlp_impl` (see `Dinov2`).
     """
     from sedino_jax.checkpoint import is_checkpoint, load_checkpoint
 

@@ -1,0 +1,78 @@
+"""The fused Pallas kernels against what XLA makes of the same step, on one GPU, same run.
+
+    PYTHONUNBUFFERED=1 PYTHONPATH=. python3 bench/pallas_kernels.py                 # ViT-B/14 fc1 at batch 256
+    PYTHONPATH=. python3 bench/pallas_kernels.py --rows 65792 --k 768 --n 3072 --tiles 128x256x64w8s3,128x128x64w4s4
+
+dense_gelu: gelu(x @ W + b) for x (rows, K) bf16. XLA: the GEMM (cuBLAS) and a fusion for bias + GELU.
+Figures: median ms over repeats (each call blocks), TFLOP/s of the matmul, and the max error against a
+float32 XLA reference on the same inputs, relative to its largest value.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from benchutil import median_seconds, rel_err
+
+from sedino_jax.towers import kernels
+from sedino_jax.towers.dinov2 import gelu
+
+DEFAULT_TILES = "128x256x64w8s3,128x256x64w8s4,128x128x64w4s4,128x128x64w8s3,256x128x64w8s3,64x256x64w4s4"
+
+
+def parse_tiles(text: str) -> kernels.GemmTiles:
+    match = re.fullmatch(r"(\d+)x(\d+)x(\d+)w(\d+)s(\d+)", text)
+    if not match:
+        raise SystemExit(f"--tiles entries look like 128x256x64w8s3 (m x n x k, warps, stages); got {text!r}")
+    m, n, k, w, s = map(int, match.groups())
+    return kernels.GemmTiles(block_m=m, block_n=n, block_k=k, num_warps=w, num_stages=s)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--rows", type=int, default=256 * 257, help="M: batch x tokens (256 x 257)")
+    parser.add_argument("--k", type=int, default=768)
+    parser.add_argument("--n", type=int, default=3072)
+    parser.add_argument("--tiles", default=DEFAULT_TILES, help="comma list of MxNxKwWARPSsSTAGES")
+    parser.add_argument("--repeats", type=int, default=20)
+    args = parser.parse_args()
+    print(
+        f"jax {jax.__version__} {jax.devices()[0].device_kind}; "
+        f"x ({args.rows}, {args.k}) @ ({args.k}, {args.n})"
+    )
+
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(args.rows, args.k)), jnp.bfloat16)
+    w = jnp.asarray(rng.normal(size=(args.k, args.n)) / np.sqrt(args.k), jnp.bfloat16)
+    b = jnp.asarray(rng.normal(size=(args.n,)) * 0.1, jnp.float32)
+    flops = 2 * args.rows * args.k * args.n
+    with jax.default_matmul_precision("highest"):
+        ref = jax.jit(lambda x, w, b: gelu(x.astype(jnp.float32) @ w.astype(jnp.float32) + b))(x, w, b)
+        ref = np.asarray(ref)
+
+    candidates = {
+        "XLA dot only (no bias, no GELU)": jax.jit(lambda x, w, b: jnp.dot(x, w)),
+        "XLA dot + bias + GELU": jax.jit(lambda x, w, b: gelu(jnp.dot(x, w) + b.astype(jnp.bfloat16))),
+    }
+    for text in args.tiles.split(","):
+        tiles = parse_tiles(text)
+        candidates[f"Pallas dense_gelu {text}"] = jax.jit(
+            lambda x, w, b, tiles=tiles: kernels.dense_gelu(x, w, b, tiles=tiles)
+        )
+    for name, fn in candidates.items():
+        try:
+            out = jax.block_until_ready(fn(x, w, b))
+        except Exception as e:  # a tile config that does not fit shared memory is a result, not a crash
+            print(f"{name:44s} failed: {type(e).__name__}: {str(e).splitlines()[0][:160]}")
+            continue
+        t = median_seconds(lambda fn=fn: jax.block_until_ready(fn(x, w, b)), args.repeats, warmup=3)
+        err = "" if "only" in name else f"  err vs fp32 {rel_err(out, ref):.1e}"
+        print(f"{name:44s} {t * 1e3:7.3f} ms {flops / t / 1e12:6.0f} TFLOP/s{err}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,60 @@
+"""The fused Pallas kernels against PyTorch, run through Pallas' interpreter on the CPU (the same program
+the GPU compiles; its speed is measured by bench/pallas_kernels.py)."""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import torch
+
+from sedino_jax.errors import SedinoError
+from sedino_jax.towers import kernels
+
+
+def test_gelu_from_erfc_matches_torch_and_the_float64_truth():
+    x = np.concatenate([np.linspace(-12, 12, 20001), np.random.default_rng(0).normal(size=5000) * 3])
+    x = x.astype(np.float32)
+    got = np.asarray(kernels.gelu_erfc(jnp.asarray(x)), np.float64)
+    # float64 truth through erfc, which keeps its precision in the far negative tail where 1 + erf cancels
+    truth = np.array([v * 0.5 * math.erfc(-v / math.sqrt(2)) for v in x.astype(np.float64)])
+    np.testing.assert_allclose(got, truth, rtol=2e-6, atol=5e-7)
+    expected = torch.nn.functional.gelu(torch.from_numpy(x)).numpy()
+    np.testing.assert_allclose(got, expected, rtol=2e-6, atol=1.5e-6)  # float32 rounding at |x| <= 12
+
+
+@pytest.mark.parametrize("rows", [256, 300, 7])  # whole row blocks, an overhanging last block, one block
+def test_dense_gelu_equals_torch(rows):
+    rng = np.random.default_rng(rows)
+    x = rng.normal(size=(rows, 128)).astype(np.float32)
+    w = (rng.normal(size=(128, 512)) / np.sqrt(128)).astype(np.float32)
+    b = (0.3 * rng.normal(size=512)).astype(np.float32)
+    expected = torch.nn.functional.gelu(
+        torch.from_numpy(x).double() @ torch.from_numpy(w).double() + torch.from_numpy(b).double()
+    ).numpy()
+    tiles = kernels.GemmTiles(block_m=128, block_n=256, block_k=64)
+    got = kernels.dense_gelu(jnp.asarray(x), jnp.asarray(w), jnp.asarray(b), tiles=tiles, interpret=True)
+    assert got.shape == (rows, 512) and got.dtype == jnp.float32
+    assert np.abs(np.asarray(got) - expected).max() / np.abs(expected).max() <= 1e-5
+
+    lead = kernels.dense_gelu(
+        jnp.asarray(x).reshape(1, rows, 128), jnp.asarray(w), jnp.asarray(b), tiles=tiles
+    )
+    np.testing.assert_array_equal(np.asarray(lead)[0], np.asarray(got))  # leading axes are flattened
+    bf16 = kernels.dense_gelu(jnp.asarray(x, jnp.bfloat16), jnp.asarray(w), jnp.asarray(b), tiles=tiles)
+    assert bf16.dtype == jnp.bfloat16
+    assert np.abs(np.asarray(bf16, np.float64) - expected).max() / np.abs(expected).max() <= 2e-2
+
+
+def test_dense_gelu_bad_shapes_and_names():
+    x, w, b = jnp.zeros((4, 128)), jnp.zeros((128, 512)), jnp.zeros((512,))
+    with pytest.raises(SedinoError, match=r"kernel \(K, N\).*x \(4, 64\), kernel \(128, 512\)"):
+        kernels.dense_gelu(jnp.zeros((4, 64)), w, b)
+    with pytest.raises(SedinoError, match="N a multiple of 256; got K=128, N=384"):
+        kernels.dense_gelu(x, jnp.zeros((128, 384)), jnp.zeros((384,)))
+    assert not kernels.dense_gelu_supported(100, 512) and kernels.dense_gelu_supported(128, 512)
+    with pytest.raises(SedinoError, match="mlp_impl must be 'pallas' or 'xla', got 'triton'"):
+        kernels.mlp_implementation(jnp.bfloat16, "triton")
+    assert kernels.mlp_implementation(jnp.float32) == "xla"  # float32 keeps XLA's exact reference path

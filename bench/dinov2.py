@@ -42,10 +42,23 @@ VARIANTS = {
         "unrolled, cuDNN, split q/k/v, bf16 residual",
         dict(param_dtype=jnp.bfloat16, split_qkv=True, residual_dtype=jnp.bfloat16),
     ),
-    "xla-mlp": ("unrolled, cuDNN, XLA fc1+GELU", dict(param_dtype=jnp.bfloat16, mlp_impl="xla")),
-    "split-bf16res-xla-mlp": (
-        "unrolled, cuDNN, split q/k/v, bf16 residual, XLA fc1+GELU",
-        dict(param_dtype=jnp.bfloat16, split_qkv=True, residual_dtype=jnp.bfloat16, mlp_impl="xla"),
+    "xla-fusions": (
+        "unrolled, cuDNN, XLA fc1+GELU and LayerNorm",
+        dict(param_dtype=jnp.bfloat16, mlp_impl="xla", norm_impl="xla"),
+    ),
+    "xla-norm": (
+        "unrolled, cuDNN, Pallas fc1+GELU, XLA LayerNorm",
+        dict(param_dtype=jnp.bfloat16, norm_impl="xla"),
+    ),
+    "split-bf16res-xla-fusions": (
+        "unrolled, cuDNN, split q/k/v, bf16 residual, XLA fc1+GELU and LayerNorm",
+        dict(
+            param_dtype=jnp.bfloat16,
+            split_qkv=True,
+            residual_dtype=jnp.bfloat16,
+            mlp_impl="xla",
+            norm_impl="xla",
+        ),
     ),
 }
 
@@ -124,6 +137,7 @@ def main() -> None:
         for kwargs in variants.values():
             kwargs.pop("attention_impl", None)
             kwargs.pop("mlp_impl", None)
+            kwargs.pop("norm_impl", None)
     models = {name: Dinov2Model(config, params, dtype=jnp.bfloat16, **kw) for name, kw in variants.items()}
     # -- throughput
     rows = []

@@ -1,7 +1,7 @@
 """The fused Pallas kernels against what XLA makes of the same step, on one GPU, same run.
 
-    PYTHONUNBUFFERED=1 PYTHONPATH=. python3 bench/pallas_kernels.py                 # ViT-B/14 fc1 at batch 256
-    PYTHONPATH=. python3 bench/pallas_kernels.py --rows 65792 --k 768 --n 3072 --tiles 128x256x64w8s3,128x128x64w4s4
+    PYTHONUNBUFFERED=1 PYTHONPATH=. python3 bench/pallas_kernels.py      # ViT-B/14 shapes at batch 256
+    PYTHONPATH=. python3 bench/pallas_kernels.py --rows 65792 --k 768 --n 3072 --tiles 128x256x64w8s3
 
 dense_gelu: gelu(x @ W + b) for x (rows, K) bf16. XLA: the GEMM (cuBLAS) and a fusion for bias + GELU.
 Figures: median ms over repeats (each call blocks), TFLOP/s of the matmul, and the max error against a
@@ -19,7 +19,7 @@ import numpy as np
 from benchutil import median_seconds, rel_err
 
 from sedino_jax.towers import kernels
-from sedino_jax.towers.dinov2 import gelu
+from sedino_jax.towers.dinov2 import _layer_norm, gelu
 
 DEFAULT_TILES = "128x256x64w8s3,128x256x64w8s4,128x128x64w4s4,128x128x64w8s3,256x128x64w8s3,64x256x64w4s4"
 
@@ -72,6 +72,43 @@ def main() -> None:
         t = median_seconds(lambda fn=fn: jax.block_until_ready(fn(x, w, b)), args.repeats, warmup=3)
         err = "" if "only" in name else f"  err vs fp32 {rel_err(out, ref):.1e}"
         print(f"{name:44s} {t * 1e3:7.3f} ms {flops / t / 1e12:6.0f} TFLOP/s{err}")
+
+    # residual add + LayerScale + LayerNorm over (rows, D): what XLA fuses vs the Pallas kernel
+    d = args.k
+    branch = jnp.asarray(rng.normal(size=(args.rows, d)), jnp.bfloat16)
+    gamma = jnp.asarray(1 + 0.3 * rng.normal(size=d), jnp.float32)
+    norm = {"scale": jnp.asarray(1 + 0.2 * rng.normal(size=d), jnp.float32), "bias": jnp.zeros(d)}
+    for residual in (jnp.float32, jnp.bfloat16):
+        x_res = jnp.asarray(rng.normal(size=(args.rows, d)), residual)
+        moved = (2 * x_res.dtype.itemsize + 2 * 2) * args.rows * d  # x, branch in; x, h out
+
+        def xla(x, br, g, norm):
+            x = x + (br.astype(jnp.float32) * g).astype(x.dtype)
+            return x, _layer_norm(x, norm, 1e-6).astype(jnp.bfloat16)
+
+        runs = {f"XLA residual + LayerNorm ({jnp.dtype(residual).name} x)": jax.jit(xla)}
+        for rows_per in (4, 8, 16):
+            runs[f"Pallas residual_layer_norm, {rows_per} rows"] = jax.jit(
+                lambda x, br, g, norm, r=rows_per: kernels.residual_layer_norm(
+                    x, br, g, norm, eps=1e-6, out_dtype=jnp.bfloat16, block_rows=r
+                )
+            )
+        ref_x, ref_h = runs[next(iter(runs))](x_res, branch, gamma, norm)
+        for name, fn in runs.items():
+            try:
+                got_x, got_h = jax.block_until_ready(fn(x_res, branch, gamma, norm))
+            except Exception as e:
+                print(f"{name:44s} failed: {type(e).__name__}: {str(e).splitlines()[0][:160]}")
+                continue
+            t = median_seconds(
+                lambda fn=fn, x=x_res: jax.block_until_ready(fn(x, branch, gamma, norm)),
+                args.repeats,
+                warmup=3,
+            )
+            print(
+                f"{name:44s} {t * 1e3:7.3f} ms {moved / t / 1e12:5.2f} TB/s  "
+                f"x err {rel_err(got_x, ref_x):.1e}, LN err {rel_err(got_h, ref_h):.1e}"
+            )
 
 
 if __name__ == "__main__":

@@ -207,26 +207,43 @@ def _split_attention_params(p: dict) -> tuple[dict, jax.Array, jax.Array, dict]:
     return {"kernel": w_q, "bias": b_q}, w_k, w_v, {"kernel": out["kernel"], "bias": out_bias}
 
 
+def _add_and_norm(
+    x: jax.Array, branch: jax.Array, gamma: jax.Array, norm: dict, *, eps: float, dtype: Any, fused: bool
+) -> tuple[jax.Array, jax.Array]:
+    """(x + γ·branch in x's dtype, its LayerNorm in `dtype`), the latter being the next matmul's input."""
+    if fused:
+        return kernels.residual_layer_norm(x, branch, gamma, norm, eps=eps, out_dtype=dtype)
+    x = x + (branch.astype(jnp.float32) * gamma).astype(x.dtype)
+    return x, _layer_norm(x, norm, eps).astype(dtype)
+
+
 def block(
     p: dict,
     x: jax.Array,
+    h: jax.Array,
     *,
     config: Dinov2Config,
     dtype: Any,
+    next_norm: dict | None = None,
     explicit_logits: bool = False,
     attention_impl: str | None = None,
     split_qkv: bool = False,
     mlp_impl: str | None = None,
-) -> tuple[jax.Array, dict]:
-    """One pre-norm ViT block with LayerScale. x (B, T, D) -> (x, {"attn_logits": (B, H, T, T)}).
+    norm_impl: str | None = None,
+) -> tuple[jax.Array, jax.Array | None, dict]:
+    """One pre-norm ViT block with LayerScale: (x, h = norm1(x)) -> (x, next_norm(x), out), out holding
+    {"attn_logits": (B, H, T, T)} when `explicit_logits`. x (B, T, D); h in `dtype`; None without next_norm.
 
-    The matmuls run in `dtype`; the residual stream keeps x's dtype (float32 by default, as under PyTorch
-    autocast, where LayerScale's float32 gamma promotes each branch back to float32).
+    Each LayerNorm is formed with the residual add before it (fused into one pass by `norm_impl`="pallas"),
+    so a block hands the next one its normalised input. The matmuls run in `dtype`; the residual stream
+    keeps x's dtype (float32 by default, as under PyTorch autocast, where LayerScale's float32 gamma
+    promotes each branch back to float32).
     """
     batch, tokens, width = x.shape
     heads, head_dim = config.num_heads, config.head_dim
     heads_shape = (batch, tokens, heads, head_dim)
-    h = _layer_norm(x, p["norm1"], config.layer_norm_eps)
+    eps = config.layer_norm_eps
+    fused_norm = kernels.norm_implementation(dtype, norm_impl) == "pallas" and width % 64 == 0
     out, out_proj = {}, p["attn"]["out"]
     if split_qkv and not explicit_logits:
         q_proj, w_k, w_v, out_proj = _split_attention_params(p["attn"])
@@ -248,12 +265,13 @@ def block(
             attn = jnp.einsum("bhqk,bkhd->bqhd", probs, v)  # (B, T, H, Dh)
     else:
         attn = layers.dot_product_attention(q, k, v, implementation=attention_impl)
-    attn = _dense(attn.reshape(batch, tokens, width), out_proj, dtype)
-    residual = x.dtype
-    x = x + (attn.astype(jnp.float32) * p["ls1"]).astype(residual)
-    h = _ffn(_layer_norm(x, p["norm2"], config.layer_norm_eps), p["mlp"], config.ffn, dtype, mlp_impl)
-    x = x + (h.astype(jnp.float32) * p["ls2"]).astype(residual)
-    return x, out
+    attn = _dense(attn.reshape(batch, tokens, width), out_proj, dtype)  # (B, T, D)
+    x, h = _add_and_norm(x, attn, p["ls1"], p["norm2"], eps=eps, dtype=dtype, fused=fused_norm)
+    mlp = _ffn(h, p["mlp"], config.ffn, dtype, mlp_impl)  # (B, T, D)
+    if next_norm is None:
+        return x + (mlp.astype(jnp.float32) * p["ls2"]).astype(x.dtype), None, out
+    x, h = _add_and_norm(x, mlp, p["ls2"], next_norm, eps=eps, dtype=dtype, fused=fused_norm)
+    return x, h, out
 
 
 def interpolated_pos_embed(pos_embed: jax.Array, config: Dinov2Config, grid_hw: tuple[int, int]) -> jax.Array:
@@ -285,6 +303,7 @@ class Dinov2(nn.Module):
     residual_dtype: Any = jnp.float32  # bfloat16 halves the residual stream's memory traffic (less exact)
     split_qkv: bool = False  # q, k, v from three matmuls, k/v biases folded (see _split_attention_params)
     mlp_impl: str | None = None  # None: the fused Pallas fc1+GELU on NVIDIA GPUs for 16-bit compute, else XLA
+    norm_impl: str | None = None  # None: Pallas residual add + LayerNorm there too (kernels.py), else XLA
 
     def _init_blocks(self, rng: jax.Array) -> dict:
         c = self.config
@@ -355,23 +374,31 @@ class Dinov2(nn.Module):
             attention_impl=self.attention_impl,
             split_qkv=self.split_qkv,
             mlp_impl=self.mlp_impl,
+            norm_impl=self.norm_impl,
         )
+        h = _layer_norm(x, _take_layer(blocks["norm1"], 0), c.layer_norm_eps).astype(self.dtype)  # (B, T, D)
         body_layers = c.num_layers - 1  # all but the last, which forms explicit logits
         if self.scan_layers and body_layers > 0:
             keep = any(0 < i <= body_layers for i in wanted)
 
-            def step(x, i):
-                x, _ = run_block(_take_layer(blocks, i), x)
-                return x, (x if keep else None)
+            def step(carry, i):
+                x, h = run_block(
+                    _take_layer(blocks, i), *carry, next_norm=_take_layer(blocks["norm1"], i + 1)
+                )[:2]
+                return (x, h), (x if keep else None)
 
-            x, per_layer = jax.lax.scan(step, x, jnp.arange(body_layers))  # per_layer (L-1, B, T, D)
+            (x, h), per_layer = jax.lax.scan(
+                step, (x, h), jnp.arange(body_layers)
+            )  # per_layer (L-1, B, T, D)
             hidden.update({i: per_layer[i - 1] for i in wanted if 0 < i <= body_layers})
         else:
             for i in range(body_layers):
-                x, _ = run_block(_take_layer(blocks, i), x)
+                x, h, _ = run_block(
+                    _take_layer(blocks, i), x, h, next_norm=_take_layer(blocks["norm1"], i + 1)
+                )
                 if i + 1 in wanted:
                     hidden[i + 1] = x
-        x, out = run_block(_take_layer(blocks, c.num_layers - 1), x, explicit_logits=True)
+        x, _, out = run_block(_take_layer(blocks, c.num_layers - 1), x, h, explicit_logits=True)
         if c.num_layers in wanted:
             hidden[c.num_layers] = x
 
@@ -420,6 +447,7 @@ class Dinov2Model:
         residual_dtype: Any = jnp.float32,
         split_qkv: bool = False,
         mlp_impl: str | None = None,
+        norm_impl: str | None = None,
     ):
         self.config = config
         self.dtype = jnp.dtype(dtype)
@@ -431,6 +459,7 @@ class Dinov2Model:
             residual_dtype=residual_dtype,
             split_qkv=split_qkv,
             mlp_impl=mlp_impl,
+            norm_impl=norm_impl,
         )
         params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params)
         kernel_dtype = self.dtype if param_dtype is None else jnp.dtype(param_dtype)
@@ -474,7 +503,7 @@ def load_dinov2(path_or_source: Any, *, dtype: Any = jnp.float32, **kwargs) -> D
     (a Hugging Face directory, a facebookresearch `.pth`, a Hub id), converted in memory.
 
     kwargs: `param_dtype` (matmul weights; default: `dtype`), `scan_layers`, `attention_impl`,
-    `residual_dtype`, `split_qkv`, `mlp_impl` (see `Dinov2`).
+    `residual_dtype`, `split_qkv`, `mlp_impl`, `norm_impl` (see `Dinov2`).
     """
     from sedino_jax.checkpoint import is_checkpoint, load_checkpoint
 

@@ -139,11 +139,102 @@ def dense_gelu(
     return out.reshape(*lead, n)
 
 
-def mlp_implementation(dtype: Any, implementation: str | None = None) -> str:
-    """The implementation of the MLP's first layer for compute `dtype`: "pallas" (fused) or "xla"."""
+def _implementation(option: str, dtype: Any, implementation: str | None) -> str:
     if implementation is not None:
         if implementation not in ("pallas", "xla"):
-            raise SedinoError(f"mlp_impl must be 'pallas' or 'xla', got {implementation!r}")
+            raise SedinoError(f"{option} must be 'pallas' or 'xla', got {implementation!r}")
         return implementation
     on_gpu = any(d.platform == "gpu" for d in jax.devices())
     return "pallas" if (jnp.dtype(dtype) in (jnp.bfloat16, jnp.float16) and on_gpu) else "xla"
+
+
+def mlp_implementation(dtype: Any, implementation: str | None = None) -> str:
+    """The MLP's first layer for compute `dtype`: "pallas" (`dense_gelu`) on NVIDIA GPUs for 16-bit compute,
+    "xla" otherwise (float32 keeps XLA's exact reference path), unless `implementation` names one."""
+    return _implementation("mlp_impl", dtype, implementation)
+
+
+def norm_implementation(dtype: Any, implementation: str | None = None) -> str:
+    """The residual add + LayerNorm for compute `dtype`: "pallas" (`residual_layer_norm`) or "xla", chosen
+    as `mlp_implementation` chooses."""
+    return _implementation("norm_impl", dtype, implementation)
+
+
+def _norm_chunk(width: int) -> int:
+    """The widest power of two up to 256 that divides `width` (Triton blocks are powers of two)."""
+    chunk = 256
+    while width % chunk:
+        chunk //= 2
+    return chunk
+
+
+def _residual_layer_norm_kernel(
+    x_ref, branch_ref, gamma_ref, scale_ref, bias_ref, x_out_ref, h_out_ref, *, rows, block_rows, eps
+):
+    from jax.experimental.pallas import triton as plgpu
+
+    width = x_ref.shape[1]
+    chunk = _norm_chunk(width)
+    i = pl.program_id(0)
+    row_block = pl.ds(i * block_rows, block_rows)
+    row_ok = (i * block_rows + jnp.arange(block_rows) < rows)[:, None]  # (R, 1)
+    columns = [pl.ds(c * chunk, chunk) for c in range(width // chunk)]
+    xs, total = [], jnp.zeros((block_rows,), jnp.float32)
+    for cols in columns:  # x + γ·branch, rounded to the residual dtype as the unfused block rounds it
+        branch = plgpu.load(branch_ref.at[row_block, cols], mask=row_ok, other=0).astype(jnp.float32)
+        update = (branch * plgpu.load(gamma_ref.at[cols])[None, :]).astype(x_ref.dtype)
+        x = plgpu.load(x_ref.at[row_block, cols], mask=row_ok, other=0) + update  # (R, chunk)
+        plgpu.store(x_out_ref.at[row_block, cols], x, mask=row_ok)
+        xs.append(x.astype(jnp.float32))
+        total += xs[-1].sum(axis=1)
+    mean = (total / width)[:, None]  # (R, 1)
+    var = sum(jnp.square(x - mean).sum(axis=1) for x in xs) / width
+    inv = jax.lax.rsqrt(var + eps)[:, None]
+    for cols, x in zip(columns, xs, strict=True):
+        scale, bias = plgpu.load(scale_ref.at[cols])[None, :], plgpu.load(bias_ref.at[cols])[None, :]
+        h = (x - mean) * inv * scale + bias
+        plgpu.store(h_out_ref.at[row_block, cols], h.astype(h_out_ref.dtype), mask=row_ok)
+
+
+def residual_layer_norm(
+    x: jax.Array,
+    branch: jax.Array,
+    gamma: jax.Array,
+    norm: dict,
+    *,
+    eps: float,
+    out_dtype: Any,
+    block_rows: int = 8,
+    interpret: bool | None = None,
+) -> tuple[jax.Array, jax.Array]:
+    """(x + γ·branch, LayerNorm of it) in one pass: x (..., D) residual stream, branch (..., D), γ (D,).
+
+    The update γ·branch is formed in float32 and rounded to x's dtype, the sum stays in x's dtype, and the
+    LayerNorm runs in float32 on it and is rounded once to `out_dtype` (the next matmul's input): the
+    same roundings as the unfused block. Returns (new x in x's dtype, normalised in `out_dtype`).
+    """
+    if interpret is None:
+        interpret = jax.default_backend() != "gpu"
+    width = x.shape[-1]
+    if branch.shape != x.shape or gamma.shape != (width,):
+        raise SedinoError(
+            f"residual_layer_norm takes x (..., D), branch like x, gamma (D,); got x {x.shape}, "
+            f"branch {branch.shape}, gamma {gamma.shape}"
+        )
+    x2, branch2 = x.reshape(-1, width), branch.reshape(-1, width)  # (M, D)
+    rows = x2.shape[0]
+    compiler_params = None
+    if not interpret:
+        from jax.experimental.pallas import triton as plgpu
+
+        compiler_params = plgpu.CompilerParams(num_warps=4, num_stages=1)
+    f32 = jnp.float32
+    x_new, h = pl.pallas_call(
+        functools.partial(_residual_layer_norm_kernel, rows=rows, block_rows=block_rows, eps=eps),
+        out_shape=(jax.ShapeDtypeStruct(x2.shape, x.dtype), jax.ShapeDtypeStruct(x2.shape, out_dtype)),
+        grid=(pl.cdiv(rows, block_rows),),
+        compiler_params=compiler_params,
+        interpret=interpret,
+        name="residual_layer_norm",
+    )(x2, branch2, gamma.astype(f32), norm["scale"].astype(f32), norm["bias"].astype(f32))
+    return x_new.reshape(x.shape), h.reshape(x.shape)

@@ -32,6 +32,19 @@ def parse_tiles(text: str) -> kernels.GemmTiles:
     return kernels.GemmTiles(block_m=m, block_n=n, block_k=k, num_warps=w, num_stages=s)
 
 
+def chain_seconds(fn, args: tuple, repeats: int, chain: int = 20) -> float:
+    """Seconds per call of `fn(*args)`, from chains of `chain` calls dispatched back to back and blocked
+    on once: a sub-millisecond kernel timed call by call would mostly measure dispatch and sync."""
+
+    def run():
+        out = None
+        for _ in range(chain):
+            out = fn(*args)
+        jax.block_until_ready(out)
+
+    return median_seconds(run, repeats, warmup=2) / chain
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--rows", type=int, default=256 * 257, help="M: batch x tokens (256 x 257)")
@@ -69,7 +82,7 @@ def main() -> None:
         except Exception as e:  # a tile config that does not fit shared memory is a result, not a crash
             print(f"{name:44s} failed: {type(e).__name__}: {str(e).splitlines()[0][:160]}")
             continue
-        t = median_seconds(lambda fn=fn: jax.block_until_ready(fn(x, w, b)), args.repeats, warmup=3)
+        t = chain_seconds(fn, (x, w, b), args.repeats)
         err = "" if "only" in name else f"  err vs fp32 {rel_err(out, ref):.1e}"
         print(f"{name:44s} {t * 1e3:7.3f} ms {flops / t / 1e12:6.0f} TFLOP/s{err}")
 
@@ -87,10 +100,10 @@ def main() -> None:
             return x, _layer_norm(x, norm, 1e-6).astype(jnp.bfloat16)
 
         runs = {f"XLA residual + LayerNorm ({jnp.dtype(residual).name} x)": jax.jit(xla)}
-        for rows_per in (4, 8, 16):
-            runs[f"Pallas residual_layer_norm, {rows_per} rows"] = jax.jit(
-                lambda x, br, g, norm, r=rows_per: kernels.residual_layer_norm(
-                    x, br, g, norm, eps=1e-6, out_dtype=jnp.bfloat16, block_rows=r
+        for rows_per, warps in ((4, 4), (8, 4), (16, 4), (16, 8), (32, 8), (64, 8)):
+            runs[f"Pallas residual_layer_norm, {rows_per} rows, {warps} warps"] = jax.jit(
+                lambda x, br, g, norm, r=rows_per, w=warps: kernels.residual_layer_norm(
+                    x, br, g, norm, eps=1e-6, out_dtype=jnp.bfloat16, block_rows=r, num_warps=w
                 )
             )
         ref_x, ref_h = runs[next(iter(runs))](x_res, branch, gamma, norm)
@@ -100,11 +113,7 @@ def main() -> None:
             except Exception as e:
                 print(f"{name:44s} failed: {type(e).__name__}: {str(e).splitlines()[0][:160]}")
                 continue
-            t = median_seconds(
-                lambda fn=fn, x=x_res: jax.block_until_ready(fn(x, branch, gamma, norm)),
-                args.repeats,
-                warmup=3,
-            )
+            t = chain_seconds(fn, (x_res, branch, gamma, norm), args.repeats)
             print(
                 f"{name:44s} {t * 1e3:7.3f} ms {moved / t / 1e12:5.2f} TB/s  "
                 f"x err {rel_err(got_x, ref_x):.1e}, LN err {rel_err(got_h, ref_h):.1e}"

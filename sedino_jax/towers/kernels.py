@@ -79,7 +79,7 @@ def _dense_gelu_kernel(x_ref, w_ref, b_ref, o_ref, *, tiles: GemmTiles, rows: in
     def step(s, acc):
         x = plgpu.load(x_ref.at[row_block, pl.ds(s * bk, bk)], mask=row_ok, other=0)  # (bm, bk)
         w = plgpu.load(w_ref.at[pl.ds(s * bk, bk), col_block])  # (bk, bn)
-        return acc + pl.dot(x, w)
+        return acc + jnp.dot(x, w, preferred_element_type=jnp.float32)
 
     acc = jax.lax.fori_loop(0, x_ref.shape[1] // bk, step, jnp.zeros((bm, bn), jnp.float32))  # (bm, bn)
     acc = acc + plgpu.load(b_ref.at[col_block]).astype(jnp.float32)[None, :]
@@ -205,6 +205,7 @@ def residual_layer_norm(
     eps: float,
     out_dtype: Any,
     block_rows: int = 8,
+    num_warps: int = 4,
     interpret: bool | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """(x + γ·branch, LayerNorm of it) in one pass: x (..., D) residual stream, branch (..., D), γ (D,).
@@ -227,7 +228,7 @@ def residual_layer_norm(
     if not interpret:
         from jax.experimental.pallas import triton as plgpu
 
-        compiler_params = plgpu.CompilerParams(num_warps=4, num_stages=1)
+        compiler_params = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
     f32 = jnp.float32
     x_new, h = pl.pallas_call(
         functools.partial(_residual_layer_norm_kernel, rows=rows, block_rows=block_rows, eps=eps),

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import subprocess
 import time
 
@@ -180,9 +181,7 @@ def main() -> None:
             if args.hlo:
                 os.makedirs(args.hlo, exist_ok=True)
                 hlo = m._forward.lower(m._variables, x, hidden_layers=()).compile().as_text()
-                with open(
-                    f"{args.hlo}/{name.replace(' ', '_').replace(',', '').replace('/', '')}_b{batch}.txt", "w"
-                ) as f:
+                with open(f"{args.hlo}/{re.sub(r'[^A-Za-z0-9]+', '_', name)}_b{batch}.txt", "w") as f:
                     f.write(hlo)
             if args.profile and batch == max(batches):
                 print(f"  profile of {name}, batch {batch}:")

@@ -58,3 +58,40 @@ def test_dense_gelu_bad_shapes_and_names():
     with pytest.raises(SedinoError, match="mlp_impl must be 'pallas' or 'xla', got 'triton'"):
         kernels.mlp_implementation(jnp.bfloat16, "triton")
     assert kernels.mlp_implementation(jnp.float32) == "xla"  # float32 keeps XLA's exact reference path
+
+
+@pytest.mark.parametrize("residual", [jnp.float32, jnp.bfloat16])
+def test_residual_layer_norm_equals_torch(residual):
+    """x + γ·branch and its LayerNorm (torch.nn.functional.layer_norm, eps 1e-6) in one pass; 77 rows leave
+    the last block of 8 overhanging; 384 = 3 × 128 columns are read in power-of-two chunks."""
+    rng = np.random.default_rng(5)
+    x = jnp.asarray(rng.normal(size=(7, 11, 384)), residual)
+    branch = jnp.asarray(rng.normal(size=(7, 11, 384)), jnp.bfloat16)
+    gamma = (1 + 0.3 * rng.normal(size=384)).astype(np.float32)
+    scale, bias = (
+        (1 + 0.2 * rng.normal(size=384)).astype(np.float32),
+        (0.1 * rng.normal(size=384)).astype(np.float32),
+    )
+    new_x, normed = kernels.residual_layer_norm(
+        x, branch, jnp.asarray(gamma), {"scale": scale, "bias": bias}, eps=1e-6, out_dtype=jnp.float32
+    )
+    assert new_x.dtype == residual and normed.shape == x.shape
+    update = torch.from_numpy(np.asarray(branch, np.float32)) * torch.from_numpy(gamma)
+    if residual == jnp.bfloat16:  # the update is rounded to the residual dtype, then added in it
+        expected_x = torch.from_numpy(np.asarray(x, np.float32)).bfloat16() + update.bfloat16()
+    else:
+        expected_x = torch.from_numpy(np.asarray(x, np.float32)) + update
+    expected_x = expected_x.float()
+    expected_h = torch.nn.functional.layer_norm(
+        expected_x, (384,), torch.from_numpy(scale), torch.from_numpy(bias), eps=1e-6
+    )
+    np.testing.assert_allclose(np.asarray(new_x, np.float32), expected_x.numpy(), rtol=1e-6, atol=1e-6)
+    # a bfloat16 sum is rounded on the GPU; XLA's CPU interpreter may keep it in float32 (excess precision)
+    tol = 1e-5 if residual == jnp.float32 else 2e-2
+    np.testing.assert_allclose(np.asarray(normed), expected_h.numpy(), rtol=tol, atol=tol)
+    with pytest.raises(
+        SedinoError, match=r"branch like x, gamma \(D,\); got x \(7, 11, 384\), branch \(11, 384\)"
+    ):
+        kernels.residual_layer_norm(
+            x, branch[0], gamma, {"scale": scale, "bias": bias}, eps=1e-6, out_dtype=jnp.float32
+        )

@@ -47,6 +47,11 @@ VARIANTS = {
         "unrolled, cuDNN, XLA fc1+GELU and LayerNorm",
         dict(param_dtype=jnp.bfloat16, mlp_impl="xla", norm_impl="xla"),
     ),
+    "xla-mlp": ("unrolled, cuDNN, XLA fc1+GELU", dict(param_dtype=jnp.bfloat16, mlp_impl="xla")),
+    "split-bf16res-xla-mlp": (
+        "unrolled, cuDNN, split q/k/v, bf16 residual, XLA fc1+GELU",
+        dict(param_dtype=jnp.bfloat16, split_qkv=True, residual_dtype=jnp.bfloat16, mlp_impl="xla"),
+    ),
     "xla-norm": (
         "unrolled, cuDNN, Pallas fc1+GELU, XLA LayerNorm",
         dict(param_dtype=jnp.bfloat16, norm_impl="xla"),

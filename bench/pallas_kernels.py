@@ -73,9 +73,12 @@ def main() -> None:
     }
     for text in args.tiles.split(","):
         tiles = parse_tiles(text)
-        candidates[f"Pallas dense_gelu {text}"] = jax.jit(
-            lambda x, w, b, tiles=tiles: kernels.dense_gelu(x, w, b, tiles=tiles)
-        )
+        for approximate in (False, True):
+            candidates[f"Pallas dense_gelu {'tanh ' if approximate else ''}{text}"] = jax.jit(
+                lambda x, w, b, tiles=tiles, a=approximate: kernels.dense_gelu(
+                    x, w, b, tiles=tiles, approximate=a
+                )
+            )
     for name, fn in candidates.items():
         try:
             out = jax.block_until_ready(fn(x, w, b))
@@ -100,7 +103,7 @@ def main() -> None:
             return x, _layer_norm(x, norm, 1e-6).astype(jnp.bfloat16)
 
         runs = {f"XLA residual + LayerNorm ({jnp.dtype(residual).name} x)": jax.jit(xla)}
-        for rows_per, warps in ((4, 4), (8, 4), (16, 4), (16, 8), (32, 8), (64, 8)):
+        for rows_per, warps in ((4, 4), (8, 4), (16, 8)):
             runs[f"Pallas residual_layer_norm, {rows_per} rows, {warps} warps"] = jax.jit(
                 lambda x, br, g, norm, r=rows_per, w=warps: kernels.residual_layer_norm(
                     x, br, g, norm, eps=1e-6, out_dtype=jnp.bfloat16, block_rows=r, num_warps=w

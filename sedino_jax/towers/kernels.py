@@ -66,7 +66,17 @@ class GemmTiles:
     num_stages: int = 3
 
 
-def _dense_gelu_kernel(x_ref, w_ref, b_ref, o_ref, *, tiles: GemmTiles, rows: int, n_tiles: int):
+def gelu_tanh(x: jax.Array) -> jax.Array:
+    """GELU's tanh approximation in float32, x/2 · (1 + tanh(√(2/π)(x + 0.044715 x³))): within 5e-4 of the
+    exact form, below bfloat16's rounding, and far cheaper than erfc in a matmul's epilogue."""
+    x = x.astype(jnp.float32)
+    inner = np.float32(np.sqrt(2 / np.pi)) * (x + np.float32(0.044715) * x * x * x)
+    return 0.5 * x * (1.0 + jnp.tanh(inner))
+
+
+def _dense_gelu_kernel(
+    x_ref, w_ref, b_ref, o_ref, *, tiles: GemmTiles, rows: int, n_tiles: int, approximate: bool
+):
     from jax.experimental.pallas import triton as plgpu
 
     bm, bn, bk = tiles.block_m, tiles.block_n, tiles.block_k
@@ -83,7 +93,8 @@ def _dense_gelu_kernel(x_ref, w_ref, b_ref, o_ref, *, tiles: GemmTiles, rows: in
 
     acc = jax.lax.fori_loop(0, x_ref.shape[1] // bk, step, jnp.zeros((bm, bn), jnp.float32))  # (bm, bn)
     acc = acc + plgpu.load(b_ref.at[col_block]).astype(jnp.float32)[None, :]
-    plgpu.store(o_ref.at[row_block, col_block], gelu_erfc(acc).astype(o_ref.dtype), mask=row_ok)
+    activation = gelu_tanh if approximate else gelu_erfc
+    plgpu.store(o_ref.at[row_block, col_block], activation(acc).astype(o_ref.dtype), mask=row_ok)
 
 
 def dense_gelu_supported(k: int, n: int, tiles: GemmTiles = GemmTiles()) -> bool:
@@ -97,13 +108,15 @@ def dense_gelu(
     bias: jax.Array,
     *,
     tiles: GemmTiles = GemmTiles(),
+    approximate: bool = False,
     interpret: bool | None = None,
 ) -> jax.Array:
     """gelu(x @ kernel + bias), exact GELU, in one GPU pass. x (..., K), kernel (K, N), bias (N,) -> (..., N).
 
     The matmul runs in x's dtype with a float32 accumulator; bias and GELU are applied in float32 and the
-    result is rounded once to x's dtype. `interpret` (default: when the backend is not a GPU) runs the
-    same program through XLA on any backend (slow; the tests use it on the CPU).
+    result is rounded once to x's dtype. `approximate` takes GELU's tanh form (`gelu_tanh`). `interpret`
+    (default: when the backend is not a GPU) runs the same program through XLA on any backend (slow; the
+    tests use it on the CPU).
     """
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
@@ -129,7 +142,9 @@ def dense_gelu(
 
         compiler_params = plgpu.CompilerParams(num_warps=tiles.num_warps, num_stages=tiles.num_stages)
     out = pl.pallas_call(
-        functools.partial(_dense_gelu_kernel, tiles=tiles, rows=rows, n_tiles=n_tiles),
+        functools.partial(
+            _dense_gelu_kernel, tiles=tiles, rows=rows, n_tiles=n_tiles, approximate=approximate
+        ),
         out_shape=jax.ShapeDtypeStruct((rows, n), x.dtype),
         grid=(m_tiles * n_tiles,),
         compiler_params=compiler_params,

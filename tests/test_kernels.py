@@ -57,13 +57,16 @@ def test_dense_gelu_bad_shapes_and_names():
     assert not kernels.dense_gelu_supported(100, 512) and kernels.dense_gelu_supported(128, 512)
     with pytest.raises(SedinoError, match="mlp_impl must be 'pallas' or 'xla', got 'triton'"):
         kernels.mlp_implementation(jnp.bfloat16, "triton")
-    assert kernels.mlp_implementation(jnp.float32) == "xla"  # float32 keeps XLA's exact reference path
+    with pytest.raises(SedinoError, match="norm_impl must be 'pallas' or 'xla', got 'cuda'"):
+        kernels.norm_implementation(jnp.bfloat16, "cuda")
+    assert kernels.mlp_implementation(jnp.bfloat16) == "xla"  # the faster one, see its docstring
+    assert kernels.norm_implementation(jnp.float32) == "xla"  # float32 keeps XLA's exact reference path
 
 
 @pytest.mark.parametrize("residual", [jnp.float32, jnp.bfloat16])
 def test_residual_layer_norm_equals_torch(residual):
-    """x + γ·branch and its LayerNorm (torch.nn.functional.layer_norm, eps 1e-6) in one pass; 77 rows leave
-    the last block of 8 overhanging; 384 = 3 × 128 columns are read in power-of-two chunks."""
+    """x + γ·(branch + bias) and its LayerNorm (torch.nn.functional.layer_norm, eps 1e-6) in one pass;
+    77 rows leave the last block of 8 overhanging; 384 = 3 × 128 columns are read in power-of-two chunks."""
     rng = np.random.default_rng(5)
     x = jnp.asarray(rng.normal(size=(7, 11, 384)), residual)
     branch = jnp.asarray(rng.normal(size=(7, 11, 384)), jnp.bfloat16)
@@ -72,11 +75,19 @@ def test_residual_layer_norm_equals_torch(residual):
         (1 + 0.2 * rng.normal(size=384)).astype(np.float32),
         (0.1 * rng.normal(size=384)).astype(np.float32),
     )
+    branch_bias = (0.5 * rng.normal(size=384)).astype(np.float32)
     new_x, normed = kernels.residual_layer_norm(
-        x, branch, jnp.asarray(gamma), {"scale": scale, "bias": bias}, eps=1e-6, out_dtype=jnp.float32
+        x,
+        branch,
+        jnp.asarray(gamma),
+        {"scale": scale, "bias": bias},
+        bias=jnp.asarray(branch_bias),
+        eps=1e-6,
+        out_dtype=jnp.float32,
     )
     assert new_x.dtype == residual and normed.shape == x.shape
-    update = torch.from_numpy(np.asarray(branch, np.float32)) * torch.from_numpy(gamma)
+    update = torch.from_numpy(np.asarray(branch, np.float32)) + torch.from_numpy(branch_bias)
+    update = update * torch.from_numpy(gamma)
     if residual == jnp.bfloat16:  # the update is rounded to the residual dtype, then added in it
         expected_x = torch.from_numpy(np.asarray(x, np.float32)).bfloat16() + update.bfloat16()
     else:

@@ -177,18 +177,22 @@ def gelu(x: jax.Array) -> jax.Array:
     return (0.5 * y * (1.0 + jax.lax.erf(y * np.float32(1 / np.sqrt(2))))).astype(x.dtype)
 
 
-def _ffn(x: jax.Array, p: dict, ffn: str, dtype: Any, mlp_impl: str | None = None) -> jax.Array:
+def _ffn(
+    x: jax.Array, p: dict, ffn: str, dtype: Any, mlp_impl: str | None = None
+) -> tuple[jax.Array, jax.Array]:
+    """The FFN's output before its last bias, and that bias (added with the residual, see _add_and_norm)."""
     if ffn == "swiglu":
         gate, up = jnp.split(_dense(x, p["w12"], dtype), 2, axis=-1)  # (B, T, F) each; the gate comes first
-        return _dense(jax.nn.silu(gate) * up, p["w3"], dtype)
-    fc1 = p["fc1"]
-    if kernels.mlp_implementation(dtype, mlp_impl) == "pallas" and kernels.dense_gelu_supported(
-        *fc1["kernel"].shape
-    ):
-        hidden = kernels.dense_gelu(x.astype(dtype), fc1["kernel"], fc1["bias"])  # (B, T, F), one pass
+        last, hidden = p["w3"], jax.nn.silu(gate) * up
     else:
-        hidden = gelu(_dense(x, fc1, dtype))  # (B, T, F)
-    return _dense(hidden, p["fc2"], dtype)
+        fc1, last = p["fc1"], p["fc2"]
+        if kernels.mlp_implementation(dtype, mlp_impl) == "pallas" and kernels.dense_gelu_supported(
+            *fc1["kernel"].shape
+        ):
+            hidden = kernels.dense_gelu(x.astype(dtype), fc1["kernel"], fc1["bias"])  # (B, T, F), one pass
+        else:
+            hidden = gelu(_dense(x, fc1, dtype))  # (B, T, F)
+    return jnp.dot(hidden.astype(dtype), last["kernel"].astype(dtype)), last["bias"]  # (B, T, D), (D,)
 
 
 def _split_attention_params(p: dict) -> tuple[dict, jax.Array, jax.Array, dict]:
@@ -208,13 +212,24 @@ def _split_attention_params(p: dict) -> tuple[dict, jax.Array, jax.Array, dict]:
 
 
 def _add_and_norm(
-    x: jax.Array, branch: jax.Array, gamma: jax.Array, norm: dict, *, eps: float, dtype: Any, fused: bool
-) -> tuple[jax.Array, jax.Array]:
-    """(x + γ·branch in x's dtype, its LayerNorm in `dtype`), the latter being the next matmul's input."""
-    if fused:
-        return kernels.residual_layer_norm(x, branch, gamma, norm, eps=eps, out_dtype=dtype)
+    x: jax.Array,
+    branch: jax.Array,
+    bias: jax.Array,
+    gamma: jax.Array,
+    norm: dict | None,
+    *,
+    eps: float,
+    dtype: Any,
+    fused: bool,
+) -> tuple[jax.Array, jax.Array | None]:
+    """x + γ·(branch + bias) in x's dtype, and its LayerNorm under `norm` in `dtype` (the next matmul's
+    input; None without `norm`). `branch` is a matmul's output before its bias, so that the bias, the
+    residual add and the LayerNorm are one pass (one Pallas kernel when `fused`, one XLA fusion otherwise)."""
+    if fused and norm is not None:
+        return kernels.residual_layer_norm(x, branch, gamma, norm, bias=bias, eps=eps, out_dtype=dtype)
+    branch = branch + bias.astype(branch.dtype)
     x = x + (branch.astype(jnp.float32) * gamma).astype(x.dtype)
-    return x, _layer_norm(x, norm, eps).astype(dtype)
+    return x, None if norm is None else _layer_norm(x, norm, eps).astype(dtype)
 
 
 def block(
@@ -265,12 +280,11 @@ def block(
             attn = jnp.einsum("bhqk,bkhd->bqhd", probs, v)  # (B, T, H, Dh)
     else:
         attn = layers.dot_product_attention(q, k, v, implementation=attention_impl)
-    attn = _dense(attn.reshape(batch, tokens, width), out_proj, dtype)  # (B, T, D)
-    x, h = _add_and_norm(x, attn, p["ls1"], p["norm2"], eps=eps, dtype=dtype, fused=fused_norm)
-    mlp = _ffn(h, p["mlp"], config.ffn, dtype, mlp_impl)  # (B, T, D)
-    if next_norm is None:
-        return x + (mlp.astype(jnp.float32) * p["ls2"]).astype(x.dtype), None, out
-    x, h = _add_and_norm(x, mlp, p["ls2"], next_norm, eps=eps, dtype=dtype, fused=fused_norm)
+    attn = jnp.dot(attn.reshape(batch, tokens, width).astype(dtype), out_proj["kernel"].astype(dtype))
+    add_norm = functools.partial(_add_and_norm, eps=eps, dtype=dtype, fused=fused_norm)
+    x, h = add_norm(x, attn, out_proj["bias"], p["ls1"], p["norm2"])  # (B, T, D) each
+    mlp, mlp_bias = _ffn(h, p["mlp"], config.ffn, dtype, mlp_impl)  # (B, T, D), (D,)
+    x, h = add_norm(x, mlp, mlp_bias, p["ls2"], next_norm)
     return x, h, out
 
 
@@ -302,8 +316,10 @@ class Dinov2(nn.Module):
     attention_impl: str | None = None  # None: cuDNN on NVIDIA GPUs for 16-bit compute, XLA otherwise
     residual_dtype: Any = jnp.float32  # bfloat16 halves the residual stream's memory traffic (less exact)
     split_qkv: bool = False  # q, k, v from three matmuls, k/v biases folded (see _split_attention_params)
-    mlp_impl: str | None = None  # None: the fused Pallas fc1+GELU on NVIDIA GPUs for 16-bit compute, else XLA
-    norm_impl: str | None = None  # None: Pallas residual add + LayerNorm there too (kernels.py), else XLA
+    mlp_impl: str | None = None  # "pallas": fc1 + bias + GELU in one Pallas kernel; None/"xla": XLA (faster)
+    norm_impl: str | None = (
+        None  # None: Pallas bias + residual + LayerNorm on GPUs for 16-bit compute, else XLA
+    )
 
     def _init_blocks(self, rng: jax.Array) -> dict:
         c = self.config

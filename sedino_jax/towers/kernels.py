@@ -154,25 +154,29 @@ def dense_gelu(
     return out.reshape(*lead, n)
 
 
-def _implementation(option: str, dtype: Any, implementation: str | None) -> str:
-    if implementation is not None:
-        if implementation not in ("pallas", "xla"):
-            raise SedinoError(f"{option} must be 'pallas' or 'xla', got {implementation!r}")
-        return implementation
-    on_gpu = any(d.platform == "gpu" for d in jax.devices())
-    return "pallas" if (jnp.dtype(dtype) in (jnp.bfloat16, jnp.float16) and on_gpu) else "xla"
+def _check_implementation(option: str, implementation: str | None) -> None:
+    if implementation not in (None, "pallas", "xla"):
+        raise SedinoError(f"{option} must be 'pallas' or 'xla', got {implementation!r}")
 
 
 def mlp_implementation(dtype: Any, implementation: str | None = None) -> str:
-    """The MLP's first layer for compute `dtype`: "pallas" (`dense_gelu`) on NVIDIA GPUs for 16-bit compute,
-    "xla" otherwise (float32 keeps XLA's exact reference path), unless `implementation` names one."""
-    return _implementation("mlp_impl", dtype, implementation)
+    """The MLP's first layer: "xla" unless `implementation` names "pallas" (`dense_gelu`).
+
+    The fused kernel saves the GELU pass but its Triton GEMM runs at ~370 TFLOP/s on an H100 against
+    cuBLAS's ~670, so it is slower overall (0.84 ms against 0.77 ms for ViT-B/14's fc1 at batch 256).
+    """
+    _check_implementation("mlp_impl", implementation)
+    return implementation or "xla"
 
 
 def norm_implementation(dtype: Any, implementation: str | None = None) -> str:
-    """The residual add + LayerNorm for compute `dtype`: "pallas" (`residual_layer_norm`) or "xla", chosen
-    as `mlp_implementation` chooses."""
-    return _implementation("norm_impl", dtype, implementation)
+    """The bias + residual add + LayerNorm: "pallas" (`residual_layer_norm`) on NVIDIA GPUs for 16-bit
+    compute, "xla" otherwise (float32 keeps XLA's exact reference path), unless `implementation` names one."""
+    _check_implementation("norm_impl", implementation)
+    if implementation is not None:
+        return implementation
+    on_gpu = any(d.platform == "gpu" for d in jax.devices())
+    return "pallas" if (jnp.dtype(dtype) in (jnp.bfloat16, jnp.float16) and on_gpu) else "xla"
 
 
 def _norm_chunk(width: int) -> int:
@@ -184,7 +188,18 @@ def _norm_chunk(width: int) -> int:
 
 
 def _residual_layer_norm_kernel(
-    x_ref, branch_ref, gamma_ref, scale_ref, bias_ref, x_out_ref, h_out_ref, *, rows, block_rows, eps
+    x_ref,
+    branch_ref,
+    branch_bias_ref,
+    gamma_ref,
+    scale_ref,
+    bias_ref,
+    x_out_ref,
+    h_out_ref,
+    *,
+    rows,
+    block_rows,
+    eps,
 ):
     from jax.experimental.pallas import triton as plgpu
 
@@ -195,8 +210,9 @@ def _residual_layer_norm_kernel(
     row_ok = (i * block_rows + jnp.arange(block_rows) < rows)[:, None]  # (R, 1)
     columns = [pl.ds(c * chunk, chunk) for c in range(width // chunk)]
     xs, total = [], jnp.zeros((block_rows,), jnp.float32)
-    for cols in columns:  # x + γ·branch, rounded to the residual dtype as the unfused block rounds it
+    for cols in columns:  # x + γ·(branch + b), the update rounded to the residual dtype
         branch = plgpu.load(branch_ref.at[row_block, cols], mask=row_ok, other=0).astype(jnp.float32)
+        branch = branch + plgpu.load(branch_bias_ref.at[cols])[None, :]
         update = (branch * plgpu.load(gamma_ref.at[cols])[None, :]).astype(x_ref.dtype)
         x = plgpu.load(x_ref.at[row_block, cols], mask=row_ok, other=0) + update  # (R, chunk)
         plgpu.store(x_out_ref.at[row_block, cols], x, mask=row_ok)
@@ -217,17 +233,19 @@ def residual_layer_norm(
     gamma: jax.Array,
     norm: dict,
     *,
+    bias: jax.Array | None = None,
     eps: float,
     out_dtype: Any,
     block_rows: int = 8,
     num_warps: int = 4,
     interpret: bool | None = None,
 ) -> tuple[jax.Array, jax.Array]:
-    """(x + γ·branch, LayerNorm of it) in one pass: x (..., D) residual stream, branch (..., D), γ (D,).
+    """(x + γ·(branch + bias), LayerNorm of it) in one pass: x (..., D) residual stream, branch (..., D) a
+    matmul's output before its bias, γ and bias (D,), `norm` {"scale", "bias"} (D,).
 
-    The update γ·branch is formed in float32 and rounded to x's dtype, the sum stays in x's dtype, and the
-    LayerNorm runs in float32 on it and is rounded once to `out_dtype` (the next matmul's input): the
-    same roundings as the unfused block. Returns (new x in x's dtype, normalised in `out_dtype`).
+    The update γ·(branch + bias) is formed in float32 and rounded to x's dtype, the sum stays in x's dtype,
+    and the LayerNorm runs in float32 on it and is rounded once to `out_dtype` (the next matmul's input).
+    Through XLA the bias add would be a pass of its own. Returns (new x in x's dtype, normalised).
     """
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
@@ -252,5 +270,12 @@ def residual_layer_norm(
         compiler_params=compiler_params,
         interpret=interpret,
         name="residual_layer_norm",
-    )(x2, branch2, gamma.astype(f32), norm["scale"].astype(f32), norm["bias"].astype(f32))
+    )(
+        x2,
+        branch2,
+        jnp.zeros((width,), f32) if bias is None else bias.astype(f32),
+        gamma.astype(f32),
+        norm["scale"].astype(f32),
+        norm["bias"].astype(f32),
+    )
     return x_new.reshape(x.shape), h.reshape(x.shape)

@@ -30,7 +30,7 @@ from weights_conversion.dinov2 import convert_state
 
 # key -> (name, Dinov2Model kwargs); each unrolled variant costs ~26 s of GPU autotuning per batch size
 VARIANTS = {
-    # the defaults: bf16 matmul weights, cuDNN attention, Pallas bias + residual + LayerNorm
+    # the defaults: bf16 matmul weights, cuDNN attention, XLA fusions
     "unrolled": ("unrolled, cuDNN attn, bf16 params", dict(param_dtype=jnp.bfloat16)),
     "scan": ("scan, cuDNN attn, bf16 params", dict(param_dtype=jnp.bfloat16, scan_layers=True)),
     "bf16-residual": (
@@ -44,17 +44,17 @@ VARIANTS = {
         "unrolled, cuDNN, split q/k/v, bf16 residual",
         dict(param_dtype=jnp.bfloat16, split_qkv=True, residual_dtype=jnp.bfloat16),
     ),
-    "xla-fusions": (
-        "unrolled, cuDNN, XLA bias+residual+LayerNorm",
-        dict(param_dtype=jnp.bfloat16, norm_impl="xla"),
+    "pallas-norm": (
+        "unrolled, cuDNN, Pallas bias+residual+LayerNorm",
+        dict(param_dtype=jnp.bfloat16, norm_impl="pallas"),
     ),
     "pallas-mlp": (
         "unrolled, cuDNN, Pallas fc1+GELU",
         dict(param_dtype=jnp.bfloat16, mlp_impl="pallas"),
     ),
-    "split-bf16res-xla-fusions": (
-        "unrolled, cuDNN, split q/k/v, bf16 residual, XLA bias+residual+LayerNorm",
-        dict(param_dtype=jnp.bfloat16, split_qkv=True, residual_dtype=jnp.bfloat16, norm_impl="xla"),
+    "split-bf16res-pallas-norm": (
+        "unrolled, cuDNN, split q/k/v, bf16 residual, Pallas bias+residual+LayerNorm",
+        dict(param_dtype=jnp.bfloat16, split_qkv=True, residual_dtype=jnp.bfloat16, norm_impl="pallas"),
     ),
 }
 

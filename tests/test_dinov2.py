@@ -234,8 +234,7 @@ def test_vit_b_width_parity_bf16_and_hidden_states(photos, tmp_path_factory, tmp
     assert_parity(split, expected, images_224, TOL_FP32, "ViT-B width, split q/k/v, folded biases")
     fast = load_dinov2(out_dir, dtype=jnp.bfloat16, split_qkv=True, residual_dtype=jnp.bfloat16)
     assert_parity(fast, expected, images_224, TOL_BF16, "ViT-B width, bf16 residual, split q/k/v")
-    # the Pallas kernels (bias + residual + LayerNorm: the GPU default for 16-bit compute; fc1 + GELU),
-    # here through Pallas' interpreter
+    # the opt-in Pallas kernels (bias + residual + LayerNorm; fc1 + GELU), here through Pallas' interpreter
     fused = load_dinov2(out_dir, mlp_impl="pallas", norm_impl="pallas")
     assert_parity(fused, expected, images_224, TOL_FP32, "ViT-B width, Pallas kernels")
     fused = load_dinov2(

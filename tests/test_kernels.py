@@ -43,6 +43,12 @@ def test_dense_gelu_equals_torch(rows):
         jnp.asarray(x).reshape(1, rows, 128), jnp.asarray(w), jnp.asarray(b), tiles=tiles
     )
     np.testing.assert_array_equal(np.asarray(lead)[0], np.asarray(got))  # leading axes are flattened
+    tanh = kernels.dense_gelu(jnp.asarray(x), jnp.asarray(w), jnp.asarray(b), tiles=tiles, approximate=True)
+    expected_tanh = torch.nn.functional.gelu(
+        torch.from_numpy(x).double() @ torch.from_numpy(w).double() + torch.from_numpy(b).double(),
+        approximate="tanh",
+    ).numpy()
+    assert np.abs(np.asarray(tanh) - expected_tanh).max() / np.abs(expected_tanh).max() <= 1e-5
     bf16 = kernels.dense_gelu(jnp.asarray(x, jnp.bfloat16), jnp.asarray(w), jnp.asarray(b), tiles=tiles)
     assert bf16.dtype == jnp.bfloat16
     assert np.abs(np.asarray(bf16, np.float64) - expected).max() / np.abs(expected).max() <= 2e-2
@@ -60,7 +66,7 @@ def test_dense_gelu_bad_shapes_and_names():
     with pytest.raises(SedinoError, match="norm_impl must be 'pallas' or 'xla', got 'cuda'"):
         kernels.norm_implementation(jnp.bfloat16, "cuda")
     assert kernels.mlp_implementation(jnp.bfloat16) == "xla"  # the faster one, see its docstring
-    assert kernels.norm_implementation(jnp.float32) == "xla"  # float32 keeps XLA's exact reference path
+    assert kernels.norm_implementation(jnp.bfloat16) == "xla"  # opt-in until timed in the whole model
 
 
 @pytest.mark.parametrize("residual", [jnp.float32, jnp.bfloat16])

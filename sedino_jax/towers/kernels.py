@@ -1,13 +1,16 @@
-"""Pallas (Triton) GPU kernels that fuse a ViT's memory-bound steps into the matmul before them.
+"""Pallas (Triton) GPU kernels that fuse a ViT's memory-bound steps into their neighbours (opt-in).
 
-`dense_gelu(x, kernel, bias)` is gelu(x @ kernel + bias) in one pass: the bias and the exact GELU are applied
-to the float32 accumulator before the single store. Through XLA the same step is a cuBLAS GEMM that writes
-its (M, 4·D) output and a second kernel that reads it back, adds the bias, applies GELU and writes it again
-(3.7 ms of a 31 ms ViT-B/14 batch of 256 on an H200).
+- `residual_layer_norm(x, branch, γ, norm, bias=b)`: x + γ·(branch + b) and the LayerNorm of the result
+  in one pass over the rows. Through XLA the same step is one or two fusions; alone the kernel is 15-18%
+  faster on an H100 (ViT-B/14 at batch 256).
+- `dense_gelu(x, kernel, bias)`: gelu(x @ kernel + bias) with the bias and the exact GELU applied to the
+  float32 accumulator before the single store, saving XLA's separate GELU pass over the (M, 4·D)
+  activations. Its Triton GEMM reaches ~370 TFLOP/s on an H100 against cuBLAS's ~670, so it is slower
+  overall (0.84 against 0.77 ms for ViT-B/14's fc1 at batch 256): kept for other shapes and cards.
 
-Triton has no erf, so GELU is written with erfc from exp and a rational polynomial (`gelu_erfc`), whose
-relative error is below 1.2e-7: the same numbers as PyTorch's erf GELU to float32 rounding. Off the GPU,
-`interpret=True` runs the kernel's program on any backend (the tests do, on the CPU).
+Triton has no erf, so the exact GELU is written with erfc from exp and a rational polynomial
+(`gelu_erfc`, relative error below 1.2e-7): PyTorch's erf GELU to float32 rounding. Off the GPU the same
+programs run through Pallas' interpreter (`interpret=True`, the default there), which the tests use.
 """
 
 from __future__ import annotations
@@ -170,13 +173,15 @@ def mlp_implementation(dtype: Any, implementation: str | None = None) -> str:
 
 
 def norm_implementation(dtype: Any, implementation: str | None = None) -> str:
-    """The bias + residual add + LayerNorm: "pallas" (`residual_layer_norm`) on NVIDIA GPUs for 16-bit
-    compute, "xla" otherwise (float32 keeps XLA's exact reference path), unless `implementation` names one."""
+    """The bias + residual add + LayerNorm: "xla" unless `implementation` names "pallas"
+    (`residual_layer_norm`, for 16-bit compute on NVIDIA GPUs).
+
+    Alone, the kernel beats XLA's fusion by 15-18% on an H100 (0.25 against 0.30 ms with a float32
+    residual stream, 0.17 against 0.20 ms with bfloat16, ViT-B/14 at batch 256). In the whole model it
+    has not been timed since the matmul's bias moved into it, so it stays opt-in.
+    """
     _check_implementation("norm_impl", implementation)
-    if implementation is not None:
-        return implementation
-    on_gpu = any(d.platform == "gpu" for d in jax.devices())
-    return "pallas" if (jnp.dtype(dtype) in (jnp.bfloat16, jnp.float16) and on_gpu) else "xla"
+    return implementation or "xla"
 
 
 def _norm_chunk(width: int) -> int:

@@ -58,9 +58,9 @@ def test_dense_gelu_bad_shapes_and_names():
     x, w, b = jnp.zeros((4, 128)), jnp.zeros((128, 512)), jnp.zeros((512,))
     with pytest.raises(SedinoError, match=r"kernel \(K, N\).*x \(4, 64\), kernel \(128, 512\)"):
         kernels.dense_gelu(jnp.zeros((4, 64)), w, b)
-    with pytest.raises(SedinoError, match="N a multiple of 256; got K=128, N=384"):
-        kernels.dense_gelu(x, jnp.zeros((128, 384)), jnp.zeros((384,)))
-    assert not kernels.dense_gelu_supported(100, 512) and kernels.dense_gelu_supported(128, 512)
+    with pytest.raises(SedinoError, match="N a multiple of 128; got K=128, N=200"):
+        kernels.dense_gelu(x, jnp.zeros((128, 200)), jnp.zeros((200,)))
+    assert not kernels.dense_gelu_supported(100, 512) and kernels.dense_gelu_supported(128, 384)
     with pytest.raises(SedinoError, match="mlp_impl must be 'pallas' or 'xla', got 'triton'"):
         kernels.mlp_implementation(jnp.bfloat16, "triton")
     with pytest.raises(SedinoError, match="norm_impl must be 'pallas' or 'xla', got 'cuda'"):

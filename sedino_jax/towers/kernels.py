@@ -60,10 +60,11 @@ def gelu_erfc(x: jax.Array) -> jax.Array:
 
 @dataclasses.dataclass(frozen=True)
 class GemmTiles:
-    """One program's output tile (block_m × block_n), the K step, and Triton's launch settings."""
+    """One program's output tile (block_m × block_n), the K step, and Triton's launch settings. The default
+    was the fastest of six for ViT-B/14's fc1 on an H100 (bench/pallas_kernels.py)."""
 
     block_m: int = 128
-    block_n: int = 256
+    block_n: int = 128
     block_k: int = 64
     num_warps: int = 8
     num_stages: int = 3

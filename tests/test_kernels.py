@@ -62,11 +62,11 @@ def test_dense_gelu_bad_shapes_and_names():
         kernels.dense_gelu(x, jnp.zeros((128, 200)), jnp.zeros((200,)))
     assert not kernels.dense_gelu_supported(100, 512) and kernels.dense_gelu_supported(128, 384)
     with pytest.raises(SedinoError, match="mlp_impl must be 'pallas' or 'xla', got 'triton'"):
-        kernels.mlp_implementation(jnp.bfloat16, "triton")
+        kernels.mlp_implementation("triton")
     with pytest.raises(SedinoError, match="norm_impl must be 'pallas' or 'xla', got 'cuda'"):
-        kernels.norm_implementation(jnp.bfloat16, "cuda")
-    assert kernels.mlp_implementation(jnp.bfloat16) == "xla"  # the faster one, see its docstring
-    assert kernels.norm_implementation(jnp.bfloat16) == "xla"  # opt-in until timed in the whole model
+        kernels.norm_implementation("cuda")
+    assert kernels.mlp_implementation() == "xla"  # the faster one, see its docstring
+    assert kernels.norm_implementation() == "xla"  # opt-in until timed in the whole model
 
 
 @pytest.mark.parametrize("residual", [jnp.float32, jnp.bfloat16])

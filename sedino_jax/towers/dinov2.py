@@ -186,7 +186,7 @@ def _ffn(
         last, hidden = p["w3"], jax.nn.silu(gate) * up
     else:
         fc1, last = p["fc1"], p["fc2"]
-        if kernels.mlp_implementation(dtype, mlp_impl) == "pallas" and kernels.dense_gelu_supported(
+        if kernels.mlp_implementation(mlp_impl) == "pallas" and kernels.dense_gelu_supported(
             *fc1["kernel"].shape
         ):
             hidden = kernels.dense_gelu(x.astype(dtype), fc1["kernel"], fc1["bias"])  # (B, T, F), one pass
@@ -258,7 +258,7 @@ def block(
     heads, head_dim = config.num_heads, config.head_dim
     heads_shape = (batch, tokens, heads, head_dim)
     eps = config.layer_norm_eps
-    fused_norm = kernels.norm_implementation(dtype, norm_impl) == "pallas" and width % 64 == 0
+    fused_norm = kernels.norm_implementation(norm_impl) == "pallas" and width % 64 == 0
     out, out_proj = {}, p["attn"]["out"]
     if split_qkv and not explicit_logits:
         q_proj, w_k, w_v, out_proj = _split_attention_params(p["attn"])
@@ -318,7 +318,7 @@ class Dinov2(nn.Module):
     split_qkv: bool = False  # q, k, v from three matmuls, k/v biases folded (see _split_attention_params)
     mlp_impl: str | None = None  # "pallas": fc1 + bias + GELU in one Pallas kernel; None/"xla": XLA (faster)
     norm_impl: str | None = (
-        None  # None: Pallas bias + residual + LayerNorm on GPUs for 16-bit compute, else XLA
+        None  # "pallas": bias + residual + LayerNorm in one Pallas kernel; None/"xla": XLA
     )
 
     def _init_blocks(self, rng: jax.Array) -> dict:

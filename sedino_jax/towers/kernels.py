@@ -163,7 +163,7 @@ def _check_implementation(option: str, implementation: str | None) -> None:
         raise SedinoError(f"{option} must be 'pallas' or 'xla', got {implementation!r}")
 
 
-def mlp_implementation(dtype: Any, implementation: str | None = None) -> str:
+def mlp_implementation(implementation: str | None = None) -> str:
     """The MLP's first layer: "xla" unless `implementation` names "pallas" (`dense_gelu`).
 
     The fused kernel saves the GELU pass but its Triton GEMM runs at ~370 TFLOP/s on an H100 against
@@ -173,9 +173,10 @@ def mlp_implementation(dtype: Any, implementation: str | None = None) -> str:
     return implementation or "xla"
 
 
-def norm_implementation(dtype: Any, implementation: str | None = None) -> str:
+def norm_implementation(implementation: str | None = None) -> str:
     """The bias + residual add + LayerNorm: "xla" unless `implementation` names "pallas"
-    (`residual_layer_norm`, for 16-bit compute on NVIDIA GPUs).
+    (`residual_layer_norm`, for 16-bit compute on NVIDIA GPUs; DINOv2 uses it for widths that are
+    multiples of 64).
 
     Alone, the kernel beats XLA's fusion by 15-18% on an H100 (0.25 against 0.30 ms with a float32
     residual stream, 0.17 against 0.20 ms with bfloat16, ViT-B/14 at batch 256). In the whole model it

@@ -112,3 +112,31 @@ def test_residual_layer_norm_equals_torch(residual):
         kernels.residual_layer_norm(
             x, branch[0], gamma, {"scale": scale, "bias": bias}, eps=1e-6, out_dtype=jnp.float32
         )
+
+
+def test_kernels_lower_to_triton_for_a_gpu():
+    """Without a GPU, lower both kernels for CUDA: every primitive in them must have a Triton lowering and
+    every block a power-of-two shape (what the interpreter does not check). Compiling and timing them is
+    bench/pallas_kernels.py's job on the GPU machine."""
+    import jax
+    from jax import export
+
+    bf16, f32 = jnp.bfloat16, jnp.float32
+    rows = jax.ShapeDtypeStruct((300, 768), bf16)
+    vec = jax.ShapeDtypeStruct((768,), f32)
+    triton_call = export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")
+
+    def norm(x, branch, v):
+        return kernels.residual_layer_norm(
+            x, branch, v, {"scale": v, "bias": v}, bias=v, eps=1e-6, out_dtype=bf16, interpret=False
+        )
+
+    def mlp(x, w, b):
+        return kernels.dense_gelu(x, w, b, interpret=False)
+
+    for fn, args in (
+        (norm, (rows, rows, vec)),
+        (mlp, (rows, jax.ShapeDtypeStruct((768, 3072), bf16), jax.ShapeDtypeStruct((3072,), f32))),
+    ):
+        module = export.export(jax.jit(fn), platforms=["cuda"], disabled_checks=[triton_call])(*args)
+        assert "__gpu$xla.gpu.triton" in module.mlir_module()

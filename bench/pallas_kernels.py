@@ -4,8 +4,9 @@
     PYTHONPATH=. python3 bench/pallas_kernels.py --rows 65792 --k 768 --n 3072 --tiles 128x256x64w8s3
 
 dense_gelu: gelu(x @ W + b) for x (rows, K) bf16. XLA: the GEMM (cuBLAS) and a fusion for bias + GELU.
-Figures: median ms over repeats (each call blocks), TFLOP/s of the matmul, and the max error against a
-float32 XLA reference on the same inputs, relative to its largest value.
+residual_layer_norm: the step DINOv2's blocks run after each matmul (`dinov2._add_and_norm`), with the
+kernel and with XLA. Figures: median ms per call over chains of async calls, TFLOP/s of the matmul or
+TB/s moved, and the max error against a reference on the same inputs, relative to its largest value.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import numpy as np
 from benchutil import median_seconds, rel_err
 
 from sedino_jax.towers import kernels
-from sedino_jax.towers.dinov2 import _layer_norm, gelu
+from sedino_jax.towers.dinov2 import _add_and_norm, gelu
 
 DEFAULT_TILES = "128x256x64w8s3,128x256x64w8s4,128x128x64w4s4,128x128x64w8s3,256x128x64w8s3,64x256x64w4s4"
 
@@ -80,47 +81,63 @@ def main() -> None:
                 )
             )
     for name, fn in candidates.items():
-        try:
-            out = jax.block_until_ready(fn(x, w, b))
-        except Exception as e:  # a tile config that does not fit shared memory is a result, not a crash
-            print(f"{name:44s} failed: {type(e).__name__}: {str(e).splitlines()[0][:160]}")
-            continue
-        t = chain_seconds(fn, (x, w, b), args.repeats)
-        err = "" if "only" in name else f"  err vs fp32 {rel_err(out, ref):.1e}"
-        print(f"{name:44s} {t * 1e3:7.3f} ms {flops / t / 1e12:6.0f} TFLOP/s{err}")
+        timed = time_candidate(name, fn, (x, w, b), args.repeats)
+        if timed:
+            out, t = timed
+            err = "" if "only" in name else f"  err vs fp32 {rel_err(out, ref):.1e}"
+            print(f"{name:44s} {t * 1e3:7.3f} ms {flops / t / 1e12:6.0f} TFLOP/s{err}")
 
-    # residual add + LayerScale + LayerNorm over (rows, D): what XLA fuses vs the Pallas kernel
+    # the matmul's bias + residual add + LayerScale + LayerNorm over (rows, D), XLA vs the Pallas kernel
     d = args.k
     branch = jnp.asarray(rng.normal(size=(args.rows, d)), jnp.bfloat16)
-    gamma = jnp.asarray(1 + 0.3 * rng.normal(size=d), jnp.float32)
-    norm = {"scale": jnp.asarray(1 + 0.2 * rng.normal(size=d), jnp.float32), "bias": jnp.zeros(d)}
+    vectors = {  # the branch's bias, LayerScale's gamma, the LayerNorm's scale and bias, (D,) each
+        "bias": 0.1 * rng.normal(size=d),
+        "gamma": 1 + 0.3 * rng.normal(size=d),
+        "scale": 1 + 0.2 * rng.normal(size=d),
+        "norm_bias": 0.1 * rng.normal(size=d),
+    }
+    vectors = {k: jnp.asarray(v, jnp.float32) for k, v in vectors.items()}
+
+    def add_norm(x, br, v, **kernel_kwargs):  # the Pallas kernel with kernel_kwargs, else XLA's fusion
+        norm = {"scale": v["scale"], "bias": v["norm_bias"]}
+        if kernel_kwargs:
+            return kernels.residual_layer_norm(
+                x, br, v["gamma"], norm, bias=v["bias"], eps=1e-6, out_dtype=jnp.bfloat16, **kernel_kwargs
+            )
+        return _add_and_norm(x, br, v["bias"], v["gamma"], norm, eps=1e-6, dtype=jnp.bfloat16, fused=False)
+
     for residual in (jnp.float32, jnp.bfloat16):
         x_res = jnp.asarray(rng.normal(size=(args.rows, d)), residual)
         moved = (2 * x_res.dtype.itemsize + 2 * 2) * args.rows * d  # x, branch in; x, h out
-
-        def xla(x, br, g, norm):
-            x = x + (br.astype(jnp.float32) * g).astype(x.dtype)
-            return x, _layer_norm(x, norm, 1e-6).astype(jnp.bfloat16)
-
-        runs = {f"XLA residual + LayerNorm ({jnp.dtype(residual).name} x)": jax.jit(xla)}
+        runs = {
+            f"XLA bias + residual + LayerNorm ({jnp.dtype(residual).name} x)": jax.jit(
+                lambda x, br, v: add_norm(x, br, v)
+            )
+        }
         for rows_per, warps in ((4, 4), (8, 4), (16, 8)):
             runs[f"Pallas residual_layer_norm, {rows_per} rows, {warps} warps"] = jax.jit(
-                lambda x, br, g, norm, r=rows_per, w=warps: kernels.residual_layer_norm(
-                    x, br, g, norm, eps=1e-6, out_dtype=jnp.bfloat16, block_rows=r, num_warps=w
-                )
+                lambda x, br, v, r=rows_per, w=warps: add_norm(x, br, v, block_rows=r, num_warps=w)
             )
-        ref_x, ref_h = runs[next(iter(runs))](x_res, branch, gamma, norm)
+        ref_x, ref_h = next(iter(runs.values()))(x_res, branch, vectors)
         for name, fn in runs.items():
-            try:
-                got_x, got_h = jax.block_until_ready(fn(x_res, branch, gamma, norm))
-            except Exception as e:
-                print(f"{name:44s} failed: {type(e).__name__}: {str(e).splitlines()[0][:160]}")
-                continue
-            t = chain_seconds(fn, (x_res, branch, gamma, norm), args.repeats)
-            print(
-                f"{name:44s} {t * 1e3:7.3f} ms {moved / t / 1e12:5.2f} TB/s  "
-                f"x err {rel_err(got_x, ref_x):.1e}, LN err {rel_err(got_h, ref_h):.1e}"
-            )
+            timed = time_candidate(name, fn, (x_res, branch, vectors), args.repeats)
+            if timed:
+                (got_x, got_h), t = timed
+                print(
+                    f"{name:44s} {t * 1e3:7.3f} ms {moved / t / 1e12:5.2f} TB/s  "
+                    f"x err {rel_err(got_x, ref_x):.1e}, LN err {rel_err(got_h, ref_h):.1e}"
+                )
+
+
+def time_candidate(name: str, fn, args: tuple, repeats: int):
+    """(first output, seconds per call), or None after printing why `fn` failed to compile or run: a tile
+    config that does not fit shared memory is a result, not a crash."""
+    try:
+        out = jax.block_until_ready(fn(*args))
+    except Exception as e:
+        print(f"{name:44s} failed: {type(e).__name__}: {str(e).splitlines()[0][:160]}")
+        return None
+    return out, chain_seconds(fn, args, repeats)
 
 
 if __name__ == "__main__":

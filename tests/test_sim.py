@@ -49,18 +49,7 @@ def test_scene_follows_the_mjx_rules():
     assert m.npair == len(scene.MOVABLE) * 3 + 4
     assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP
     # UR5e kinematics: the chain's joint offsets reproduce the DH lengths
-    pos = {
-        n: m.body(n).pos
-        for n in (
-            "shoulder_link",
-            "upper_arm_link",
-            "forearm_link",
-            "wrist_1_link",
-            "wrist_2_link",
-            "wrist_3_link",
-            "gripper",
-        )
-    }
+    pos = {n: m.body(n).pos for n in scene.ARM_LINKS}
     assert pos["shoulder_link"][2] == pytest.approx(scene.UR5E_D1)
     assert pos["forearm_link"][2] == pytest.approx(scene.UR5E_A2)
     assert pos["wrist_1_link"][2] == pytest.approx(scene.UR5E_A3)

@@ -26,6 +26,16 @@ UR5E_SHOULDER_OFFSET, UR5E_ELBOW_OFFSET = 0.138, 0.131
 
 ROBOT_BASE = (-0.5, 0.0, 0.0)
 ARM_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
+# the arm's bodies from the first joint to the gripper, in chain order
+ARM_LINKS = (
+    "shoulder_link",
+    "upper_arm_link",
+    "forearm_link",
+    "wrist_1_link",
+    "wrist_2_link",
+    "wrist_3_link",
+    "gripper",
+)
 FINGER_OPEN_HALF_GAP = 0.055  # finger-centre distance from the gripper axis when fully open (m)
 FINGER_RADIUS = 0.008
 FINGER_HALF_LENGTH = 0.02
@@ -396,18 +406,7 @@ def geom_object_ids(model) -> np.ndarray:
     ids = np.zeros(model.ngeom, np.int32)
     robot_bodies = {
         mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n)
-        for n in (
-            "robot_base",
-            "shoulder_link",
-            "upper_arm_link",
-            "forearm_link",
-            "wrist_1_link",
-            "wrist_2_link",
-            "wrist_3_link",
-            "gripper",
-            "finger_left",
-            "finger_right",
-        )
+        for n in ("robot_base", *ARM_LINKS, "finger_left", "finger_right")
     }
     for g in range(model.ngeom):
         body = model.geom_bodyid[g]

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from sedino_jax.errors import SedinoError
-from sedino_jax.towers import kernels
+from sedino_jax.towers import kernels, layers
 
 
 def test_gelu_from_erfc_matches_torch_and_the_float64_truth():
@@ -66,7 +66,19 @@ def test_dense_gelu_bad_shapes_and_names():
     with pytest.raises(SedinoError, match="norm_impl must be 'pallas' or 'xla', got 'cuda'"):
         kernels.norm_implementation("cuda")
     assert kernels.mlp_implementation() == "xla"  # the faster one, see its docstring
-    assert kernels.norm_implementation() == "xla"  # opt-in until timed in the whole model
+
+
+def test_norm_implementation_default_rule(monkeypatch):
+    """Pallas only where it was measured faster: 16-bit compute, an NVIDIA GPU and a large batch of rows."""
+    big = 256 * 257  # ViT-B/14 at batch 256, 224×224
+    assert kernels.norm_implementation(dtype=jnp.bfloat16, rows=big) == "xla"  # no GPU here
+    monkeypatch.setattr(layers, "nvidia_gpu_available", lambda: True)
+    assert kernels.norm_implementation(dtype=jnp.bfloat16, rows=big) == "pallas"
+    assert kernels.norm_implementation(dtype=jnp.float16, rows=kernels.PALLAS_NORM_MIN_ROWS) == "pallas"
+    assert kernels.norm_implementation(dtype=jnp.bfloat16, rows=257) == "xla"  # batch 1: slower
+    assert kernels.norm_implementation(dtype=jnp.float32, rows=big) == "xla"
+    assert kernels.norm_implementation("xla", dtype=jnp.bfloat16, rows=big) == "xla"
+    assert kernels.norm_implementation("pallas", dtype=jnp.float32, rows=1) == "pallas"
 
 
 @pytest.mark.parametrize("residual", [jnp.float32, jnp.bfloat16])

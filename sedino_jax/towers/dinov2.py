@@ -258,7 +258,8 @@ def block(
     heads, head_dim = config.num_heads, config.head_dim
     heads_shape = (batch, tokens, heads, head_dim)
     eps = config.layer_norm_eps
-    fused_norm = kernels.norm_implementation(norm_impl) == "pallas" and width % 64 == 0
+    norm_choice = kernels.norm_implementation(norm_impl, dtype=dtype, rows=batch * tokens)
+    fused_norm = norm_choice == "pallas" and width % 64 == 0
     out, out_proj = {}, p["attn"]["out"]
     if split_qkv and not explicit_logits:
         q_proj, w_k, w_v, out_proj = _split_attention_params(p["attn"])
@@ -317,9 +318,9 @@ class Dinov2(nn.Module):
     residual_dtype: Any = jnp.float32  # bfloat16 halves the residual stream's memory traffic (less exact)
     split_qkv: bool = False  # q, k, v from three matmuls, k/v biases folded (see _split_attention_params)
     mlp_impl: str | None = None  # "pallas": fc1 + bias + GELU in one Pallas kernel; None/"xla": XLA (faster)
-    norm_impl: str | None = (
-        None  # "pallas": bias + residual + LayerNorm in one Pallas kernel; None/"xla": XLA
-    )
+    # bias + residual + LayerNorm: "pallas" (one Pallas kernel) or "xla"; None: Pallas for 16-bit compute on
+    # NVIDIA GPUs at >= 16,384 rows (batch >= 64 at 224), where it is faster (kernels.norm_implementation)
+    norm_impl: str | None = None
 
     def _init_blocks(self, rng: jax.Array) -> dict:
         c = self.config

@@ -1,8 +1,9 @@
-"""Pallas (Triton) GPU kernels that fuse a ViT's memory-bound steps into their neighbours (opt-in).
+"""Pallas (Triton) GPU kernels that fuse a ViT's memory-bound steps into their neighbours.
 
 - `residual_layer_norm(x, branch, γ, norm, bias=b)`: x + γ·(branch + b) and the LayerNorm of the result
   in one pass over the rows. Through XLA the same step is one or two fusions; alone the kernel is 15-18%
-  faster on an H100 (ViT-B/14 at batch 256).
+  faster on an H100 (ViT-B/14 at batch 256), and in the whole model 4-5%. DINOv2's default for 16-bit
+  compute on NVIDIA GPUs at large batches (`norm_implementation`).
 - `dense_gelu(x, kernel, bias)`: gelu(x @ kernel + bias) with the bias and the exact GELU applied to the
   float32 accumulator before the single store, saving XLA's separate GELU pass over the (M, 4·D)
   activations. Its Triton GEMM reaches ~370 TFLOP/s on an H100 against cuBLAS's ~670, so it is slower
@@ -25,6 +26,7 @@ import numpy as np
 from jax.experimental import pallas as pl
 
 from sedino_jax.errors import SedinoError
+from sedino_jax.towers import layers
 
 # Chebyshev fit of erfc(z) = t·exp(-z² + P(t)), t = 1 / (1 + z/2), z ≥ 0 (fractional error < 1.2e-7),
 # Numerical Recipes §6.2; coefficients of P from t⁰ up
@@ -173,17 +175,27 @@ def mlp_implementation(implementation: str | None = None) -> str:
     return implementation or "xla"
 
 
-def norm_implementation(implementation: str | None = None) -> str:
-    """The bias + residual add + LayerNorm: "xla" unless `implementation` names "pallas"
-    (`residual_layer_norm`, for 16-bit compute on NVIDIA GPUs; DINOv2 uses it for widths that are
-    multiples of 64).
+# below this many rows the kernel's grid (rows / 8 programs) is too small to fill the GPU: at batch 1 on
+# an H100 it made ViT-B/14 slower (1.27 against 1.09 ms); at batch 256 (65,792 rows) faster (bench/RESULTS.md)
+PALLAS_NORM_MIN_ROWS = 16_384
 
-    Alone, the kernel beats XLA's fusion by 15-18% on an H100 (0.25 against 0.30 ms with a float32
-    residual stream, 0.17 against 0.20 ms with bfloat16, ViT-B/14 at batch 256). In the whole model it
-    has not been timed since the matmul's bias moved into it, so it stays opt-in.
+
+def norm_implementation(implementation: str | None = None, *, dtype: Any = jnp.float32, rows: int = 0) -> str:
+    """The bias + residual add + LayerNorm over `rows` rows with matmuls in `dtype`: `implementation` if
+    named, else "pallas" (`residual_layer_norm`) for 16-bit compute on an NVIDIA GPU with at least
+    `PALLAS_NORM_MIN_ROWS` rows, else "xla". DINOv2 uses the kernel for widths that are multiples of 64.
+
+    On an H100 (ViT-B/14, 224×224, batch 256) the kernel makes the whole model 4.4% faster (7,596 against
+    7,275 img/s) and 4.6% with split q/k/v and a bfloat16 residual (8,203 against 7,843); at batch 1 it is
+    slower (1.27 against 1.09 ms), hence the row threshold. Float32 compute stays on XLA, where it has not
+    been timed.
     """
     _check_implementation("norm_impl", implementation)
-    return implementation or "xla"
+    if implementation:
+        return implementation
+    sixteen_bit = jnp.dtype(dtype) in (jnp.bfloat16, jnp.float16)
+    large = rows >= PALLAS_NORM_MIN_ROWS
+    return "pallas" if sixteen_bit and large and layers.nvidia_gpu_available() else "xla"
 
 
 def _norm_chunk(width: int) -> int:

@@ -12,7 +12,8 @@ import numpy as np
 
 
 @functools.cache
-def _cudnn_available() -> bool:
+def nvidia_gpu_available() -> bool:
+    """Whether JAX sees a CUDA GPU (where cuDNN attention and the Pallas Triton kernels run)."""
     return any(d.platform == "gpu" for d in jax.devices())
 
 
@@ -20,7 +21,7 @@ def attention_implementation(dtype: Any, implementation: str | None = None) -> s
     """The implementation `dot_product_attention` uses for inputs of `dtype` ("cudnn" or "xla")."""
     if implementation is not None:
         return implementation
-    return "cudnn" if (jnp.dtype(dtype) in (jnp.bfloat16, jnp.float16) and _cudnn_available()) else "xla"
+    return "cudnn" if (jnp.dtype(dtype) in (jnp.bfloat16, jnp.float16) and nvidia_gpu_available()) else "xla"
 
 
 def dot_product_attention(

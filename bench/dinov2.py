@@ -30,8 +30,9 @@ from weights_conversion.dinov2 import convert_state
 
 # key -> (name, Dinov2Model kwargs); each unrolled variant costs ~26 s of GPU autotuning per batch size
 VARIANTS = {
-    # the defaults: bf16 matmul weights, cuDNN attention, XLA fusions
+    # the defaults: bf16 matmul weights, cuDNN attention, Pallas LayerNorm from 16,384 rows, XLA elsewhere
     "unrolled": ("unrolled, cuDNN attn, bf16 params", dict(param_dtype=jnp.bfloat16)),
+    "xla-norm": ("unrolled, cuDNN, XLA LayerNorm fusions", dict(param_dtype=jnp.bfloat16, norm_impl="xla")),
     "scan": ("scan, cuDNN attn, bf16 params", dict(param_dtype=jnp.bfloat16, scan_layers=True)),
     "bf16-residual": (
         "unrolled, cuDNN, bf16 residual",
@@ -51,6 +52,10 @@ VARIANTS = {
     "pallas-mlp": (
         "unrolled, cuDNN, Pallas fc1+GELU",
         dict(param_dtype=jnp.bfloat16, mlp_impl="pallas"),
+    ),
+    "split-bf16res-xla-norm": (
+        "unrolled, cuDNN, split q/k/v, bf16 residual, XLA LayerNorm fusions",
+        dict(param_dtype=jnp.bfloat16, split_qkv=True, residual_dtype=jnp.bfloat16, norm_impl="xla"),
     ),
     "split-bf16res-pallas-norm": (
         "unrolled, cuDNN, split q/k/v, bf16 residual, Pallas bias+residual+LayerNorm",

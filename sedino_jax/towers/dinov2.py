@@ -249,10 +249,10 @@ def block(
     """One pre-norm ViT block with LayerScale: (x, h = norm1(x)) -> (x, next_norm(x), out), out holding
     {"attn_logits": (B, H, T, T)} when `explicit_logits`. x (B, T, D); h in `dtype`; None without next_norm.
 
-    Each LayerNorm is formed with the residual add before it (fused into one pass by `norm_impl`="pallas"),
-    so a block hands the next one its normalised input. The matmuls run in `dtype`; the residual stream
-    keeps x's dtype (float32 by default, as under PyTorch autocast, where LayerScale's float32 gamma
-    promotes each branch back to float32).
+    Each LayerNorm is formed with the residual add before it (one Pallas kernel where
+    `kernels.norm_implementation` picks "pallas"), so a block hands the next one its normalised input.
+    The matmuls run in `dtype`; the residual stream keeps x's dtype (float32 by default, as under PyTorch
+    autocast, where LayerScale's float32 gamma promotes each branch back to float32).
     """
     batch, tokens, width = x.shape
     heads, head_dim = config.num_heads, config.head_dim

@@ -1,7 +1,8 @@
 """The environment, MuJoCo Playground style: `reset(rng) -> State` and `step(state, action) -> State` are pure
 functions of one world; batch them with `jax.vmap` (see wrappers.py for auto-reset and episode limits).
 
-Action (5,), clipped to [-1, 1]: end-effector delta position (x, y, z), delta yaw, gripper (-1 open, 1 shut).
+Action (ACTION_SIZE,) = (5,), clipped to [-1, 1]: end-effector delta position (x, y, z), delta yaw, gripper
+(-1 open, 1 shut). `env.action_size` and `env.observation_spec` describe one world's action and observation.
 A differential-IK controller inside `step` turns the integrated end-effector target (position, yaw, gripper
 pointing down) into joint position targets for the arm's position servos, once per control period; the
 physics then runs `n_substeps` MJX steps.
@@ -21,6 +22,8 @@ from sedino_jax.sim import render, scene, tasks
 
 CAMERAS = ("agentview", "wrist", "sideview")
 HOME_TCP = (-0.17, 0.0, 0.25)
+ACTION_SIZE = 5  # dx, dy, dz, dyaw, gripper
+PROPRIO_SIZE = 6 + len(scene.ARM_JOINTS)  # TCP position, sin/cos yaw, gripper opening, arm joints
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,6 +40,7 @@ class EnvConfig:
     ray_caster: str = "fused"  # a key of render.RAY_CASTERS ("mjx": mjx.ray per pixel, the slow reference)
     workspace_lo: tuple = (-0.35, -0.42, 0.02)
     workspace_hi: tuple = (0.3, 0.42, 0.4)
+    friction: float = 1.5  # sliding friction of the finger pads on the objects and the drawer handle
 
     @property
     def n_substeps(self) -> int:
@@ -99,7 +103,11 @@ class TabletopEnv:
         if not (1 <= h <= 224 and 1 <= w <= 224):
             raise SedinoError(f"image size {h}x{w} out of range; expected 1..224 per side")
         self.config = config
-        self.scene_config = scene.SceneConfig(config.timestep, config.iterations, config.ls_iterations)
+        if not (np.isfinite(config.friction) and config.friction > 0):
+            raise SedinoError(f"friction must be a positive number, got {config.friction}")
+        self.scene_config = scene.SceneConfig(
+            config.timestep, config.iterations, config.ls_iterations, config.friction
+        )
         self.mj_model = scene.build_model(self.scene_config)
         self.mjx_model = mjx.put_model(self.mj_model)
         self.tables = tasks.suite_tables(config.suite)
@@ -130,6 +138,39 @@ class TabletopEnv:
             slot_of_geom[m.geom_bodyid == body] = k
         self.slot_of_geom = slot_of_geom
         self.home_qpos = self._solve_home()
+
+    # ---------------------------------------------------------------- spaces
+    @property
+    def action_size(self) -> int:
+        """Length of one world's action: dx, dy, dz, dyaw, gripper."""
+        return ACTION_SIZE
+
+    @property
+    def observation_spec(self) -> dict[str, jax.ShapeDtypeStruct]:
+        """One world's observation: `proprio` (12,) float32, and with a camera configured `rgb` (H, W, 3)
+        uint8, `depth` (H, W) float32 and `segmentation` (H, W) int32."""
+        spec = {"proprio": jax.ShapeDtypeStruct((PROPRIO_SIZE,), jnp.float32)}
+        if self.camera_id is not None:
+            h, w = self.config.image_size
+            spec["rgb"] = jax.ShapeDtypeStruct((h, w, 3), jnp.uint8)
+            spec["depth"] = jax.ShapeDtypeStruct((h, w), jnp.float32)
+            spec["segmentation"] = jax.ShapeDtypeStruct((h, w), jnp.int32)
+        return spec
+
+    def check_task_ids(self, task_id) -> None:
+        """SedinoError for a concrete task id (or array of them) outside 0..num_tasks-1; traced ids (inside
+        jit/vmap) cannot be read and pass unchecked."""
+        if task_id is None or isinstance(task_id, jax.core.Tracer):
+            return
+        ids = np.asarray(task_id)
+        if not np.issubdtype(ids.dtype, np.integer):
+            raise SedinoError(f"task ids must be integers, got dtype {ids.dtype}")
+        bad = ids[(ids < 0) | (ids >= self.num_tasks)]
+        if bad.size:
+            raise SedinoError(
+                f"task id {int(bad.flat[0])} out of range for suite {self.config.suite!r}; "
+                f"expected 0..{self.num_tasks - 1}"
+            )
 
     # ---------------------------------------------------------------- kinematics helpers
     def _solve_home(self) -> np.ndarray:
@@ -201,8 +242,10 @@ class TabletopEnv:
 
     # ---------------------------------------------------------------- API
     def reset(self, rng: jax.Array, task_id: jax.Array | int | None = None) -> State:
+        """A fresh world of task `task_id` (0..num_tasks-1; None draws one) with a layout drawn from `rng`."""
         from mujoco import mjx
 
+        self.check_task_ids(task_id)
         rng, k_task, k_layout = jax.random.split(rng, 3)
         if task_id is None:
             task_id = jax.random.randint(k_task, (), 0, self.num_tasks)
@@ -243,8 +286,14 @@ class TabletopEnv:
         return state.replace(obs=self.observe(state))
 
     def step(self, state: State, action: jax.Array) -> State:
+        """One control period of one world; `action` (5,) is clipped to [-1, 1]."""
         from mujoco import mjx
 
+        if jnp.shape(action) != (ACTION_SIZE,):  # shapes are static: checked under jit and vmap too
+            raise SedinoError(
+                f"action of shape {tuple(jnp.shape(action))} for one world; expected ({ACTION_SIZE},) "
+                "(dx, dy, dz, dyaw, gripper), or (N, 5) through jax.vmap / VmapWrapper"
+            )
         cfg, info, data = self.config, state.info, state.data
         action = jnp.clip(jnp.nan_to_num(action), -1.0, 1.0)
         tcp_pos, _ = self.tcp_pose(data)

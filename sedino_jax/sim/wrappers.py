@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from sedino_jax.errors import SedinoError
 from sedino_jax.sim.env import State, TabletopEnv
 
 
@@ -64,14 +65,22 @@ class AutoResetWrapper(Wrapper):
 
 
 class VmapWrapper(Wrapper):
-    """Batched reset(rngs (N, 2), task_ids (N,) | None) and step(states, actions (N, 5))."""
+    """Batched reset(rngs (N, 2), task_ids (N,) | None) and step(states, actions (N, 5)). Concrete task ids
+    out of range and actions of the wrong shape are SedinoErrors."""
 
     def reset(self, rngs, task_ids=None) -> State:
+        if hasattr(self.env, "check_task_ids"):
+            self.env.check_task_ids(task_ids)
         if task_ids is None:
             return jax.vmap(lambda r: self.env.reset(r))(rngs)
         return jax.vmap(self.env.reset)(rngs, task_ids)
 
     def step(self, state: State, action) -> State:
+        worlds = jnp.shape(state.info["step"])[0]  # (N,) step counters
+        if jnp.ndim(action) != 2 or jnp.shape(action)[0] != worlds:
+            raise SedinoError(
+                f"actions of shape {tuple(jnp.shape(action))} for {worlds} worlds; expected ({worlds}, 5)"
+            )
         return jax.vmap(self.env.step)(state, action)
 
 

@@ -108,3 +108,20 @@ def test_spacy_backend():
     instruction = "put the black bowl in the bottom drawer of the cabinet and close it"
     tags = extract_tags(instruction, backend="spacy")
     assert tags == ["black bowl", "bottom drawer", "cabinet"]
+
+
+@pytest.mark.parametrize(
+    "instruction, expected",
+    [
+        ("put the Schüssel on the plate", ["schüssel", "plate"]),  # a non-ASCII letter inside a word
+        ("pick up the 碗 and put it in the basket", ["碗", "basket"]),  # a Chinese word in English text
+        ("place the crème brûlée box on the shelf", ["crème brûlée box", "shelf"]),
+    ],
+)
+def test_unicode_letters_stay_inside_words(instruction, expected):
+    assert extract_tags(instruction) == expected
+
+
+@pytest.mark.parametrize("instruction", ["把红色的碗放在盘子上", "Stelle die rote Schüssel auf den Teller"])
+def test_non_english_instruction_is_kept_whole(instruction):
+    assert extract_tags(instruction) == [instruction]

@@ -16,6 +16,10 @@ run of content words, which keeps adjectives and compound nouns ("cream cheese b
     "at the front", "a piece of", "the same time"), and so is a trailing direction ("the block right");
   - duplicates are dropped, order kept; an instruction without any noun is its own single tag.
 
+The lexicon is English. Words keep every Unicode letter ("the Schüssel" -> ["schüssel"], "pick up the 碗"
+-> ["碗"]), and an instruction with no English function word or verb at all is not parsed: it is kept
+whole as its one tag, never split into fragments.
+
 `backend="spacy"` uses spaCy's noun chunks instead, where spaCy and an English model are installed.
 """
 
@@ -23,7 +27,6 @@ from __future__ import annotations
 
 import re
 import unicodedata
-from collections.abc import Iterable
 
 from sedino_jax.errors import SedinoError
 
@@ -176,7 +179,8 @@ def _is_inflected(word: str) -> bool:
 # --- tokens ----------------------------------------------------------------------------------------------
 
 _APOSTROPHES = dict.fromkeys(map(ord, "’‘ʼ′`´"), "'")
-_TOKEN = re.compile(r"[a-z0-9]+(?:[-'][a-z0-9]+)*'?|[,;:.!?()\[\]\"]")
+# words are runs of Unicode letters and digits ([^\W_]), so "Schüssel" or "碗" stay whole
+_TOKEN = re.compile(r"[^\W_]+(?:[-'][^\W_]+)*'?|[,;:.!?()\[\]\"]")
 _CONTRACTIONS = {"it's": ["it", "is"], "that's": ["that", "is"], "let's": ["let", "us"],
                  "what's": ["what", "is"], "there's": ["there", "is"], "here's": ["here", "is"],
                  "where's": ["where", "is"], "i'm": ["i", "am"], "you're": ["you", "are"]}
@@ -377,12 +381,19 @@ def spacy_available() -> bool:
     return True
 
 
+def _looks_english(instruction: str) -> bool:
+    """Whether the English lexicon can parse it: some token is an English closed-class word or verb."""
+    closed = (DETERMINERS, PRONOUNS, PREPOSITIONS, CONJUNCTIONS, AUXILIARIES, ADVERBS)
+    return any(any(w in words for words in closed) or verb_lemma(w) is not None
+               for w in _tokens(instruction))
+
+
 def extract_tags(instruction: str, backend: str = "lexicon") -> list[str]:
     """The tags of one instruction, in order of appearance, without duplicates; never empty."""
     if not isinstance(instruction, str) or not instruction.strip():
         raise SedinoError(f"empty instruction {instruction!r}: expected text such as 'open the top drawer'")
     if backend == "lexicon":
-        tags = _lexicon_tags(instruction)
+        tags = _lexicon_tags(instruction) if _looks_english(instruction) else []
     elif backend == "spacy":
         tags = _spacy_tags(instruction)
     else:
@@ -391,5 +402,3 @@ def extract_tags(instruction: str, backend: str = "lexicon") -> list[str]:
     return tags or [" ".join(instruction.split())]
 
 
-def extract_tags_batch(instructions: Iterable[str], backend: str = "lexicon") -> list[list[str]]:
-    return [extract_tags(instruction, backend) for instruction in instructions]

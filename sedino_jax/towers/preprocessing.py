@@ -7,6 +7,10 @@ same float rounding), so it gives the same array for the same input; sizes are p
 448 / 448).
 `preprocess_to_patch_multiple` keeps the aspect ratio instead of cropping: each side becomes a multiple of the
 patch size.
+
+This is the host reference, kept for parity with the Hugging Face processors (and for lists of images of
+different sizes or PIL images). `towers.image.preprocess` is the same computation in `jnp` on the device
+(with `round_uint8=True` it gives the same pixels); the normaliser and the size rule are shared with it.
 """
 
 from __future__ import annotations
@@ -18,9 +22,11 @@ import numpy as np
 from PIL import Image
 
 from sedino_jax.errors import ImageError
+from sedino_jax.towers.image import IMAGENET_MEAN, IMAGENET_STD, center_crop, normalize, shortest_edge_size
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
+__all__ = [
+    "IMAGENET_MEAN", "IMAGENET_STD", "preprocess", "preprocess_to_patch_multiple", "shortest_edge_size",
+]
 
 
 def _to_pil_rgb(image: Any) -> Image.Image:
@@ -56,35 +62,6 @@ def _as_image_list(images: Any) -> list[Image.Image]:
     )
 
 
-def shortest_edge_size(height: int, width: int, shortest_edge: int) -> tuple[int, int]:
-    """(new_height, new_width) with the shorter side equal to `shortest_edge`; the longer one is truncated,
-    as transformers' `get_resize_output_image_size(default_to_square=False)` does."""
-    short, long = (width, height) if width <= height else (height, width)
-    new_long = int(shortest_edge * long / short)
-    return (new_long, shortest_edge) if width <= height else (shortest_edge, new_long)
-
-
-def _center_crop(array: np.ndarray, crop_hw: tuple[int, int]) -> np.ndarray:
-    """Center crop (H, W, C) uint8, zero-padding first when the image is smaller (transformers' rule)."""
-    height, width = array.shape[:2]
-    crop_h, crop_w = crop_hw
-    top, left = (height - crop_h) // 2, (width - crop_w) // 2
-    if top >= 0 and left >= 0:
-        return array[top : top + crop_h, left : left + crop_w]
-    new_h, new_w = max(crop_h, height), max(crop_w, width)
-    padded = np.zeros((new_h, new_w, array.shape[2]), array.dtype)
-    pad_top, pad_left = -(-(new_h - height) // 2), -(-(new_w - width) // 2)  # ceil
-    padded[pad_top : pad_top + height, pad_left : pad_left + width] = array
-    top, left = top + pad_top, left + pad_left
-    return padded[max(0, top) : min(new_h, top + crop_h), max(0, left) : min(new_w, left + crop_w)]
-
-
-def _normalise(array: np.ndarray, mean: Sequence[float], std: Sequence[float]) -> np.ndarray:
-    # transformers: uint8 -> float64 * (1/255) -> float32, then (x - mean) / std in float32
-    scaled = (array.astype(np.float64) * (1 / 255)).astype(np.float32)
-    return (scaled - np.asarray(mean, np.float32)) / np.asarray(std, np.float32)
-
-
 def preprocess(
     images: Any,
     *,
@@ -103,7 +80,7 @@ def preprocess(
     for image in _as_image_list(images):
         new_h, new_w = shortest_edge_size(image.height, image.width, shortest_edge)
         resized = np.asarray(image.resize((new_w, new_h), resample=Image.Resampling.BICUBIC))  # (h, w, 3)
-        out.append(_normalise(_center_crop(resized, crop_hw), mean, std))
+        out.append(normalize(center_crop(resized, crop_hw), mean, std))
     return np.stack(out)  # (B, crop_h, crop_w, 3)
 
 
@@ -130,4 +107,4 @@ def preprocess_to_patch_multiple(
     new_h = max(patch_size, int(round(height / patch_size)) * patch_size)
     new_w = max(patch_size, int(round(width / patch_size)) * patch_size)
     resized = np.asarray(image.resize((new_w, new_h), resample=Image.Resampling.BICUBIC))
-    return _normalise(resized, mean, std)[None]  # (1, H, W, 3)
+    return normalize(resized, mean, std)[None]  # (1, H, W, 3)

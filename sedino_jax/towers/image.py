@@ -1,0 +1,397 @@
+"""Image resizing, cropping and normalisation in `jnp`: pure, jittable, on the device.
+
+Everything that depends only on sizes is decided in numpy at trace time: resampling is separable, so each
+axis becomes a constant (out, in) weight matrix applied with one einsum; crop offsets are Python integers.
+A jitted policy, the encoder and the segmenter can therefore prepare rendered frames or photos inside the
+compiled program (no host round trip, no PIL).
+
+Two resampling conventions, chosen by `antialias`:
+- `antialias=True` (the default): PIL's `Image.resize` filter, which is also PyTorch's
+  `interpolate(..., antialias=True)`: bicubic is Keys' kernel with a = -0.5, bilinear the triangle; when
+  downsampling the kernel is stretched by the scale (so every input pixel contributes); taps outside the
+  image are dropped and the rest renormalised to sum to one.
+- `antialias=False`: PyTorch's default `interpolate`: bicubic a = -0.75 with four taps and clamped
+  indices, bilinear two taps; `align_corners` as in PyTorch.
+In float the weights are computed in float32 as PyTorch computes them (within a float32 ulp of
+`F.interpolate`). `round_uint8=True` instead reproduces PIL's 8-bit resampling exactly: PIL's weights in
+float64, quantised to its 22-bit fixed point, the horizontal pass first, each pass rounded and clipped to
+0..255 (the integer sums are carried through float32 matmuls split into 8-bit pieces, so every partial
+sum is an exact integer), giving the same uint8 pixels as `Image.resize(..., BICUBIC | BILINEAR)`.
+
+`preprocess` chains shortest-edge resize, center crop (transformers' integer offsets, zero padding when the
+image is smaller than the crop) and normalisation; with `round_uint8=True` it equals the Hugging Face
+processors' PIL path (`towers.preprocessing.preprocess`), which stays the host reference.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sedino_jax.errors import ImageError
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
+CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
+
+METHODS = ("bilinear", "bicubic")
+_HIGHEST = jax.lax.Precision.HIGHEST
+_PIL_PRECISION_BITS = 22  # PIL's fixed point for 8-bit images: 32 - 8 - 2 bits
+
+
+# ----------------------------------------------------------------------------------------------- sizes
+def shortest_edge_size(height: int, width: int, shortest_edge: int) -> tuple[int, int]:
+    """(new_height, new_width) with the shorter side equal to `shortest_edge`; the longer one is truncated,
+    as transformers' `get_resize_output_image_size(default_to_square=False)` does."""
+    if min(height, width, shortest_edge) <= 0:
+        raise ImageError(f"sizes must be positive, got image {height}x{width}, shortest edge {shortest_edge}")
+    short, long = (width, height) if width <= height else (height, width)
+    new_long = int(shortest_edge * long / short)
+    return (new_long, shortest_edge) if width <= height else (shortest_edge, new_long)
+
+
+def _pair(size: int | Sequence[int], what: str) -> tuple[int, int]:
+    pair = (size, size) if isinstance(size, int | np.integer) else tuple(size)
+    if len(pair) != 2 or not all(isinstance(s, int | np.integer) and s > 0 for s in pair):
+        raise ImageError(f"{what} must be a positive int or a (height, width) pair of them, got {size!r}")
+    return int(pair[0]), int(pair[1])
+
+
+def _check_method(method: str) -> None:
+    if method not in METHODS:
+        raise ImageError(f"unknown resize method {method!r}; expected one of {METHODS}")
+
+
+def _check_images(images: Any, what: str = "images", channels: int | None = None) -> None:
+    shape = getattr(images, "shape", None)
+    if shape is None or len(shape) not in (3, 4):
+        raise ImageError(f"{what} must be an array (B, H, W, C) or (H, W, C), got shape {shape}")
+    if channels is not None and shape[-1] != channels:
+        raise ImageError(f"{what} must have {channels} channels (..., H, W, {channels}), got shape {shape}")
+    if min(shape[-3:]) <= 0:
+        raise ImageError(f"{what} are empty: shape {shape}")
+
+
+# ------------------------------------------------------------------------- PyTorch's weights (float32)
+def _fma(a, b, c):
+    """float32 fused multiply-add: PyTorch's compiled kernels contract `a * b + c` into one rounding."""
+    return np.float32(np.float64(a) * np.float64(b) + np.float64(c))
+
+
+def _cubic_near(x, a):  # Keys' kernel on |x| <= 1: ((a + 2) x - (a + 3)) x^2 + 1
+    return _fma(_fma(a + 2, x, -(a + 3)) * x, x, np.float32(1.0))
+
+
+def _cubic_far(x, a):  # on 1 < |x| < 2: ((a x - 5a) x + 8a) x - 4a
+    return _fma(_fma(_fma(a, x, -5 * a), x, 8 * a), x, -4 * a)
+
+
+@functools.lru_cache(maxsize=256)
+def resize_matrix(
+    in_size: int,
+    out_size: int,
+    *,
+    method: str = "bicubic",
+    antialias: bool = True,
+    align_corners: bool = False,
+    scale_factor: float | None = None,
+) -> np.ndarray:
+    """(out_size, in_size) float32 matrix M with `resized = M @ signal`, as PyTorch's `interpolate`
+    resamples one axis (`antialias`, `align_corners` as there; see the module docstring).
+
+    `scale_factor`, when given, is what PyTorch uses to map output to input coordinates
+    (src = (dst + 0.5) / scale_factor - 0.5) instead of in_size / out_size: passing `scale_factor=` to
+    `interpolate` therefore gives different numbers from passing the `size=` it rounds to.
+    Coordinates and weights are computed in float32 with fused multiply-adds, as PyTorch's compiled kernels
+    do for float32 tensors (within one float32 ulp); in float64 the weights differ by ~2e-6.
+    The result is cached and read-only.
+    """
+    _check_method(method)
+    if in_size <= 0 or out_size <= 0:
+        raise ImageError(f"resize sizes must be positive, got {in_size} -> {out_size}")
+    if align_corners and antialias:
+        raise ImageError("align_corners applies to antialias=False only (PIL's filter has no such option)")
+    f32 = np.float32
+    matrix = np.zeros((out_size, in_size), dtype=np.float32)
+    one = f32(1.0)
+    if align_corners:  # input pixels per output pixel, corner to corner
+        scale = f32(in_size - 1) / f32(out_size - 1) if out_size > 1 else f32(0.0)
+    else:
+        scale = f32(1.0 / scale_factor) if scale_factor else f32(in_size) / f32(out_size)
+    if not antialias:
+        for i in range(out_size):
+            if align_corners:
+                real = scale * f32(i)
+            else:
+                real = _fma(scale, f32(i + 0.5), f32(-0.5))
+            if method == "bilinear":
+                if in_size == out_size and not scale_factor:
+                    matrix[i, i] = 1.0  # PyTorch's shortcut: equal sizes copy
+                    continue
+                real = max(real, f32(0.0))  # linear (not cubic) clamps negative source coordinates
+                index = min(int(np.floor(real)), in_size - 1)
+                frac = min(max(real - f32(index), f32(0.0)), one)
+                matrix[i, index] += one - frac
+                matrix[i, min(index + 1, in_size - 1)] += frac
+                continue
+            a = f32(-0.75)
+            index = min(int(np.floor(real)), in_size - 1)
+            t = min(max(real - f32(index), f32(0.0)), one)
+            taps = [_cubic_far(t + one, a), _cubic_near(t, a), _cubic_near(one - t, a)]
+            taps.append(_cubic_far(one - t + one, a))
+            for j, weight in enumerate(taps):
+                matrix[i, min(max(index - 1 + j, 0), in_size - 1)] += weight
+        matrix.flags.writeable = False
+        return matrix
+
+    half = f32(2.0) if method == "bicubic" else f32(1.0)  # the kernel's support at scale 1
+    support = half * scale if scale >= 1.0 else half
+    inv_scale = f32(1.0) / scale if scale >= 1.0 else f32(1.0)
+    a = f32(-0.5)
+
+    def kernel(x):
+        x = abs(x)
+        if method == "bilinear":
+            return one - x if x < 1.0 else f32(0.0)
+        return _cubic_near(x, a) if x < 1.0 else (_cubic_far(x, a) if x < 2.0 else f32(0.0))
+
+    for i in range(out_size):
+        center = scale * f32(i + 0.5)
+        lo = max(int(center - support + f32(0.5)), 0)  # C++ truncation toward zero, then clamp, as PyTorch
+        hi = min(int(center + support + f32(0.5)), in_size)
+        weights = np.array([kernel((f32(j) - center + f32(0.5)) * inv_scale) for j in range(lo, hi)], f32)
+        total = f32(0.0)
+        for weight in weights:  # sequential float32 sum, as the C++ loop
+            total = total + weight
+        matrix[i, lo:hi] = weights / total if total != 0.0 else weights
+    matrix.flags.writeable = False
+    return matrix
+
+
+# ---------------------------------------------------------------------------- PIL's weights (float64)
+def _pil_bicubic(x: float) -> float:  # PIL's bicubic_filter, a = -0.5, in its evaluation order
+    a = -0.5
+    x = -x if x < 0.0 else x
+    if x < 1.0:
+        return ((a + 2.0) * x - (a + 3.0)) * x * x + 1
+    if x < 2.0:
+        return (((x - 5) * x + 8) * x - 4) * a
+    return 0.0
+
+
+def _pil_bilinear(x: float) -> float:
+    x = -x if x < 0.0 else x
+    return 1.0 - x if x < 1.0 else 0.0
+
+
+@functools.lru_cache(maxsize=256)
+def pil_fixed_point_matrix(in_size: int, out_size: int, method: str = "bicubic") -> np.ndarray:
+    """(out_size, in_size) int64: PIL's 8-bit resampling coefficients (`precompute_coeffs` in float64,
+    then `normalize_coeffs_8bpc`), in units of 2**-22. Cached and read-only."""
+    _check_method(method)
+    if in_size <= 0 or out_size <= 0:
+        raise ImageError(f"resize sizes must be positive, got {in_size} -> {out_size}")
+    filt, base_support = (_pil_bicubic, 2.0) if method == "bicubic" else (_pil_bilinear, 1.0)
+    scale = in_size / out_size
+    filterscale = max(scale, 1.0)
+    support = base_support * filterscale
+    matrix = np.zeros((out_size, in_size), np.int64)
+    for i in range(out_size):
+        center = (i + 0.5) * scale
+        inv = 1.0 / filterscale
+        lo = max(int(center - support + 0.5), 0)
+        hi = min(int(center + support + 0.5), in_size)
+        weights = [filt((j - center + 0.5) * inv) for j in range(lo, hi)]
+        total = 0.0
+        for w in weights:
+            total += w
+        if total != 0.0:
+            weights = [w / total for w in weights]
+        unit = float(1 << _PIL_PRECISION_BITS)
+        matrix[i, lo:hi] = [int(w * unit - 0.5) if w < 0 else int(w * unit + 0.5) for w in weights]
+    matrix.flags.writeable = False
+    return matrix
+
+
+# ------------------------------------------------------------------------------------------ applying
+def _apply_float(x: jax.Array, matrix: np.ndarray, axis: str) -> jax.Array:
+    """x (..., H, W, C) float32; matrix (out, in) along H (`axis="h"`) or W."""
+    m = jnp.asarray(matrix, jnp.float32)
+    spec = "hH,...HWc->...hWc" if axis == "h" else "wW,...hWc->...hwc"
+    return jnp.einsum(spec, m, x, precision=_HIGHEST, preferred_element_type=jnp.float32)
+
+
+def _apply_fixed_point(x: jax.Array, matrix: np.ndarray, axis: str) -> jax.Array:
+    """One PIL 8-bit pass: x (..., H, W, C) float32 holding integers 0..255 -> the same, rounded as PIL.
+
+    PIL sums pixel * coefficient in int32 (coefficients in units of 2**-22), adds 2**21 and shifts: the
+    coefficients are cut into pieces of `bits` bits so that every product and partial sum of the float32
+    matmuls is an integer below 2**24 (exact), then recombined in int32.
+    """
+    taps = int((matrix != 0).sum(axis=1).max())
+    bits = min(8, int(math.floor(math.log2((1 << 24) / (255 * max(taps, 1))))))
+    if bits < 1:
+        raise ImageError(f"a downscale with {taps} taps per pixel is too large for the exact uint8 path")
+    pieces, shift, rest = [], 0, matrix.astype(np.int64)
+    while True:
+        if (rest >= -(1 << bits)).all() and (rest < (1 << bits)).all():
+            pieces.append((shift, rest))  # the top piece, signed
+            break
+        pieces.append((shift, rest & ((1 << bits) - 1)))
+        rest, shift = rest >> bits, shift + bits
+    acc = jnp.full(x.shape[:-3] + ((matrix.shape[0], x.shape[-2]) if axis == "h" else
+                                   (x.shape[-3], matrix.shape[0])) + x.shape[-1:],
+                   1 << (_PIL_PRECISION_BITS - 1), jnp.int32)
+    for shift, piece in pieces:
+        partial = _apply_float(x, piece.astype(np.float32), axis)  # exact integers
+        acc = acc + jnp.left_shift(jnp.round(partial).astype(jnp.int32), shift)
+    return jnp.clip(jnp.right_shift(acc, _PIL_PRECISION_BITS), 0, 255).astype(jnp.float32)
+
+
+def resize(
+    images: jax.Array,
+    size: int | Sequence[int],
+    method: str = "bicubic",
+    *,
+    antialias: bool = True,
+    align_corners: bool = False,
+    round_uint8: bool = False,
+    scale_factor: Sequence[float] | None = None,
+) -> jax.Array:
+    """Resize images (B, H, W, C) or (H, W, C) to (..., h, w, C); pure and jittable (sizes are static).
+
+    method: "bicubic" or "bilinear". antialias=True: PIL's filter (= PyTorch's antialias=True);
+    antialias=False: PyTorch's default `interpolate` (`align_corners` as there; `scale_factor` (sh, sw)
+    as PyTorch's `scale_factor=` coordinate mapping). Returns float32 on the input's scale (uint8 input is
+    read as 0..255).
+    round_uint8=True (uint8 input, antialias=True): PIL's 8-bit resampling exactly, horizontal pass first,
+    each pass rounded to 0..255; returns uint8.
+    """
+    _check_images(images)
+    _check_method(method)
+    out_h, out_w = _pair(size, "resize size")
+    in_h, in_w = images.shape[-3], images.shape[-2]
+    if round_uint8:
+        if jnp.dtype(images.dtype) != jnp.uint8:
+            raise ImageError(f"round_uint8=True reproduces PIL on uint8 images, got dtype {images.dtype}")
+        if not antialias or align_corners or scale_factor is not None:
+            raise ImageError("round_uint8=True reproduces PIL, which always antialiases (antialias=True, "
+                             "no align_corners or scale_factor)")
+        x = images.astype(jnp.float32)
+        if in_w != out_w:  # PIL skips a pass whose size does not change
+            x = _apply_fixed_point(x, pil_fixed_point_matrix(in_w, out_w, method), "w")
+        if in_h != out_h:
+            x = _apply_fixed_point(x, pil_fixed_point_matrix(in_h, out_h, method), "h")
+        return x.astype(jnp.uint8)
+    sh, sw = (None, None) if scale_factor is None else tuple(float(s) for s in scale_factor)
+    x = images.astype(jnp.float32)
+    if in_w != out_w or sw is not None:
+        cols = resize_matrix(in_w, out_w, method=method, antialias=antialias, align_corners=align_corners,
+                             scale_factor=sw)
+        x = _apply_float(x, cols, "w")
+    if in_h != out_h or sh is not None:
+        rows = resize_matrix(in_h, out_h, method=method, antialias=antialias, align_corners=align_corners,
+                             scale_factor=sh)
+        x = _apply_float(x, rows, "h")
+    return x
+
+
+def resize_shortest_edge(
+    images: jax.Array,
+    size: int,
+    method: str = "bicubic",
+    *,
+    antialias: bool = True,
+    round_uint8: bool = False,
+) -> jax.Array:
+    """Resize so the shorter side is `size`, the longer one scaled and truncated as transformers does
+    (`shortest_edge_size`). images (B, H, W, C) or (H, W, C); see `resize` for the options."""
+    _check_images(images)
+    if not isinstance(size, int | np.integer) or size <= 0:
+        raise ImageError(f"shortest edge must be a positive int, got {size!r}")
+    new_hw = shortest_edge_size(images.shape[-3], images.shape[-2], int(size))
+    return resize(images, new_hw, method, antialias=antialias, round_uint8=round_uint8)
+
+
+def center_crop(images: jax.Array, size: int | Sequence[int]) -> jax.Array:
+    """Center crop (B, H, W, C) or (H, W, C) to (..., h, w, C) with transformers' integer offsets
+    (top = (H - h) // 2); a side smaller than the crop is zero-padded first, as transformers does.
+    numpy in -> numpy out (the host path), otherwise jnp."""
+    _check_images(images)
+    xp = np if isinstance(images, np.ndarray) else jnp
+    crop_h, crop_w = _pair(size, "crop size")
+    height, width = images.shape[-3], images.shape[-2]
+    top, left = (height - crop_h) // 2, (width - crop_w) // 2
+    if top < 0 or left < 0:
+        new_h, new_w = max(crop_h, height), max(crop_w, width)
+        pad_top, pad_left = -(-(new_h - height) // 2), -(-(new_w - width) // 2)  # ceil
+        widths = [(0, 0)] * (images.ndim - 3)
+        widths += [(pad_top, new_h - height - pad_top), (pad_left, new_w - width - pad_left), (0, 0)]
+        images = xp.pad(images, widths)
+        top, left = max(0, top + pad_top), max(0, left + pad_left)
+    return images[..., top : top + crop_h, left : left + crop_w, :]
+
+
+def normalize(images: Any, mean: Sequence[float] = IMAGENET_MEAN, std: Sequence[float] = IMAGENET_STD
+              ) -> Any:
+    """uint8 images -> /255, or float images in [0, 1] as they are -> (x - mean) / std in float32.
+
+    The one normaliser: numpy in -> numpy out (the host path, equal to transformers' rescale + normalise:
+    x / 255 in float32 is what its float64 `x * (1/255)` rounds to for every uint8 value); jax arrays and
+    tracers -> jnp. Channels last; `mean`/`std` have one value per channel.
+    """
+    xp = np if isinstance(images, np.ndarray) else jnp
+    shape = getattr(images, "shape", None)
+    if shape is None or len(shape) < 1:
+        raise ImageError(f"normalize takes an array (..., C), got {type(images).__name__}")
+    mean32, std32 = np.asarray(mean, np.float32).reshape(-1), np.asarray(std, np.float32).reshape(-1)
+    if mean32.shape != std32.shape or mean32.shape[0] not in (1, shape[-1]):
+        raise ImageError(f"mean {tuple(mean)} / std {tuple(std)} must have one value per channel "
+                         f"({shape[-1]}) or one in all")
+    if not (std32 > 0).all():
+        raise ImageError(f"std must be positive, got {tuple(std)}")
+    if xp.dtype(images.dtype) == xp.uint8:
+        scaled = images.astype(xp.float32) / xp.float32(255.0)
+    elif xp.issubdtype(images.dtype, xp.floating):
+        scaled = images.astype(xp.float32)
+    else:
+        raise ImageError(f"normalize takes uint8 (0..255) or float (0..1) images, got dtype {images.dtype}")
+    return (scaled - mean32) / std32
+
+
+def preprocess(
+    images: jax.Array,
+    *,
+    size: int,
+    crop: int | Sequence[int],
+    mean: Sequence[float] = IMAGENET_MEAN,
+    std: Sequence[float] = IMAGENET_STD,
+    method: str = "bicubic",
+    round_uint8: bool = True,
+) -> jax.Array:
+    """images (B, H, W, 3) uint8 (or float in [0, 1]) -> (B, crop_h, crop_w, 3) float32, normalised.
+
+    Shortest edge to `size` (PIL's filter), center crop `crop`, /255, (x - mean) / std: the Hugging Face
+    DINOv2 / CLIP processors. round_uint8=True (uint8 input only) rounds the resized image to uint8 as PIL
+    does, which makes the result equal to the host path `towers.preprocessing.preprocess`; False keeps the
+    resized values in float (a mean absolute difference of ~0.2 / 255 from PIL).
+    """
+    _check_images(images, channels=3)
+    if images.ndim != 4:
+        raise ImageError(f"preprocess takes a batch (B, H, W, 3), got shape {tuple(images.shape)}")
+    is_uint8 = jnp.dtype(images.dtype) == jnp.uint8
+    if not is_uint8 and not jnp.issubdtype(images.dtype, jnp.floating):
+        raise ImageError(f"preprocess takes uint8 (0..255) or float (0..1) images, got {images.dtype}")
+    if round_uint8 and is_uint8:
+        resized = resize_shortest_edge(images, size, method, round_uint8=True)  # (B, h, w, 3) uint8
+        return normalize(center_crop(resized, crop), mean, std)
+    pixels = images.astype(jnp.float32) * (1.0 if is_uint8 else 255.0)  # resample on 0..255 as PIL does
+    resized = jnp.clip(resize_shortest_edge(pixels, size, method), 0.0, 255.0)  # (B, h, w, 3), as PIL clips
+    return normalize(center_crop(resized, crop) / 255.0, mean, std)

@@ -12,6 +12,7 @@ from sedino_jax.towers.prompts import (
     TALK2DINO_TEMPLATES,
     class_text_embeddings,
     load_class_names,
+    parse_class_names,
 )
 
 
@@ -22,7 +23,7 @@ def model() -> ClipModel:
         vision=ClipVisionConfig(image_size=16, patch_size=8, width=32, mlp_dim=64, depth=1, num_heads=2),
         projection_dim=24,
     )
-    return ClipModel(init_params(config, 0), config, max_batch=64)
+    return ClipModel(config, init_params(config, 0), max_batch=64)
 
 
 def test_template_sets():
@@ -33,7 +34,7 @@ def test_template_sets():
 
 
 def test_class_embeddings_equal_hand_computation(model):
-    classes = ["cat", ["dog", "puppy", "hound"], "aeroplane, airplane"]
+    classes = ["cat", ["dog", "puppy", "hound"], "aeroplane; airplane"]
     out = class_text_embeddings(model, classes, TALK2DINO_TEMPLATES)
     assert out.embeddings.shape == (3, 3, 24) and out.embeddings.dtype == np.float32
     assert out.mask.tolist() == [[True, False, False], [True, True, True], [True, True, False]]
@@ -53,7 +54,7 @@ def test_class_embeddings_equal_hand_computation(model):
 
 def test_named_template_sets_and_class_file(model, tmp_path):
     path = tmp_path / "cls_voc.txt"
-    path.write_text("background\naeroplane, airplane\n\n person ,people \n")
+    path.write_text("# VOC\nbackground\naeroplane; airplane  # two names\n\n person ;people \n")
     classes = load_class_names(path)
     assert classes == [["background"], ["aeroplane", "airplane"], ["person", "people"]]
     simple = class_text_embeddings(model, classes, "simple")
@@ -62,6 +63,28 @@ def test_named_template_sets_and_class_file(model, tmp_path):
     imagenet = class_text_embeddings(model, ["cat"], "imagenet")
     expected = np.asarray(model.encode_text([t.format("cat") for t in IMAGENET_TEMPLATES])).mean(0)
     np.testing.assert_allclose(imagenet.embeddings[0, 0], expected, rtol=1e-5, atol=1e-6)
+
+
+def test_one_class_name_syntax_for_files_and_flags(tmp_path):
+    """`;` between synonyms, `,` or new lines between classes; the same text as a flag and as a file."""
+    text = "person; man, bottle\n# a comment line\n\ndining   table;table  # trailing comment\nchair,\tsofa\n"
+    expected = [["person", "man"], ["bottle"], ["dining table", "table"], ["chair"], ["sofa"]]
+    assert parse_class_names(text) == expected
+    (tmp_path / "classes.txt").write_text(text)
+    assert load_class_names(tmp_path / "classes.txt") == expected
+    assert parse_class_names(["person;man", ["bottle"], "dining table"]) == [["person", "man"], ["bottle"],
+                                                                           ["dining table"]]
+    assert parse_class_names(expected) == expected  # parsed lists pass through unchanged
+    for bad, match in [("", "no class names"), ("# only a comment\n\n", "no class names"),
+                       ("cat,,dog", "class 1: empty class name"),
+                       ("cat;;kitten", "class 0: empty class name"),
+                       ("cat,dog,Cat", "appears twice"), ("cat;dog,dog", "appears twice"),
+                       (["cat, dog"], "holds several classes"), ([["cat"], 3], "class 1: expected a name"),
+                       (7, "a string or a list")]:
+        with pytest.raises(SedinoError, match=match):
+            parse_class_names(bad)
+    # the prompt ensembles take repeated names (they only repeat embeddings)
+    assert parse_class_names(["cat", "cat"], unique=False) == [["cat"], ["cat"]]
 
 
 @pytest.mark.parametrize(

@@ -16,10 +16,8 @@ from sedino_jax.encoder.segmentation import (
     Segmenter,
     background_clean,
     pamr,
-    parse_classes,
     resize_bilinear,
 )
-from sedino_jax.errors import SedinoError
 
 SIZE = 56
 
@@ -92,15 +90,6 @@ def test_background_clean_matches_talk2dino_equations():
     per_class = (per_class - lo) / max(hi, hi - lo) * (mask.max() - mask.min()) + mask.min()
     ref = (mask.reshape(classes, -1) + 0.2 * per_class).reshape(classes, h, w) / 1.2
     np.testing.assert_allclose(ours, ref, rtol=1e-5, atol=1e-6)
-
-
-def test_parse_classes_and_errors():
-    assert parse_classes("person;man, bottle ,chair") == [["person", "man"], ["bottle"], ["chair"]]
-    assert parse_classes([["sky", "clouds"], "road"]) == [["sky", "clouds"], ["road"]]
-    for bad, match in [("", "empty name"), ([], "no classes"), ("cat,dog,Cat", "appears twice"),
-                       ("cat;dog,dog", "appears twice"), ("cat,,dog", "empty name")]:
-        with pytest.raises(SedinoError, match=match):
-            parse_classes(bad)
 
 
 # ------------------------------------------------------------------------------ random towers from disk
@@ -199,16 +188,20 @@ def test_encode_cli_prints_tags_heads_and_writes_heatmaps(checkpoints, photos, t
 
 @pytest.mark.parametrize("argv,match", [
     (["segment", "{bad}", "--classes", "cat", "--out", "{out}"], "cannot decode"),
-    (["segment", "{img}", "--classes", "", "--out", "{out}"], "empty name"),
+    (["segment", "{img}", "--classes", "", "--out", "{out}"], "no class names"),
+    (["segment", "{img}", "--classes", "cat,,dog", "--out", "{out}"], "empty class name"),
     (["segment", "{img}", "--classes", "cat,dog,cat", "--out", "{out}"], "appears twice"),
     (["segment", "{img}", "--classes-file", "{out}/missing.txt", "--out", "{out}"], "cannot read"),
+    (["segment", "{img}", "--classes-file", "{dup}", "--out", "{out}"], "'Cat' appears twice"),
     (["encode", "{img}", "--instruction", "   "], "empty instruction"),
     (["encode", "{bad}", "--instruction", "open the drawer"], "cannot decode"),
 ])
 def test_cli_bad_input_is_one_clean_line(argv, match, tmp_path, photos, capsys):
     (tmp_path / "bad.png").write_bytes(b"not an image at all")
     Image.fromarray(photos["chelsea"]).save(tmp_path / "img.png")
-    argv = [a.format(bad=tmp_path / "bad.png", img=tmp_path / "img.png", out=tmp_path / "o") for a in argv]
+    (tmp_path / "dup.txt").write_text("# the flag's syntax\ncat; kitten\n\ndog, Cat\n")
+    argv = [a.format(bad=tmp_path / "bad.png", img=tmp_path / "img.png", out=tmp_path / "o",
+                     dup=tmp_path / "dup.txt") for a in argv]
     rc = sedino_main(argv + ["--dinov2", str(tmp_path / "none"), "--clip", str(tmp_path / "none")])
     assert rc == 2
     err = capsys.readouterr().err

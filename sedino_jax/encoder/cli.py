@@ -56,9 +56,11 @@ def _register_encode_segment(subparsers: argparse._SubParsersAction) -> None:
     seg = subparsers.add_parser("segment", help="open-vocabulary segmentation of an image for class names")
     seg.add_argument("image", metavar="IMAGE")
     group = seg.add_mutually_exclusive_group(required=True)
-    group.add_argument("--classes", help="comma-separated classes; synonyms of one class joined by ';'")
+    group.add_argument("--classes", help="classes separated by ',', synonyms of one class by ';' "
+                       "(e.g. 'person;man,bottle')")
     group.add_argument("--classes-file", metavar="FILE",
-                       help="one class per line, synonyms separated by commas (the benchmark files' format)")
+                       help="a class-name file: the --classes syntax, usually one class per line; "
+                       "blank lines and '#' comments skipped")
     seg.add_argument("--out", required=True, metavar="DIR", help="output directory (label and overlay PNGs)")
     seg.add_argument("--size", type=int, default=448, help="window side (multiple of 14)")
     seg.add_argument("--slide", action="store_true", help="slide windows (stride --stride) over the image")
@@ -136,9 +138,9 @@ def _segment(args: argparse.Namespace) -> int:
 
     from PIL import Image
 
-    from sedino_jax.encoder.segmentation import Segmenter, label_image, load_image, overlay, parse_classes
+    from sedino_jax.encoder.segmentation import Segmenter, label_image, load_image, overlay
     from sedino_jax.errors import SedinoError
-    from sedino_jax.towers.prompts import load_class_names
+    from sedino_jax.towers.prompts import load_class_names, parse_class_names
 
     image = load_image(args.image)
     try:
@@ -146,7 +148,7 @@ def _segment(args: argparse.Namespace) -> int:
     except OSError as error:
         reason = error.strerror or error
         raise SedinoError(f"cannot read --classes-file {args.classes_file}: {reason}") from None
-    classes = parse_classes(classes)  # a bad class list fails before the towers load
+    classes = parse_class_names(classes)  # a bad class list fails before the towers load
     encoder = _load_encoder(args)
     background = None if args.background < 0 else args.background
     segmenter = Segmenter(encoder, size=args.size, slide=args.slide, stride=args.stride,

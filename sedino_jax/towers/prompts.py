@@ -7,16 +7,22 @@ ProxyCLIP segmentation family uses them). `TALK2DINO_TEMPLATES`: the 7 Talk2DINO
 
 A class name's embedding is the mean over templates of the raw projected CLIP text features
 (`encode_text`, un-normalised), as Talk2DINO's `build_text_embedding` does; normalising (before or after
-an aligner) is left to the caller. A class may have several synonyms ("a list", or one line
-"synonym1, synonym2" as in class-name files): each synonym keeps its own embedding, with a mask, so a
-caller can take the max of its scores over a class's synonyms.
+an aligner) is left to the caller. A class may have several synonyms: each synonym keeps its own
+embedding, with a mask, so a caller can take the max of its scores over a class's synonyms.
+
+Class names have one syntax, for files and command-line flags alike (`parse_class_names`): `;` between the
+synonyms of one class, `,` or a new line between classes; blank lines and `#` comments are skipped:
+
+    # VOC, a few classes
+    aeroplane; airplane
+    person; people, bottle
 """
 
 from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -132,26 +138,65 @@ class ClassTextEmbeddings(NamedTuple):
     synonyms: list[list[str]]
 
 
-def parse_class(entry: str | Sequence[str], index: int = 0) -> list[str]:
-    """One class: a name, a "synonym1, synonym2" line, or a list of synonyms -> stripped synonym list."""
+def _clean(name: str) -> str:
+    return " ".join(name.split())  # inner runs of whitespace -> one space
+
+
+def _synonyms(entry: Any, index: int) -> list[str]:
+    """One class from a list: "name", "syn1; syn2" or a list of synonyms -> cleaned synonyms."""
     if isinstance(entry, str):
-        names = entry.split(",")
-    elif isinstance(entry, Sequence) and all(isinstance(n, str) for n in entry):
-        names = list(entry)
+        if "," in entry or "\n" in entry:
+            raise SedinoError(f"class {index}: {entry!r:.80} holds several classes (',' and new lines "
+                              "separate classes); in a list give one class per item, synonyms joined by ';'")
+        names = entry.split(";")
+    elif isinstance(entry, Sequence) and entry and all(isinstance(n, str) for n in entry):
+        names = [n for item in entry for n in item.split(";")]
     else:
         raise SedinoError(
-            f"class {index}: expected a name, a 'a, b' line or a list of names, got {entry!r:.80}"
+            f"class {index}: expected a name, a 'a; b' string or a list of names, got {entry!r:.80}"
         )
-    names = [n.strip() for n in names]
-    if not names or any(not n for n in names):
-        raise SedinoError(f"class {index}: empty class name in {entry!r:.80}")
+    names = [_clean(n) for n in names]
+    if any(not n for n in names):
+        raise SedinoError(f"class {index}: empty class name in {entry!r:.80}: expected e.g. 'person; man'")
     return names
 
 
+def parse_class_names(
+    classes: str | Sequence[str | Sequence[str]], *, unique: bool = True
+) -> list[list[str]]:
+    """Class names -> the synonyms of each class, in order.
+
+    A string uses the one class-name syntax: `;` between synonyms, `,` or a new line between classes, blank
+    lines and `#` comments (to the end of a line) skipped: "person; man, bottle" -> [["person", "man"],
+    ["bottle"]]. A list holds one class per item: a name, a "syn1; syn2" string or a list of synonyms.
+    Whitespace inside a name is collapsed. SedinoError on no class, an empty name (e.g. "cat,,dog") or,
+    with `unique`, a name given twice (case-insensitively), which would make labels ambiguous.
+    """
+    if isinstance(classes, str):
+        lines = (line.split("#", 1)[0] for line in classes.splitlines())
+        items: list[Any] = [item for line in lines if line.strip() for item in line.split(",")]
+    elif isinstance(classes, Sequence):
+        items = list(classes)
+    else:
+        raise SedinoError(f"class names must be a string or a list, got {type(classes).__name__}")
+    parsed = [_synonyms(entry, i) for i, entry in enumerate(items)]
+    if not parsed:
+        raise SedinoError("no class names given: expected e.g. 'person; man, bottle, chair'")
+    seen: dict[str, int] = {}
+    for i, names in enumerate(parsed if unique else []):
+        for name in names:
+            key = name.lower()
+            if key in seen:
+                raise SedinoError(f"class name {name!r} appears twice (classes {seen[key]} and {i}): give "
+                                  "each name once; synonyms of one class go together as 'a; b'")
+            seen[key] = i
+    return parsed
+
+
 def load_class_names(path: str | os.PathLike) -> list[list[str]]:
-    """A class-name file: one class per non-empty line, synonyms separated by commas."""
-    lines = [line for line in open(path, encoding="utf-8").read().splitlines() if line.strip()]
-    return [parse_class(line, i) for i, line in enumerate(lines)]
+    """A class-name file (`parse_class_names`' syntax, usually one class per line) -> synonyms per class."""
+    with open(path, encoding="utf-8") as f:
+        return parse_class_names(f.read())
 
 
 def _check_templates(templates: Sequence[str]) -> list[str]:
@@ -179,11 +224,7 @@ def class_text_embeddings(
     of "{}" templates or a set name ("imagenet", "talk2dino", "simple").
     """
     templates = _check_templates(templates)
-    if isinstance(classes, str):
-        classes = [classes]
-    synonyms = [parse_class(entry, i) for i, entry in enumerate(classes)]
-    if not synonyms:
-        raise SedinoError("no class names given")
+    synonyms = parse_class_names(classes, unique=False)  # repeated names only repeat embeddings here
     unique = list(dict.fromkeys(name for names in synonyms for name in names))
     texts = [template.format(name) for name in unique for template in templates]
     features = np.asarray(clip_model.encode_text(texts), np.float32)  # (U * T, P)

@@ -27,31 +27,27 @@ from PIL import Image
 from sedino_jax.encoder.aligner import apply_aligner
 from sedino_jax.encoder.heads import cls_patch_logits, l2_normalize
 from sedino_jax.errors import ImageError, SedinoError
+from sedino_jax.towers.image import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    normalize,
+    resize,
+    resize_matrix,
+    shortest_edge_size,
+)
+from sedino_jax.towers.prompts import parse_class_names
 
 PAMR_DILATIONS = (1, 2, 4, 8, 12, 24)
 _NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
 
 
 # --------------------------------------------------------------------------------------------- pieces
-@functools.lru_cache(maxsize=64)
-def _align_corners_matrix(n_in: int, n_out: int) -> np.ndarray:
-    """(n_out, n_in) linear-interpolation matrix of PyTorch's bilinear resize with align_corners=True."""
-    matrix = np.zeros((n_out, n_in), np.float32)
-    if n_in == 1 or n_out == 1:
-        matrix[:, 0] = 1.0
-        return matrix
-    pos = np.arange(n_out) * (n_in - 1) / (n_out - 1)
-    lo = np.minimum(np.floor(pos).astype(int), n_in - 2)
-    frac = (pos - lo).astype(np.float32)
-    matrix[np.arange(n_out), lo] = 1 - frac
-    matrix[np.arange(n_out), lo + 1] += frac
-    return matrix
-
-
 def resize_bilinear(maps: jax.Array, size: tuple[int, int]) -> jax.Array:
     """(..., h, w) -> (..., H, W), bilinear with align_corners=True (Talk2DINO's `F.interpolate`)."""
-    rows = jnp.asarray(_align_corners_matrix(maps.shape[-2], size[0]))
-    cols = jnp.asarray(_align_corners_matrix(maps.shape[-1], size[1]))
+    rows = jnp.asarray(resize_matrix(maps.shape[-2], size[0], method="bilinear", antialias=False,
+                                     align_corners=True))
+    cols = jnp.asarray(resize_matrix(maps.shape[-1], size[1], method="bilinear", antialias=False,
+                                     align_corners=True))
     return jnp.einsum("Hh,...hw,Ww->...HW", rows, maps.astype(jnp.float32), cols)
 
 
@@ -137,31 +133,6 @@ class SegmentationResult:
     class_names: list[str]  # label value -> name ("background" first when present)
 
 
-def parse_classes(classes: Sequence[str | Sequence[str]] | str) -> list[list[str]]:
-    """Class list -> synonyms per class. A string is "a,b,c" (one class each); a class is a name, "x;y"
-    (synonyms) or a list of synonyms. Raises SedinoError on no class, an empty name or a name given twice."""
-    if isinstance(classes, str):
-        classes = [entry.split(";") for entry in classes.split(",")]
-    parsed: list[list[str]] = []
-    for i, entry in enumerate(classes):
-        names = entry.split(";") if isinstance(entry, str) else list(entry)
-        names = [" ".join(str(n).split()) for n in names]
-        if not names or any(not n for n in names):
-            raise SedinoError(f"class {i} has an empty name in {entry!r}: expected e.g. 'person,bottle'")
-        parsed.append(names)
-    if not parsed:
-        raise SedinoError("no classes given: expected a list such as 'person,bottle,chair'")
-    seen: dict[str, int] = {}
-    for i, names in enumerate(parsed):
-        for name in names:
-            key = name.lower()
-            if key in seen:
-                raise SedinoError(f"class name {name!r} appears twice (classes {seen[key]} and {i}): "
-                                  "give each class once; put synonyms of one class together as 'a;b'")
-            seen[key] = i
-    return parsed
-
-
 def load_image(path: str) -> np.ndarray:
     """Decode an image file to uint8 RGB (H, W, 3); ImageError when it is not an image."""
     try:
@@ -173,15 +144,9 @@ def load_image(path: str) -> np.ndarray:
         raise ImageError(f"cannot decode {path} as an image ({error.__class__.__name__}: {error})") from None
 
 
-def _normalise(image: np.ndarray) -> np.ndarray:
-    from sedino_jax.towers.preprocessing import IMAGENET_MEAN, IMAGENET_STD
-
-    scaled = image.astype(np.float32) / 255.0
-    return (scaled - np.asarray(IMAGENET_MEAN, np.float32)) / np.asarray(IMAGENET_STD, np.float32)
-
-
-def _resize(image: np.ndarray, height: int, width: int) -> np.ndarray:
-    return np.asarray(Image.fromarray(image).resize((width, height), resample=Image.Resampling.BICUBIC))
+def _prepare(image: jax.Array, size: tuple[int, int]) -> jax.Array:
+    """uint8 (H, W, 3) -> resized to `size` (PIL bicubic, rounded to uint8 as PIL), normalised (h, w, 3)."""
+    return normalize(resize(image, size, "bicubic", round_uint8=True), IMAGENET_MEAN, IMAGENET_STD)
 
 
 def _windows(height: int, width: int, crop: int, stride: int) -> list[tuple[int, int]]:
@@ -229,11 +194,12 @@ class Segmenter:
             return resize_bilinear(mask, window.shape[1:3])
 
         self._window_scores = jax.jit(window_scores)
+        self._prepare = jax.jit(_prepare, static_argnums=1)  # on the device; one program per image size
 
     def class_text(self, classes: Sequence[str | Sequence[str]] | str) -> tuple[list[list[str]], Any]:
         from sedino_jax.towers.prompts import class_text_embeddings
 
-        synonyms = parse_classes(classes)
+        synonyms = parse_class_names(classes)
         return synonyms, class_text_embeddings(self.encoder.clip, synonyms, self.config.templates)
 
     def __call__(self, image: np.ndarray, classes: Sequence[str | Sequence[str]] | str) -> SegmentationResult:
@@ -244,11 +210,10 @@ class Segmenter:
         synonyms, text = self.class_text(classes)
         class_text, synonym_mask = jnp.asarray(text.embeddings), jnp.asarray(text.mask)
         height, width = image.shape[:2]
+        pixels = jnp.asarray(image)  # (H, W, 3) uint8
         if cfg.slide:
-            from sedino_jax.towers.preprocessing import shortest_edge_size
-
             rh, rw = shortest_edge_size(height, width, cfg.size)
-            resized = _normalise(_resize(image, rh, rw))
+            resized = self._prepare(pixels, (rh, rw))  # (rh, rw, 3)
             crop, stride = cfg.size, cfg.stride or cfg.size // 2
             total = np.zeros((len(synonyms), rh, rw), np.float32)
             count = np.zeros((rh, rw), np.float32)
@@ -256,16 +221,16 @@ class Segmenter:
                 window = resized[y : y + crop, x : x + crop]
                 wh, ww = window.shape[:2]
                 if (wh, ww) != (crop, crop):  # an image smaller than a window: zero-pad, as mmseg does
-                    window = np.pad(window, ((0, crop - wh), (0, crop - ww), (0, 0)))
+                    window = jnp.pad(window, ((0, crop - wh), (0, crop - ww), (0, 0)))
                 scores = np.asarray(self._window_scores(enc.dinov2.params, enc.aligner.params,
-                                                        jnp.asarray(window[None]), class_text, synonym_mask))
+                                                        window[None], class_text, synonym_mask))
                 total[:, y : y + wh, x : x + ww] += scores[:, :wh, :ww]
                 count[y : y + wh, x : x + ww] += 1
             masks = jnp.asarray(total / count)
         else:
-            window = _normalise(_resize(image, cfg.size, cfg.size))[None]
-            masks = self._window_scores(enc.dinov2.params, enc.aligner.params, jnp.asarray(window),
-                                        class_text, synonym_mask)
+            window = self._prepare(pixels, (cfg.size, cfg.size))[None]  # (1, S, S, 3)
+            masks = self._window_scores(enc.dinov2.params, enc.aligner.params, window, class_text,
+                                        synonym_mask)
         masks = resize_bilinear(masks, (height, width))  # (C, H, W)
         if cfg.pamr:
             rgb = jnp.asarray(image, jnp.float32).transpose(2, 0, 1)

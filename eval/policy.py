@@ -1,0 +1,516 @@
+"""Closed-loop evaluation of policies in parallel MJX worlds (`sedino eval policy`).
+
+Per suite, K episodes of each of its tasks (episode e: task e % 10, PRNGKey(seed + e)) run through
+`sim.rollout.evaluate`: one jitted `lax.scan` over the episode in which every step renders the policy's
+camera, preprocesses the frame on the device, runs the frozen encoder and the policy head, and steps the
+physics, for all worlds at once. Results per task and suite (`policies.metrics`): success rate with a 95%
+Wilson interval, mean episode length, mean squared jerk and path length of the TCP path.
+
+A host-side policy (any Python callable (obs dict of (N, ...) numpy arrays, instructions) -> (N, 5)
+actions, e.g. a client of a VLA served elsewhere) runs the same episodes through `evaluate_host`, a host
+loop over the batched env with the same seeds, episode ends and metrics.
+
+Outputs: the JSON (`{"suites": {suite: {"success_rate", "ci95", "per_task", "mean_length", "jerk",
+"path_length", ...}}, "episodes", "steps_per_second", "device", ...}`), the per-episode rows beside it
+(OUT.episodes.jsonl, from which `recompute` rebuilds "suites"), a Markdown table, PNGs of success per suite
+per policy (with 95% CI whiskers) and of mean TCP paths per policy, and rollout GIFs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sedino_jax.errors import SedinoError
+from sedino_jax.policies import metrics
+
+SUITE_CHOICES = ("spatial", "object", "goal", "long", "all")
+DEFAULT_SEED = 10_000  # held out from `sedino collect`'s default seeds 0, 1, ...
+PATH_POINTS = 32  # mean TCP paths are resampled to this many points over each episode's own duration
+
+
+def suites_of(suite: str) -> tuple[str, ...]:
+    from sedino_jax.policies.collect import suites_of as _suites
+
+    return _suites(suite)
+
+
+def resample_path(path: np.ndarray, length: int, points: int = PATH_POINTS) -> np.ndarray:
+    """The first length + 1 positions of path (T + 1, 3), linearly resampled to `points` over [0, 1]."""
+    x = np.asarray(path, np.float64)[: int(length) + 1]
+    if len(x) == 1:
+        return np.repeat(x, points, 0)
+    src = np.linspace(0.0, 1.0, len(x))
+    dst = np.linspace(0.0, 1.0, points)
+    return np.stack([np.interp(dst, src, x[:, k]) for k in range(x.shape[1])], -1)  # (points, 3)
+
+
+def mean_paths(task_id: np.ndarray, tcp_path: np.ndarray, length: np.ndarray) -> dict[str, list]:
+    """Per task the mean of its episodes' resampled TCP paths, (PATH_POINTS, 3) as nested lists."""
+    out = {}
+    for t in np.unique(task_id):
+        rows = np.flatnonzero(task_id == t)
+        mean = np.mean([resample_path(tcp_path[i], length[i]) for i in rows], 0)
+        out[str(int(t))] = np.round(mean, 5).tolist()
+    return out
+
+
+def _device() -> str:
+    import jax
+
+    d = jax.devices()[0]
+    return f"{d.platform}:{getattr(d, 'device_kind', '')}".rstrip(":")
+
+
+def _finish(records: list[dict], paths: dict, steps: int, seconds: float, name: str, extra: dict) -> dict:
+    suites = metrics.summarise(records)
+    for suite, block in suites.items():
+        for t, row in block["per_task"].items():
+            row["mean_tcp_path"] = paths.get(suite, {}).get(t)
+    return {
+        "policy": name,
+        "suites": suites,
+        "episodes": len(records),
+        "steps_per_second": steps / seconds if seconds > 0 else 0.0,
+        "device": _device(),
+        **extra,
+        "episode_results": records,
+    }
+
+
+def resolve(policy: Any) -> tuple[str, Any]:
+    """(name, kind) for "expert" / "random" / a PolicyModel / a checkpoint path."""
+    from sedino_jax.policies.model import PolicyModel
+
+    if isinstance(policy, PolicyModel):
+        return policy.policy().name, policy
+    if policy in ("expert", "random"):
+        return policy, policy
+    return "policy", PolicyModel.load(policy)
+
+
+def evaluate_policy(
+    policy: Any,
+    suite: str = "spatial",
+    *,
+    episodes: int = 10,
+    num_envs: int = 64,
+    seed: int = DEFAULT_SEED,
+    max_steps: int | None = None,
+    record: int = 0,
+    progress: bool = True,
+) -> dict:
+    """Evaluate "expert", "random", a PolicyModel or a policy checkpoint on `suite` ("all" = the four), with
+    `episodes` episodes per task. Returns the results dict (see the module docstring); with `record`,
+    agentview frames of the first worlds per suite under "_frames" {suite: (F, n, H, W, 3)}."""
+    from sedino_jax.policies.model import PolicyModel
+    from sedino_jax.sim import rollout
+    from sedino_jax.sim.env import EnvConfig, TabletopEnv
+
+    if episodes < 1:
+        raise SedinoError(f"--episodes must be >= 1 (episodes per task), got {episodes}")
+    name, kind = resolve(policy)
+    records, paths, frames = [], {}, {}
+    steps, seconds = 0, 0.0
+    for s in suites_of(suite):
+        if isinstance(kind, PolicyModel):
+            env = TabletopEnv(EnvConfig(suite=s, **kind.env_config_kwargs()))
+            pol, params = kind.policy(), kind.rollout_params
+            features = kind.instruction_table(env.instructions)
+        else:
+            env = TabletopEnv(EnvConfig(suite=s))
+            pol, params, features = kind, None, None
+        result = rollout.evaluate(
+            env,
+            pol,
+            params,
+            instruction_features=features,
+            num_envs=num_envs,
+            episodes=episodes * env.num_tasks,
+            seed=seed,
+            record=record,
+            progress=progress,
+            max_steps=max_steps,
+        )
+        records += metrics.episode_records(
+            s,
+            result.task_id,
+            result.seed,
+            result.success,
+            result.length,
+            result.tcp_path,
+            env.instructions,
+            env.config.ctrl_dt,
+        )
+        paths[s] = mean_paths(result.task_id, result.tcp_path, result.length)
+        run_steps = math.ceil(len(result.success) / result.num_envs) * result.num_envs * result.episode_steps
+        steps += run_steps
+        seconds += run_steps / result.steps_per_second
+        if result.frames is not None:
+            frames[s] = result.frames
+    out = _finish(
+        records,
+        paths,
+        steps,
+        seconds,
+        name,
+        {"episodes_per_task": episodes, "seed": seed, "num_envs": num_envs, "max_steps": max_steps},
+    )
+    if frames:
+        out["_frames"] = frames
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ host loop
+HostPolicy = Callable[[dict, list], Any]
+
+
+def evaluate_host(
+    policy_fn: HostPolicy,
+    suite: str = "spatial",
+    *,
+    episodes: int = 10,
+    num_envs: int = 64,
+    seed: int = DEFAULT_SEED,
+    max_steps: int | None = None,
+    env_kwargs: dict | None = None,
+    reset_fn: Callable[[int], None] | None = None,
+    progress: bool = True,
+    name: str = "host",
+) -> dict:
+    """The same evaluation with a host-side policy: `policy_fn(obs, instructions) -> actions (N, 5)`, where
+    obs holds numpy arrays (N, ...) ("proprio", and "rgb" with a camera in `env_kwargs`) and instructions
+    the N worlds' instruction strings. `reset_fn(n)` (optional) is called before each round of n worlds.
+    Episodes, seeds, step budgets and metrics are those of `evaluate_policy`."""
+    import jax
+    import jax.numpy as jnp
+    from tqdm import tqdm
+
+    from sedino_jax.sim import rollout
+    from sedino_jax.sim.env import EnvConfig, TabletopEnv
+
+    if episodes < 1:
+        raise SedinoError(f"--episodes must be >= 1 (episodes per task), got {episodes}")
+    records, paths = [], {}
+    steps, seconds = 0, 0.0
+    for s in suites_of(suite):
+        env = TabletopEnv(EnvConfig(suite=s, **(env_kwargs or {})))
+        total = episodes * env.num_tasks
+        num_envs_s, total = rollout.check_counts(num_envs, total, seed)
+        worlds, rounds, note = rollout.plan_rounds(num_envs_s, total, jax.default_backend())
+        if note:
+            print(note)
+        limits_np = np.asarray(env.tables.max_steps)
+        if max_steps is not None:
+            limits_np = np.minimum(limits_np, max_steps)
+        num_steps = int(limits_np.max())
+
+        def reset_one(rng, task_id, env=env):
+            k_reset, _, _ = jax.random.split(rng, 3)  # the rollout's split: reset, policy init, policy steps
+            return env.reset(k_reset, task_id)
+
+        vreset = jax.jit(jax.vmap(reset_one))
+        vstep = jax.jit(jax.vmap(env.step))
+        parts: dict[str, list] = {k: [] for k in ("task_id", "seed", "success", "length", "tcp")}
+        for r in tqdm(range(rounds), desc=f"{s}/{name} (host)", unit="round", disable=not progress):
+            ep = np.arange(r * worlds, (r + 1) * worlds)
+            task_ids = (ep % env.num_tasks).astype(np.int32)
+            rngs = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seed + ep, jnp.int32))
+            states = vreset(rngs, jnp.asarray(task_ids))
+            instructions = [env.instructions[t] for t in task_ids]
+            if reset_fn is not None:
+                reset_fn(worlds)
+            limit = limits_np[task_ids]
+            finished = np.zeros(worlds, bool)
+            success = np.zeros(worlds, bool)
+            length = np.zeros(worlds, np.int32)
+            tcp = [np.asarray(states.obs["proprio"][:, :3])]
+            t0 = time.perf_counter()
+            for t in range(num_steps):
+                obs = {k: np.asarray(v) for k, v in states.obs.items()}
+                actions = np.asarray(policy_fn(obs, instructions), np.float32)
+                if actions.shape != (worlds, env.action_size):
+                    raise SedinoError(
+                        f"the host policy returned actions of shape {actions.shape}; expected "
+                        f"({worlds}, {env.action_size})"
+                    )
+                states = vstep(states, jnp.asarray(actions))
+                ok = np.asarray(states.info["success"])
+                success |= ~finished & ok
+                length = np.where(finished, length, t + 1)
+                finished |= ok | (t + 1 >= limit)
+                tcp.append(np.asarray(states.obs["proprio"][:, :3]))
+            seconds += time.perf_counter() - t0
+            steps += worlds * num_steps
+            keep = ep < total
+            parts["task_id"].append(task_ids[keep])
+            parts["seed"].append((seed + ep)[keep])
+            parts["success"].append(success[keep])
+            parts["length"].append(length[keep])
+            parts["tcp"].append(np.stack(tcp, 1)[keep])  # (n, T + 1, 3)
+        cat = {k: np.concatenate(v) for k, v in parts.items()}
+        records += metrics.episode_records(
+            s,
+            cat["task_id"],
+            cat["seed"],
+            cat["success"],
+            cat["length"],
+            cat["tcp"],
+            env.instructions,
+            env.config.ctrl_dt,
+        )
+        paths[s] = mean_paths(cat["task_id"], cat["tcp"], cat["length"])
+    return _finish(
+        records,
+        paths,
+        steps,
+        seconds,
+        name,
+        {"episodes_per_task": episodes, "seed": seed, "num_envs": num_envs, "max_steps": max_steps},
+    )
+
+
+# ------------------------------------------------------------------------------------------------ outputs
+def recompute(episodes_file: str | Path) -> dict:
+    """The "suites" block of a results JSON rebuilt from its per-episode rows (OUT.episodes.jsonl)."""
+    rows = [json.loads(line) for line in Path(episodes_file).read_text().splitlines() if line.strip()]
+    return metrics.summarise(rows)
+
+
+def _fmt(x: Any, spec: str = ".3f") -> str:
+    return "n/a" if x is None else format(x, spec)
+
+
+def markdown_table(results: dict[str, dict]) -> str:
+    """One row per policy and suite, then one per policy, suite and task."""
+    lines = [
+        "| policy | suite | success | 95% CI | episodes | mean length | jerk (m²/s⁶) | path length (m) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, res in results.items():
+        for suite, b in res["suites"].items():
+            lo, hi = b["ci95"]
+            lines.append(
+                f"| {name} | {suite} | {b['success_rate']:.3f} | [{lo:.3f}, {hi:.3f}] | {b['episodes']} | "
+                f"{b['mean_length']:.1f} | {_fmt(b['jerk'], '.1f')} | {_fmt(b['path_length'])} |"
+            )
+    lines += [
+        "",
+        "| policy | suite | task | instruction | success | 95% CI | mean length | jerk | path length |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, res in results.items():
+        for suite, b in res["suites"].items():
+            for t, row in b["per_task"].items():
+                lo, hi = row["ci95"]
+                lines.append(
+                    f"| {name} | {suite} | {t} | {row['instruction']} | {row['success_rate']:.3f} | "
+                    f"[{lo:.3f}, {hi:.3f}] | {row['mean_length']:.1f} | {_fmt(row['jerk'], '.1f')} | "
+                    f"{_fmt(row['path_length'])} |"
+                )
+    return "\n".join(lines) + "\n"
+
+
+def plot_success(results: dict[str, dict], path: str | Path) -> None:
+    """Grouped bars: success per suite, one bar per policy, whiskers = 95% Wilson interval."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    suites = [
+        s for s in ("spatial", "object", "goal", "long") if any(s in r["suites"] for r in results.values())
+    ]
+    names = list(results)
+    width = 0.8 / max(1, len(names))
+    fig, ax = plt.subplots(figsize=(1.6 + 1.6 * len(suites), 3.6))
+    for i, name in enumerate(names):
+        xs, ys, lo, hi = [], [], [], []
+        for j, s in enumerate(suites):
+            if s in results[name]["suites"]:
+                b = results[name]["suites"][s]
+                xs.append(j + (i - (len(names) - 1) / 2) * width)
+                ys.append(b["success_rate"])
+                lo.append(b["success_rate"] - b["ci95"][0])
+                hi.append(b["ci95"][1] - b["success_rate"])
+        ax.bar(xs, ys, width, yerr=[lo, hi], capsize=3, label=name)
+    ax.set_xticks(range(len(suites)), suites)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate (95% Wilson CI)")
+    ax.legend(fontsize=8)
+    ax.set_title("closed-loop success per suite")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_paths(results: dict[str, dict], path: str | Path) -> None:
+    """Top-down (x, y) mean TCP path of every task, one colour per policy, one panel per suite."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    suites = [
+        s for s in ("spatial", "object", "goal", "long") if any(s in r["suites"] for r in results.values())
+    ]
+    fig, axes = plt.subplots(1, len(suites), figsize=(3.4 * len(suites), 3.6), squeeze=False)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for j, s in enumerate(suites):
+        ax = axes[0, j]
+        for i, (name, res) in enumerate(results.items()):
+            for k, row in enumerate(res["suites"].get(s, {}).get("per_task", {}).values()):
+                if row.get("mean_tcp_path"):
+                    p = np.asarray(row["mean_tcp_path"])
+                    ax.plot(
+                        p[:, 1],
+                        p[:, 0],
+                        color=colours[i % len(colours)],
+                        lw=1,
+                        alpha=0.8,
+                        label=name if k == 0 else None,
+                    )
+                    ax.plot(p[-1, 1], p[-1, 0], "o", color=colours[i % len(colours)], ms=2)
+        ax.set_title(s)
+        ax.set_xlabel("y (m, robot's left +)")
+        ax.invert_xaxis()
+        ax.set_aspect("equal", adjustable="datalim")
+        if j == 0:
+            ax.set_ylabel("x (m, away from the robot)")
+            ax.legend(fontsize=7)
+    fig.suptitle("mean end-effector path per task (time-normalised)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def save_video(frames: dict[str, np.ndarray], path: str | Path) -> None:
+    """Frames per suite (F, n, H, W, 3) -> one GIF, a row of worlds per suite (short ones hold their end)."""
+    from sedino_jax.sim.rollout import save_gif
+
+    arrays = list(frames.values())
+    longest = max(a.shape[0] for a in arrays)
+    padded = [np.concatenate([a, np.repeat(a[-1:], longest - a.shape[0], 0)]) for a in arrays]
+    save_gif(np.concatenate(padded, axis=1), str(path))
+
+
+def write_outputs(
+    result: dict,
+    json_path: str | Path | None,
+    *,
+    compare: Sequence[str] = (),
+    plots: str | Path | None = None,
+    label: str | None = None,
+) -> dict[str, dict]:
+    """Write the JSON (without episode rows) and OUT.episodes.jsonl; the Markdown table and PNGs under
+    `plots` for this result and the earlier results in `compare`. Returns the results by name."""
+    rows = result.get("episode_results", [])
+    public = {k: v for k, v in result.items() if not k.startswith("_") and k != "episode_results"}
+    if json_path:
+        json_path = Path(json_path)
+        episodes_file = json_path.with_suffix(".episodes.jsonl")
+        public["episode_file"] = episodes_file.name
+        json_path.write_text(json.dumps(public, indent=2) + "\n")
+        episodes_file.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    results = {label or result.get("policy", "policy"): public}
+    for other in compare:
+        data = json.loads(Path(other).read_text())
+        key = data.get("policy") or Path(other).stem
+        results[Path(other).stem if key in results else key] = data
+    if plots:
+        plots = Path(plots)
+        plots.mkdir(parents=True, exist_ok=True)
+        (plots / "results.md").write_text(markdown_table(results))
+        plot_success(results, plots / "success.png")
+        plot_paths(results, plots / "trajectories.png")
+    return results
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+def register_eval(evaluators: argparse._SubParsersAction) -> None:
+    p = evaluators.add_parser(
+        "policy",
+        help="closed-loop success, episode length and smoothness of a policy in parallel worlds",
+        description="Evaluate a trained policy (or the scripted expert / random actions) on the MJX suites.",
+    )
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--checkpoint", metavar="CKPT", help="`sedino train policy` output (OUT or OUT/policy)")
+    who.add_argument("--policy", choices=("expert", "random"))
+    p.add_argument("--suite", choices=SUITE_CHOICES, required=True)
+    p.add_argument("--episodes", type=int, required=True, metavar="K", help="episodes per task")
+    p.add_argument("--num-envs", type=int, default=64, metavar="N", help="worlds in parallel (default 64)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=DEFAULT_SEED,
+        help=f"episode e uses PRNGKey(seed + e) (default {DEFAULT_SEED}, held out from collect's)",
+    )
+    p.add_argument("--json", metavar="OUT", help="results JSON; per-episode rows go to OUT.episodes.jsonl")
+    p.add_argument("--video", metavar="OUT.gif", help="GIF of the first worlds of each suite (agentview)")
+    p.add_argument("--video-worlds", type=int, default=4)
+    p.add_argument("--max-steps", type=int, default=None, help="cap on every task's step budget")
+    p.add_argument("--plots", metavar="DIR", help="write results.md, success.png and trajectories.png here")
+    p.add_argument(
+        "--compare",
+        nargs="*",
+        default=[],
+        metavar="JSON",
+        help="earlier results files shown beside this one in --plots (e.g. other encoders)",
+    )
+    p.add_argument("--label", help="name of this policy in tables and plots (default: policy-<encoder>)")
+    p.add_argument("--dinov2", metavar="CKPT", help="replace the DINOv2 checkpoint recorded in CKPT")
+    p.add_argument("--clip", metavar="CKPT", help="replace the CLIP checkpoint recorded in CKPT")
+    p.add_argument("--aligner", metavar="CKPT", help="replace the aligner checkpoint recorded in CKPT")
+    p.set_defaults(func=_eval_policy)
+
+
+def _eval_policy(args: argparse.Namespace) -> int:
+    for path in (args.json, args.video):
+        if path and not Path(path).absolute().parent.is_dir():
+            raise SedinoError(f"output folder {Path(path).parent} does not exist")
+    if args.checkpoint:
+        from sedino_jax.policies.model import PolicyModel
+
+        policy = PolicyModel.load(args.checkpoint, dinov2=args.dinov2, clip=args.clip, aligner=args.aligner)
+    else:
+        policy = args.policy
+    result = evaluate_policy(
+        policy,
+        args.suite,
+        episodes=args.episodes,
+        num_envs=args.num_envs,
+        seed=args.seed,
+        max_steps=args.max_steps,
+        record=args.video_worlds if args.video else 0,
+    )
+    frames = result.pop("_frames", None)
+    for suite, b in result["suites"].items():
+        for t, row in b["per_task"].items():
+            print(
+                f"{suite:8s} task {t:>2}: {row['success_rate']:.3f} over {row['episodes']:4d}  "
+                f"{row['instruction']}"
+            )
+        lo, hi = b["ci95"]
+        print(
+            f"{suite}: success {b['success_rate']:.3f} [{lo:.3f}, {hi:.3f}] over {b['episodes']} episodes, "
+            f"mean length {b['mean_length']:.1f}, jerk {_fmt(b['jerk'], '.1f')}, "
+            f"path {_fmt(b['path_length'])} m"
+        )
+    print(
+        f"{result['policy']}: {result['episodes']} episodes, {result['steps_per_second']:.0f} env steps/s on "
+        f"{result['device']}"
+    )
+    write_outputs(result, args.json, compare=args.compare, plots=args.plots, label=args.label)
+    if args.json:
+        print(f"wrote {args.json} and {Path(args.json).with_suffix('.episodes.jsonl')}")
+    if args.video and frames:
+        save_video(frames, args.video)
+        print(f"wrote {args.video}")
+    return 0

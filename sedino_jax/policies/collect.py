@@ -1,0 +1,152 @@
+"""Expert demonstrations in parallel worlds -> the episode format of `data.py` (`sedino collect`).
+
+Per suite, episode e runs task e % 10 from PRNGKey(seed + e), as `sim.rollout.evaluate` numbers them, in
+rounds of `num_envs` worlds through one compiled `rollout.episode_fn` (the scripted expert, with per-step
+camera images rendered inside the scan). Successful episodes are written; failures are only counted.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sedino_jax.errors import SedinoError
+from sedino_jax.policies.data import EpisodeWriter
+from sedino_jax.sim import tasks
+
+SUITE_CHOICES = (*tasks.SUITES, "all")
+
+
+def suites_of(suite: str) -> tuple[str, ...]:
+    if suite == "all":
+        return tasks.SUITES
+    if suite not in tasks.SUITES:
+        raise SedinoError(f"unknown suite {suite!r}; expected one of {', '.join(SUITE_CHOICES)}")
+    return (suite,)
+
+
+def collect(
+    out: str | os.PathLike,
+    *,
+    suite: str = "spatial",
+    episodes_per_task: int = 10,
+    cameras: Sequence[str] = ("agentview", "wrist"),
+    image_size: int = 224,
+    num_envs: int = 32,
+    seed: int = 0,
+    max_steps: int | None = None,
+    tasks_subset: Sequence[int] | None = None,
+    shard_steps: int = 1000,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> dict:
+    """Collect and write demonstrations; returns the summary also stored in index.json (counts per suite
+    and task, steps/s). `tasks_subset` keeps only those task ids of each suite (e.g. one easy task)."""
+    from tqdm import tqdm
+
+    from sedino_jax.sim import rollout
+    from sedino_jax.sim.env import EnvConfig, TabletopEnv
+
+    if episodes_per_task < 1:
+        raise SedinoError(f"--episodes-per-task must be >= 1, got {episodes_per_task}")
+    cameras, image_size = rollout.check_cameras(cameras, image_size)
+    if not cameras:
+        raise SedinoError("give at least one camera (--cameras agentview,wrist)")
+    writer = None
+    counts: dict[str, dict] = {}
+    total_steps, elapsed = 0, 0.0
+    for name in suites_of(suite):
+        env = TabletopEnv(EnvConfig(suite=name))
+        chosen = list(range(env.num_tasks)) if tasks_subset is None else sorted(set(tasks_subset))
+        if any(t < 0 or t >= env.num_tasks for t in chosen):
+            raise SedinoError(f"task ids {chosen} out of range for suite {name!r} (0..{env.num_tasks - 1})")
+        # episode e runs task e % num_tasks; keep the episodes of the chosen tasks, K of each
+        wanted = [t + env.num_tasks * k for k in range(episodes_per_task) for t in chosen]
+        wanted = np.sort(np.asarray(wanted))
+        worlds, rounds, note = rollout.plan_rounds(num_envs, len(wanted), jax.default_backend())
+        if note:
+            print(note)
+        limits = np.asarray(env.tables.max_steps)
+        num_steps = int(limits.max() if max_steps is None else min(limits.max(), max_steps))
+        run = jax.jit(
+            rollout.episode_fn(
+                env,
+                "expert",
+                num_steps,
+                demos=True,
+                cameras=cameras,
+                image_size=(image_size, image_size),
+                max_steps=max_steps,
+            )
+        )
+        if writer is None:
+            writer = EpisodeWriter(out, cameras, image_size, env.config.ctrl_dt, shard_steps, overwrite)
+        per_task = {
+            str(t): {"instruction": env.instructions[t], "collected": 0, "kept": 0, "failed": 0}
+            for t in chosen
+        }
+        compiled = None
+        bar = tqdm(range(rounds), desc=f"collect {name}", unit="round", disable=not progress)
+        for r in bar:
+            ep = wanted[r * worlds : (r + 1) * worlds]
+            n = len(ep)
+            ep_padded = np.concatenate([ep, np.repeat(ep[-1:], worlds - n)])  # last round: pad with copies
+            rngs = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seed + ep_padded, jnp.int32))
+            task_ids = jnp.asarray(ep_padded % env.num_tasks, jnp.int32)
+            if compiled is None:
+                t0 = time.perf_counter()
+                compiled = run.lower(rngs, task_ids).compile()
+                bar.write(
+                    f"compiled the {worlds}-world expert episode ({num_steps} steps) "
+                    f"in {time.perf_counter() - t0:.1f} s"
+                )
+            t0 = time.perf_counter()
+            res = jax.device_get(jax.block_until_ready(compiled(rngs, task_ids)))
+            elapsed += time.perf_counter() - t0
+            total_steps += worlds * num_steps
+            for i in range(n):
+                t, length, ok = int(ep[i] % env.num_tasks), int(res["length"][i]), bool(res["success"][i])
+                row = per_task[str(t)]
+                row["collected"] += 1
+                if not ok:
+                    row["failed"] += 1
+                    continue
+                row["kept"] += 1
+                steps = {
+                    "proprio": res["proprio"][:length, i].astype(np.float32),
+                    "action": res["action"][:length, i].astype(np.float32),
+                }
+                for cam in cameras:
+                    steps[f"image_{cam}"] = res[f"image_{cam}"][:length, i]
+                writer.add(
+                    steps,
+                    suite=name,
+                    task_id=t,
+                    instruction=env.instructions[t],
+                    seed=int(seed + ep[i]),
+                    success=True,
+                )
+            kept = sum(v["kept"] for v in per_task.values())
+            done = sum(v["collected"] for v in per_task.values())
+            bar.set_postfix(kept=f"{kept}/{done}")
+        counts[name] = per_task
+    collected = sum(v["collected"] for s in counts.values() for v in s.values())
+    kept = sum(v["kept"] for s in counts.values() for v in s.values())
+    summary = {
+        "suite": suite,
+        "episodes_per_task": episodes_per_task,
+        "seed": seed,
+        "collected": collected,
+        "kept": kept,
+        "failed": collected - kept,
+        "per_suite": counts,
+        "steps_per_second": total_steps / elapsed if elapsed else 0.0,
+        "device": jax.devices()[0].platform,
+    }
+    writer.close(**summary)
+    return summary

@@ -68,10 +68,10 @@ def main(argv: list[str] | None = None) -> int:
         args.size, args.batch, args.repeats, args.extra_size = 56, 8, 3, 0
     else:
         dino_config = Dinov2Config.from_variant("B/14", registers=4)  # dinov2_vitb14_reg, as Talk2DINO
-        clip_config = ClipConfig.variant("B/16")
+        clip_config = ClipConfig.from_variant("B/16")
     results: dict = {"device": device.device_kind, "size": args.size, "batch": args.batch}
 
-    clip = ClipModel(init_params(clip_config, 1), clip_config, dtype=jnp.bfloat16)
+    clip = ClipModel(clip_config, init_params(clip_config, 1), dtype=jnp.bfloat16)
     aligner = Aligner.random(clip_config.projection_dim, dino_config.hidden_size, act="gelu", seed=2)
 
     def build(dtype):  # same seed: same DINOv2 weights in both dtypes

@@ -6,17 +6,21 @@ Layout of a checkpoint directory OUT:
 
 Everything is first written to a hidden sibling directory and renamed into place, so a crash or a failed
 conversion never leaves a half-written OUT; an existing OUT is replaced only with `overwrite=True`.
+
+Model configs (DINOv2, CLIP, the aligner) derive from `ModelConfig`: a frozen dataclass that writes itself
+as `{"family": ..., fields...}` and reads that back, checking the family here and nowhere else.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
 import tempfile
 import uuid
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
@@ -24,6 +28,50 @@ from sedino_jax.errors import SedinoError
 
 CONFIG_FILE = "config.json"
 PARAMS_DIR = "params"
+# config.json keys that describe a checkpoint's provenance, not the model: kept on disk, ignored on read
+METADATA_KEYS = ("source",)
+
+C = TypeVar("C", bound="ModelConfig")
+
+
+class ModelConfig:
+    """Base of the model config dataclasses: the `config.json` round trip with its `family` key.
+
+    Subclasses are frozen dataclasses that set `family` and, where their JSON is not flat fields (nested
+    dataclasses, older layouts), override `_from_fields`.
+    """
+
+    family: ClassVar[str] = ""  # the config.json "family"
+    title: ClassVar[str] = ""  # the family as messages spell it ("DINOv2")
+
+    def to_dict(self) -> dict:
+        return {"family": self.family, **dataclasses.asdict(self)}
+
+    @classmethod
+    def from_dict(cls: type[C], data: dict, *, where: str = "this checkpoint") -> C:
+        """Read `to_dict`'s output (or an older layout); a different family is a SedinoError."""
+        data = dict(data)
+        family = data.pop("family", cls.family)
+        if family != cls.family:
+            raise SedinoError(f"{where} holds a {family!r} model, expected {cls.family!r}")
+        for key in METADATA_KEYS:
+            data.pop(key, None)
+        return cls._from_fields(data)
+
+    @classmethod
+    def _from_fields(cls: type[C], fields: dict) -> C:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(fields) - known)
+        if unknown:
+            raise SedinoError(f"unknown {cls.title} config fields {unknown}; known: {sorted(known)}")
+        return cls(**fields)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_json(cls: type[C], text: str) -> C:
+        return cls.from_dict(json.loads(text))
 
 
 def is_checkpoint(path: str | os.PathLike) -> bool:
@@ -75,4 +123,11 @@ def load_checkpoint(path: str | os.PathLike) -> tuple[Any, dict]:
 
     config = load_config(path)
     params = ocp.StandardCheckpointer().restore(Path(path).absolute() / PARAMS_DIR)
+    return params, config
+
+
+def read_model_checkpoint(path: str | os.PathLike, config_class: type[C]) -> tuple[Any, C]:
+    """(params as numpy pytree, config) of a checkpoint holding a `config_class.family` model."""
+    config = config_class.from_dict(load_config(path), where=str(path))  # the family, before the params
+    params, _ = load_checkpoint(path)
     return params, config

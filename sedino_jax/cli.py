@@ -18,7 +18,6 @@ SUBCOMMAND_MODULES = [
     "sedino_jax.sim.cli",  # env
     "sedino_jax.encoder.cli",  # tags, encode, segment
     "sedino_jax.demo",  # demo
-    "train.cli",  # train aligner
 ]
 
 

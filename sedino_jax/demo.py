@@ -15,6 +15,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from sedino_jax.encoder.cli import add_preset_argument
+
 # = sedino_jax.sim.tasks.SUITES, written out so that `sedino --help` does not import jax
 SUITES = ("spatial", "object", "goal", "long")
 # The objects a user would ask the segmenter for in these scenes (synonyms joined by ';').
@@ -31,6 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     demo.add_argument("--clip", metavar="CKPT", help="CLIP checkpoint (default: random CLIP B/16)")
     demo.add_argument("--aligner", metavar="CKPT", help="aligner φ checkpoint (default: random)")
     demo.add_argument("--size", type=int, default=224, help="DINOv2 input side (multiple of 14)")
+    add_preset_argument(demo)
     demo.set_defaults(func=run_demo)
 
 
@@ -39,15 +42,15 @@ def _random_towers(out_dir) -> tuple[str, str]:
     from sedino_jax.checkpoint import is_checkpoint, save_checkpoint
     from sedino_jax.towers.clip import ClipConfig, init_params
     from sedino_jax.towers.dinov2 import Dinov2Config, Dinov2Model
-    from weights_conversion.clip import checkpoint_config
 
     dinov2_dir, clip_dir = out_dir / "checkpoints" / "dinov2-random", out_dir / "checkpoints" / "clip-random"
     if not is_checkpoint(dinov2_dir):
         dino = Dinov2Model.random(Dinov2Config.from_variant("S/14", registers=4))
-        save_checkpoint(dinov2_dir, dino.params, dino.config.to_dict(), overwrite=True)
+        save_checkpoint(dinov2_dir, dino.params, {**dino.config.to_dict(), "source": "random (sedino demo)"},
+                        overwrite=True)
     if not is_checkpoint(clip_dir):
-        config = ClipConfig.variant("B/16")
-        save_checkpoint(clip_dir, init_params(config), checkpoint_config(config, "random (sedino demo)"),
+        config = ClipConfig.from_variant("B/16")
+        save_checkpoint(clip_dir, init_params(config), {**config.to_dict(), "source": "random (sedino demo)"},
                         overwrite=True)
     return str(dinov2_dir), str(clip_dir)
 
@@ -62,9 +65,9 @@ def run_demo(args: argparse.Namespace) -> int:
     import numpy as np
     from PIL import Image
 
-    from sedino_jax.encoder.encoder import SedinoEncoder
     from sedino_jax.encoder.segmentation import Segmenter, heatmap_overlay, label_image, overlay
     from sedino_jax.errors import SedinoError
+    from sedino_jax.loading import load_encoder
     from sedino_jax.sim import render
     from sedino_jax.sim.env import EnvConfig, TabletopEnv
     from sedino_jax.sim.rollout import evaluate, save_gif
@@ -107,7 +110,7 @@ def run_demo(args: argparse.Namespace) -> int:
         dinov2, clip = args.dinov2, args.clip
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        encoder = SedinoEncoder.load(dinov2, clip, args.aligner, image_size=args.size)
+        encoder = load_encoder(dinov2, clip, args.aligner, preset=args.preset, image_size=args.size)
     for warning in caught:
         print(f"      warning: {warning.message}", file=sys.stderr)
     encoded = encoder(frame[None], [instruction])

@@ -6,16 +6,17 @@ import numpy as np
 import pytest
 import torch
 
+from sedino_jax import load_aligner
 from sedino_jax.checkpoint import load_config
 from sedino_jax.cli import main as sedino_main
-from sedino_jax.encoder.aligner import Aligner, aligner_config, load_aligner
+from sedino_jax.encoder.aligner import Aligner, AlignerConfig
 from sedino_jax.errors import ConversionError, SedinoError
 
 TEXT_DIM, VISION_DIM = 24, 40
 
 
 def _torch_mlp(aligner: Aligner) -> torch.nn.Module:
-    act = {"gelu": torch.nn.GELU(), "tanh": torch.nn.Tanh()}[aligner.config["act"]]
+    act = {"gelu": torch.nn.GELU(), "tanh": torch.nn.Tanh()}[aligner.config.act]
     first = torch.nn.Linear(TEXT_DIM, VISION_DIM)
     second = torch.nn.Linear(VISION_DIM, VISION_DIM)
     with torch.no_grad():
@@ -44,7 +45,9 @@ def test_aligner_checkpoint_round_trip(tmp_path):
     aligner = Aligner.random(TEXT_DIM, VISION_DIM, act="tanh", seed=1)
     aligner.save(tmp_path / "phi")
     config = load_config(tmp_path / "phi")
-    assert config == aligner_config(TEXT_DIM, VISION_DIM, "tanh", 1)
+    assert config == {"family": "aligner", "text_dim": TEXT_DIM, "vision_dim": VISION_DIM, "act": "tanh",
+                      "hidden_layers": 1}
+    assert AlignerConfig.from_dict(config) == AlignerConfig(TEXT_DIM, VISION_DIM, "tanh", 1)
     loaded = load_aligner(tmp_path / "phi")
     text = np.random.default_rng(1).standard_normal((3, TEXT_DIM)).astype(np.float32)
     np.testing.assert_array_equal(np.asarray(loaded(text)), np.asarray(aligner(text)))
@@ -52,11 +55,11 @@ def test_aligner_checkpoint_round_trip(tmp_path):
 
 def test_aligner_bad_config_and_wrong_family(tmp_path):
     with pytest.raises(SedinoError, match="activation"):
-        aligner_config(8, 8, act="swish")
+        AlignerConfig(8, 8, act="swish")
     from sedino_jax.checkpoint import save_checkpoint
 
     save_checkpoint(tmp_path / "other", {"w": np.zeros(2, np.float32)}, {"family": "dinov2"})
-    with pytest.raises(SedinoError, match="expected an aligner"):
+    with pytest.raises(SedinoError, match="holds a 'dinov2' model, expected 'aligner'"):
         load_aligner(tmp_path / "other")
 
 
@@ -81,7 +84,7 @@ def test_convert_talk2dino_projection(tmp_path, legacy, capsys):
     assert rc == 0
     assert "verify" in capsys.readouterr().out
     aligner = load_aligner(tmp_path / "phi")
-    assert aligner.config["act"] == "tanh" and aligner.config["hidden_layers"] == 1
+    assert aligner.config.act == "tanh" and aligner.config.hidden_layers == 1
     text = torch.randn(4, TEXT_DIM)
     hidden = "linear_layer2" if legacy else "hidden_layers.0"
     with torch.no_grad():  # Talk2DINO's project_clip_txt: linear -> tanh -> linear

@@ -15,9 +15,10 @@ import numpy as np
 import pytest
 import torch
 
+from sedino_jax import load_clip
 from sedino_jax.cli import main
 from sedino_jax.errors import ConversionError, ImageError, SedinoError
-from sedino_jax.towers.clip import ClipConfig, ClipModel, load_clip, preprocess_images
+from sedino_jax.towers.clip import ClipConfig, ClipModel, preprocess_images
 from weights_conversion.clip import convert
 
 TEXTS = [
@@ -125,7 +126,8 @@ def test_hf_directory_through_cli(hf_clip, photos, tmp_path):
 
 def test_hf_directory_in_memory_and_batching(small_hf):
     hf, directory = small_hf
-    model = ClipModel(*convert(directory), max_batch=4)
+    params, config = convert(directory)
+    model = ClipModel(config, params, max_batch=4)
     texts = [f"a photo of {n} dogs" for n in range(7)]  # chunks of 4 and 3 (padded to 4)
     batched = np.asarray(model.encode_text(texts))
     assert batched.shape == (7, 512)
@@ -273,14 +275,14 @@ def test_preprocessing_equals_hf_image_processor(photos, size):
 
 # ---------------------------------------------------------------------------------------------- configs
 def test_openai_variants():
-    b16, l14, l336 = (ClipConfig.variant(n) for n in ("B/16", "L/14", "L/14-336"))
+    b16, l14, l336 = (ClipConfig.from_variant(n) for n in ("B/16", "L/14", "L/14-336"))
     assert (b16.vision.width, b16.vision.depth, b16.vision.num_heads) == (768, 12, 12)
     assert b16.vision.patch_size == 16 and b16.vision.image_size == 224
     assert (b16.text.width, b16.text.num_heads, b16.projection_dim) == (512, 8, 512)
     assert (l14.vision.width, l14.vision.depth, l14.vision.num_heads, l14.text.width) == (1024, 24, 16, 768)
     assert l336.vision.image_size == 336 and l336.vision.grid == 24 and l14.projection_dim == 768
     with pytest.raises(SedinoError, match="unknown CLIP variant"):
-        ClipConfig.variant("H/14")
+        ClipConfig.from_variant("H/14")
 
 
 # -------------------------------------------------------------------------------------------- bad input

@@ -135,3 +135,98 @@ def test_variants_and_config_round_trip():
     with pytest.raises(SedinoError, match="unknown DINOv2 config fields"):
         Dinov2Config.from_dict({**b.to_dict(), "bogus": 1})
     assert jnp.dtype(jnp.bfloat16)  # the package imports without a GPU
+
+
+def test_variant_names_are_decoded_once_for_both_towers():
+    from sedino_jax.towers.clip import ClipConfig
+    from sedino_jax.towers.variants import decode_variant
+
+    assert Dinov2Config.from_variant("ViT-B/14") == Dinov2Config.from_variant("B/14")
+    assert Dinov2Config.from_variant("G/14") == Dinov2Config.from_variant("g/14")
+    assert ClipConfig.from_variant("ViT-B/16") == ClipConfig.from_variant("B/16")
+    l336 = ClipConfig.from_variant("ViT-L/14-336").vision
+    assert (l336.image_size, l336.patch_size, l336.width) == (336, 14, 1024)
+    assert tuple(decode_variant("ViT-L/14-336", family="x", sizes=("L",), resolutions=True)) == ("L", 14, 336)
+    for bad in ("B/16", "L/14-336", "B14", "", "ViT-/14"):
+        with pytest.raises(SedinoError, match="unknown DINOv2 variant"):
+            Dinov2Config.from_variant(bad)
+    with pytest.raises(SedinoError, match="needs a patch size"):
+        ClipConfig.from_variant("B")
+
+
+def _tiny_dinov2(seed: int = 0):
+    """A 2-block DINOv2 with random (non-zero) biases, so folding them away is exercised."""
+    import jax
+
+    from sedino_jax.towers.dinov2 import Dinov2Model
+
+    config = Dinov2Config(hidden_size=64, num_layers=2, num_heads=4, mlp_dim=128, pos_grid=4,
+                          num_register_tokens=4, origin="hf-registers", interpolate_antialias=True)
+    model = Dinov2Model.random(config, seed=seed)
+    rng = np.random.default_rng(seed)
+    params = jax.tree_util.tree_map_with_path(
+        lambda path, a: a + 0.1 * rng.standard_normal(a.shape).astype(np.float32)
+        if getattr(path[-1], "key", None) == "bias" else a,
+        jax.tree.map(np.asarray, model.params),
+    )
+    return config, params
+
+
+def test_split_qkv_applies_to_the_last_block_with_its_logits():
+    """split_qkv reaches the last block too; its logits keep k's bias, checked against numpy from the
+    hidden state before that block."""
+    import jax
+
+    from sedino_jax.towers.dinov2 import Dinov2Model
+
+    config, params = _tiny_dinov2()
+    images = np.random.default_rng(1).standard_normal((2, 56, 56, 3)).astype(np.float32)
+    split = Dinov2Model(config, params, split_qkv=True)
+    plain = Dinov2Model(config, params)
+    with jax.default_matmul_precision("highest"):
+        out = split(images, hidden_layers=(1,))
+        ref = plain(images)
+    x = np.asarray(out.hidden_states[1], np.float64)  # (B, T, D) input of the last block
+    last = jax.tree.map(lambda a: np.asarray(a[-1], np.float64), params["blocks"])
+    h = (x - x.mean(-1, keepdims=True)) / np.sqrt(x.var(-1, keepdims=True) + config.layer_norm_eps)
+    h = h * last["norm1"]["scale"] + last["norm1"]["bias"]
+    qkv = (h @ last["attn"]["qkv"]["kernel"] + last["attn"]["qkv"]["bias"]).reshape(2, -1, 3, 4, 16)
+    logits = np.einsum("bqhd,bkhd->bhqk", qkv[:, :, 0], qkv[:, :, 1]) / np.sqrt(16)
+    assert _rel(out.attn_logits, logits) < 1e-5
+    assert _rel(out.patch_tokens, np.asarray(ref.patch_tokens)) < 1e-5
+    assert _rel(out.attn_logits, np.asarray(ref.attn_logits)) < 1e-5
+    # b_k shifts each query's row of logits by q·b_k: dropping it, as the inner blocks do, would show
+    k_bias = last["attn"]["qkv"]["bias"].reshape(3, 4, 16)[1]  # (H, Dh)
+    shift = np.einsum("bqhd,hd->bhq", qkv[:, :, 0], k_bias)[..., None] / np.sqrt(16)
+    assert _rel(out.attn_logits, logits - shift) > 1e-2
+
+
+def test_compute_presets(tmp_path):
+    import sedino_jax
+    from sedino_jax.checkpoint import save_checkpoint
+    from sedino_jax.towers.dinov2 import PRESETS, Dinov2Compute
+
+    assert set(PRESETS) == {"default", "throughput"}
+    fast = Dinov2Compute.preset("throughput")
+    assert (fast.dtype, fast.residual_dtype, fast.split_qkv) == (jnp.bfloat16, jnp.bfloat16, True)
+    assert Dinov2Compute.preset() == Dinov2Compute()
+    with pytest.raises(SedinoError, match="expected one of default, throughput"):
+        Dinov2Compute.preset("fastest")
+    with pytest.raises(SedinoError, match="unknown DINOv2 compute options"):
+        Dinov2Compute.preset("default", splitqkv=True)
+
+    config, params = _tiny_dinov2()
+    save_checkpoint(tmp_path / "dino", params, config.to_dict())
+    model = sedino_jax.load_dinov2(tmp_path / "dino", preset="throughput")
+    assert model.compute == fast and model.module.compute == fast
+    assert model.params["blocks"]["attn"]["qkv"]["kernel"].dtype == jnp.bfloat16
+    # explicit options win over the preset's fields
+    mixed = sedino_jax.load_dinov2(tmp_path / "dino", preset="throughput", split_qkv=False,
+                                   dtype=jnp.float32)
+    assert (mixed.compute.dtype, mixed.compute.residual_dtype, mixed.compute.split_qkv) == (
+        jnp.float32, jnp.bfloat16, False)
+    images = np.random.default_rng(2).standard_normal((1, 56, 56, 3)).astype(np.float32)
+    reference = np.asarray(sedino_jax.load_dinov2(tmp_path / "dino")(images).patch_tokens)
+    assert _rel(model(images).patch_tokens, reference) < 3e-2  # bf16 matmuls and residual stream
+    with pytest.raises(SedinoError, match="expected one of default, throughput"):
+        sedino_jax.load_dinov2(tmp_path / "dino", preset="turbo")

@@ -25,7 +25,7 @@ def towers():
         vision=ClipVisionConfig(image_size=32, patch_size=16, width=32, mlp_dim=64, depth=1, num_heads=2),
         projection_dim=16,
     )
-    clip = ClipModel(init_params(clip_config, 2), clip_config)
+    clip = ClipModel(clip_config, init_params(clip_config, 2))
     aligner = Aligner.random(16, 32, act="gelu", seed=3)
     return dinov2, clip, aligner
 

@@ -9,20 +9,25 @@ used by SeDINO and are skipped. PyTorch Linear weights are (out, in): transposed
 from __future__ import annotations
 
 import argparse
+import os
 import re
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from sedino_jax.errors import ConversionError
 from weights_conversion.state_dict import StateDict, check_state_dict, read_state_dict, strip_prefix
 
+if TYPE_CHECKING:  # the encoder imports flax; `sedino --help` registers this module and must stay fast
+    from sedino_jax.encoder.aligner import AlignerConfig
+
 _IGNORED = ("attn_weights", "weight_layer1.weight", "weight_layer1.bias", "weight_layer2.weight",
             "weight_layer2.bias", "logit_scale")
 
 
-def convert_state_dict(state: StateDict, act: str = "tanh") -> tuple[dict, dict]:
-    """Talk2DINO projection state dict -> (aligner params pytree, aligner config)."""
-    from sedino_jax.encoder.aligner import aligner_config
+def convert_state_dict(state: StateDict, act: str = "tanh") -> tuple[dict, AlignerConfig]:
+    """Talk2DINO projection state dict -> (aligner params pytree, AlignerConfig)."""
+    from sedino_jax.encoder.aligner import AlignerConfig
 
     state = strip_prefix(dict(state), ("module.", "proj."))
     if "linear_layer2.weight" in state:  # the old single-hidden-layer name
@@ -48,7 +53,12 @@ def convert_state_dict(state: StateDict, act: str = "tanh") -> tuple[dict, dict]
                        "bias": np.asarray(state[f"{name}.bias"], dtype=np.float32)}
         for i, name in enumerate(names)
     }
-    return params, aligner_config(text_dim, vision_dim, act=act, hidden_layers=hidden_layers)
+    return params, AlignerConfig(int(text_dim), int(vision_dim), act=act, hidden_layers=hidden_layers)
+
+
+def convert(source: str | os.PathLike, *, act: str = "tanh") -> tuple[dict, AlignerConfig]:
+    """A Talk2DINO projection file (.pth / .safetensors) -> (aligner params pytree, AlignerConfig)."""
+    return convert_state_dict(read_state_dict(source), act=act)
 
 
 def _torch_reference(state: StateDict, act: str, text: np.ndarray) -> np.ndarray:
@@ -83,14 +93,14 @@ def convert_cli(args: argparse.Namespace) -> int:
     state = read_state_dict(args.src)
     params, config = convert_state_dict(state, act=args.act)
     if args.verify:
-        text = np.random.default_rng(0).standard_normal((4, config["text_dim"])).astype(np.float32)
-        ours = np.asarray(Aligner(params, config)(text))
+        text = np.random.default_rng(0).standard_normal((4, config.text_dim)).astype(np.float32)
+        ours = np.asarray(Aligner(config, params)(text))
         ref = _torch_reference(state, args.act, text)
         err = float(np.max(np.abs(ours - ref)) / (np.max(np.abs(ref)) + 1e-12))
         print(f"verify: max relative difference to the PyTorch projection {err:.2e}")
         if err > 1e-4:
             raise ConversionError(f"converted aligner differs from PyTorch (relative error {err:.2e})")
-    save_checkpoint(args.out, params, config, overwrite=args.overwrite)
-    print(f"wrote aligner {config['text_dim']}->{config['vision_dim']} ({config['act']}, "
-          f"{config['hidden_layers']} hidden layer(s)) to {args.out}")
+    save_checkpoint(args.out, params, {**config.to_dict(), "source": str(args.src)}, overwrite=args.overwrite)
+    print(f"wrote aligner {config.text_dim}->{config.vision_dim} ({config.act}, "
+          f"{config.hidden_layers} hidden layer(s)) to {args.out}")
     return 0

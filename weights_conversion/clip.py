@@ -310,10 +310,6 @@ def convert(source, *, hidden_act: str | None = None) -> tuple[dict, ClipConfig]
     return hf_to_params(state, config, what=what), config
 
 
-def checkpoint_config(config: ClipConfig, source) -> dict:
-    return {"family": "clip", "model": config.to_dict(), "source": str(source)}
-
-
 # ----------------------------------------------------------------------------------------------- verify
 def _torch_reference(state: StateDict, config: ClipConfig, ids: np.ndarray, pixels: np.ndarray):
     """Hugging Face's PyTorch CLIPModel loaded with the same (Hugging Face named) weights."""
@@ -362,7 +358,7 @@ def verify(params: dict, config: ClipConfig, state: StateDict) -> dict[str, tupl
         yy, xx = np.mgrid[:256, :320]
         photos = [np.stack([xx % 256, yy % 256, (xx + yy) % 256], -1).astype(np.uint8)]
     with jax.default_matmul_precision("highest"):
-        model = ClipModel(params, config)
+        model = ClipModel(config, params)
         ids = model.tokenize(_VERIFY_TEXTS)
         pixels = model.preprocess(photos)
         ours_text = np.asarray(model.encode_text_ids(ids))
@@ -395,6 +391,6 @@ def convert_cli(args: argparse.Namespace) -> int:
         worst = max(rel for _, rel in errors.values())
         if worst > 1e-4:
             raise ConversionError(f"converted CLIP differs from PyTorch (relative error {worst:.2e})")
-    save_checkpoint(args.out, params, checkpoint_config(config, args.src), overwrite=args.overwrite)
+    save_checkpoint(args.out, params, {**config.to_dict(), "source": str(args.src)}, overwrite=args.overwrite)
     print(f"wrote CLIP ({_describe(config)}) to {args.out}")
     return 0

@@ -575,6 +575,6 @@ def convert_cli(args: argparse.Namespace) -> int:
                 f"verification failed: max relative error {worst:.2e} > {VERIFY_TOLERANCE:g}; "
                 "nothing was written"
             )
-    save_checkpoint(out, params, config.to_dict(), overwrite=args.overwrite)
+    save_checkpoint(out, params, {**config.to_dict(), "source": str(args.src)}, overwrite=args.overwrite)
     print(f"wrote {out}")
     return 0

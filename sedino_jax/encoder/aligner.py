@@ -3,8 +3,9 @@
     φ(t) = Linear(D→D)(act(Linear(P→D)(t)))        act = GELU (the SeDINO paper) or tanh (Talk2DINO)
 
 `hidden_layers` counts the D→D layers after the first (1 in both papers; Talk2DINO's code allows more).
-Params are a plain pytree `{"dense_0": {"kernel", "bias"}, "dense_1": ...}`; a checkpoint is the project's
-Orbax layout with `config.json` = `{"family": "aligner", "text_dim", "vision_dim", "act", "hidden_layers"}`.
+Params are a plain pytree `{"dense_0": {"kernel", "bias"}, "dense_1": ...}`; the sizes are an
+`AlignerConfig`; a checkpoint is the project's Orbax layout with `config.json` =
+`{"family": "aligner", "text_dim", "vision_dim", "act", "hidden_layers"}`.
 """
 
 from __future__ import annotations
@@ -12,12 +13,13 @@ from __future__ import annotations
 import dataclasses
 import os
 import warnings
-from typing import Any
+from typing import Any, ClassVar
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from sedino_jax.checkpoint import ModelConfig, read_model_checkpoint
 from sedino_jax.errors import SedinoError
 
 ACTIVATIONS = {
@@ -44,36 +46,48 @@ class AlignerMLP(nn.Module):
         return x
 
 
-def aligner_config(text_dim: int, vision_dim: int, act: str = "gelu", hidden_layers: int = 1) -> dict:
-    if act not in ACTIVATIONS:
-        raise SedinoError(f"unknown aligner activation {act!r}; expected one of {sorted(ACTIVATIONS)}")
-    if text_dim <= 0 or vision_dim <= 0 or hidden_layers < 0:
-        raise SedinoError(f"bad aligner sizes text_dim={text_dim}, vision_dim={vision_dim}, "
-                          f"hidden_layers={hidden_layers}")
-    return {"family": FAMILY, "text_dim": int(text_dim), "vision_dim": int(vision_dim), "act": act,
-            "hidden_layers": int(hidden_layers)}
+@dataclasses.dataclass(frozen=True)
+class AlignerConfig(ModelConfig):
+    """φ's sizes: CLIP text features (text_dim = P) -> DINOv2 features (vision_dim = D)."""
+
+    family: ClassVar[str] = "aligner"
+    title: ClassVar[str] = "aligner"
+    text_dim: int
+    vision_dim: int
+    act: str = "gelu"
+    hidden_layers: int = 1  # D→D layers after the first
+
+    def __post_init__(self):
+        if self.act not in ACTIVATIONS:
+            raise SedinoError(
+                f"unknown aligner activation {self.act!r}; expected one of {sorted(ACTIVATIONS)}"
+            )
+        if self.text_dim <= 0 or self.vision_dim <= 0 or self.hidden_layers < 0:
+            raise SedinoError(f"bad aligner sizes text_dim={self.text_dim}, vision_dim={self.vision_dim}, "
+                              f"hidden_layers={self.hidden_layers}")
 
 
-def _module(config: dict) -> AlignerMLP:
-    return AlignerMLP(config["vision_dim"], act=config["act"], hidden_layers=config["hidden_layers"])
+def _module(config: AlignerConfig) -> AlignerMLP:
+    return AlignerMLP(config.vision_dim, act=config.act, hidden_layers=config.hidden_layers)
 
 
-def init_aligner_params(config: dict, seed: int = 0) -> Any:
+def init_aligner_params(config: AlignerConfig, seed: int = 0) -> Any:
     """Random φ params (Flax default init: LeCun-normal kernels, zero biases)."""
-    dummy = jnp.zeros((1, config["text_dim"]), jnp.float32)
+    dummy = jnp.zeros((1, config.text_dim), jnp.float32)
     return _module(config).init(jax.random.PRNGKey(seed), dummy)["params"]
 
 
-def apply_aligner(params: Any, text: jax.Array, config: dict) -> jax.Array:
-    """φ(text): (..., P) -> (..., D), computed in float32 (tiny next to the towers)."""
+def apply_aligner(params: Any, text: jax.Array, config: AlignerConfig) -> jax.Array:
+    """φ(text): (..., P) -> (..., D), computed in float32 (tiny next to the towers). Pure; `config` is
+    hashable, so it can be a static argument of `jax.jit`."""
     return _module(config).apply({"params": params}, jnp.asarray(text, jnp.float32))
 
 
-def check_aligner_params(params: Any, config: dict) -> None:
+def check_aligner_params(params: Any, config: AlignerConfig) -> None:
     """Raise SedinoError if `params` do not have the shapes `config` says."""
-    expected = {"dense_0": (config["text_dim"], config["vision_dim"])}
-    for i in range(config["hidden_layers"]):
-        expected[f"dense_{i + 1}"] = (config["vision_dim"], config["vision_dim"])
+    expected = {"dense_0": (config.text_dim, config.vision_dim)}
+    for i in range(config.hidden_layers):
+        expected[f"dense_{i + 1}"] = (config.vision_dim, config.vision_dim)
     problems = []
     if set(params) != set(expected):
         problems.append(f"layers {sorted(params)}, expected {sorted(expected)}")
@@ -88,57 +102,49 @@ def check_aligner_params(params: Any, config: dict) -> None:
 
 @dataclasses.dataclass
 class Aligner:
-    """φ with its params and config; `aligner(text)` maps (..., P) CLIP features to (..., D)."""
+    """φ with its config and params: `Aligner(config, params)`; `aligner(text)` maps (..., P) CLIP features
+    to (..., D)."""
 
+    config: AlignerConfig
     params: Any
-    config: dict
+
+    def __post_init__(self):
+        if not isinstance(self.config, AlignerConfig):
+            raise SedinoError(f"Aligner(config, params) takes an AlignerConfig first, got "
+                              f"{type(self.config).__name__}")
+        check_aligner_params(self.params, self.config)
 
     @property
     def text_dim(self) -> int:
-        return self.config["text_dim"]
+        return self.config.text_dim
 
     @property
     def vision_dim(self) -> int:
-        return self.config["vision_dim"]
+        return self.config.vision_dim
 
     def __call__(self, text: jax.Array) -> jax.Array:
-        return _apply_jit(self.params, text, _frozen(self.config))
+        return _apply_jit(self.params, text, self.config)
 
     def save(self, out: str | os.PathLike, overwrite: bool = False) -> None:
         from sedino_jax.checkpoint import save_checkpoint
 
-        save_checkpoint(out, self.params, self.config, overwrite=overwrite)
+        save_checkpoint(out, self.params, self.config.to_dict(), overwrite=overwrite)
 
     @classmethod
     def random(cls, text_dim: int, vision_dim: int, act: str = "gelu", hidden_layers: int = 1,
                seed: int = 0) -> Aligner:
-        config = aligner_config(text_dim, vision_dim, act, hidden_layers)
-        return cls(init_aligner_params(config, seed), config)
+        config = AlignerConfig(text_dim, vision_dim, act, hidden_layers)
+        return cls(config, init_aligner_params(config, seed))
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike) -> Aligner:
+        """Read a checkpoint written by `Aligner.save` or `sedino convert aligner`. Talk2DINO's PyTorch
+        weights go through `sedino_jax.load_aligner`."""
+        params, config = read_model_checkpoint(path, AlignerConfig)
+        return cls(config, jax.tree.map(jnp.asarray, params))
 
 
-def _frozen(config: dict) -> tuple:
-    return tuple(sorted(config.items()))
-
-
-def _apply_static(params: Any, text: jax.Array, frozen: tuple) -> jax.Array:
-    return apply_aligner(params, text, dict(frozen))
-
-
-_apply_jit = jax.jit(_apply_static, static_argnums=2)
-
-
-def load_aligner(path: str | os.PathLike) -> Aligner:
-    """Read an aligner checkpoint written by `Aligner.save` or `sedino convert aligner`."""
-    from sedino_jax.checkpoint import load_checkpoint, load_config
-
-    config = load_config(path)
-    if config.get("family") != FAMILY:
-        family = config.get("family", "unknown")
-        raise SedinoError(f"{path} holds a {family!r} checkpoint, expected an aligner")
-    params, config = load_checkpoint(path)
-    params = jax.tree.map(jnp.asarray, params)
-    check_aligner_params(params, config)
-    return Aligner(params, config)
+_apply_jit = jax.jit(apply_aligner, static_argnums=2)
 
 
 def random_aligner_for(text_dim: int, vision_dim: int, act: str = "gelu", seed: int = 0) -> Aligner:

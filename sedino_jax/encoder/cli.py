@@ -29,13 +29,22 @@ def _tags(args: argparse.Namespace) -> int:
 
 def _add_weights(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dinov2", required=True, metavar="CKPT",
-                        help="DINOv2 checkpoint (sedino convert dinov2)")
-    parser.add_argument("--clip", required=True, metavar="CKPT", help="CLIP checkpoint (sedino convert clip)")
+                        help="DINOv2 checkpoint (sedino convert dinov2), or any source that command takes")
+    parser.add_argument("--clip", required=True, metavar="CKPT",
+                        help="CLIP checkpoint (sedino convert clip), or any source that command takes")
     parser.add_argument("--aligner", metavar="CKPT",
                         help="aligner φ checkpoint; without it a RANDOM aligner is used (with a warning)")
     parser.add_argument("--act", choices=("gelu", "tanh"), default="gelu",
                         help="activation of the random aligner used without --aligner")
     parser.add_argument("--bf16", action="store_true", help="run the towers in bfloat16")
+    add_preset_argument(parser)
+
+
+def add_preset_argument(parser: argparse.ArgumentParser) -> None:
+    """`--preset {default,throughput}`: the DINOv2 compute preset (sedino_jax.towers.dinov2.PRESETS)."""
+    parser.add_argument("--preset", choices=("default", "throughput"), default="default",
+                        help="DINOv2 compute: default (float32) or throughput (bf16 matmuls and residual "
+                             "stream, split q/k/v; for large batches on a GPU)")
 
 
 def _register_encode_segment(subparsers: argparse._SubParsersAction) -> None:
@@ -80,12 +89,12 @@ def _load_encoder(args: argparse.Namespace, **kwargs):
 
     import jax.numpy as jnp
 
-    from sedino_jax.encoder.encoder import SedinoEncoder
+    from sedino_jax.loading import load_encoder
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        encoder = SedinoEncoder.load(args.dinov2, args.clip, args.aligner, act=args.act,
-                                     dtype=jnp.bfloat16 if args.bf16 else jnp.float32, **kwargs)
+        encoder = load_encoder(args.dinov2, args.clip, args.aligner, act=args.act, preset=args.preset,
+                               dtype=jnp.bfloat16 if args.bf16 else None, **kwargs)
     for warning in caught:
         print(f"warning: {warning.message}", file=sys.stderr)
     return encoder

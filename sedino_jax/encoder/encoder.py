@@ -5,7 +5,7 @@
     out.features            # (B, h, w, D) ṽ = Σ_j ṽ_j
     out.tags, out.head      # per image its tags; per tag the selected head (−1 = padding)
 
-Data flow (DESIGN §1): instruction -> tags (`tags.py`) -> CLIP text features t_j (cached per tag string;
+Data flow: instruction -> tags (`tags.py`) -> CLIP text features t_j (cached per tag string;
 the text tower runs outside the image path) -> φ(t_j) -> per-head selection against the last-layer
 CLS attention of DINOv2 (`heads.py`). The image path (DINOv2 + φ + selection + merge) is one jitted
 function of (params, images, text features, tag mask); tags are padded to `max_tags` with a mask, so any
@@ -14,24 +14,26 @@ tag count up to it reuses the same compiled program, and the selection threshold
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import warnings
 from collections.abc import Sequence
 from typing import Any
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sedino_jax.encoder.aligner import Aligner, apply_aligner, load_aligner, random_aligner_for
+from sedino_jax.checkpoint import is_checkpoint
+from sedino_jax.encoder.aligner import Aligner, apply_aligner, random_aligner_for
 from sedino_jax.encoder.heads import MODES, TagSelection, cls_patch_logits, select_heads
 from sedino_jax.encoder.tags import extract_tags
 from sedino_jax.errors import ImageError, SedinoError
+from sedino_jax.towers.clip import ClipModel
+from sedino_jax.towers.dinov2 import Dinov2Compute, Dinov2Model
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass
+@flax.struct.dataclass
 class EncoderArrays:
     """The jitted image path's outputs (all arrays; leading axes B or (B, T))."""
 
@@ -41,12 +43,13 @@ class EncoderArrays:
     selection: TagSelection  # per tag: head, similarities (B, T, H), margin, confident, weights, dense maps
 
 
-@dataclasses.dataclass
+@flax.struct.dataclass
 class EncoderOutput:
-    """`SedinoEncoder.__call__`'s result: the arrays plus the tags, unpadded per image."""
+    """`SedinoEncoder.__call__`'s result: the arrays plus the tags, unpadded per image (a pytree whose
+    leaves are the arrays; the tags are static)."""
 
     features: jax.Array  # (B, h, w, D)
-    tags: list[list[str]]
+    tags: list[list[str]] = flax.struct.field(pytree_node=False)
     head: np.ndarray  # (B, T) int, −1 for padding
     similarities: np.ndarray  # (B, T, H) cosine of each head's embedding with φ(t_j)
     margin: np.ndarray  # (B, T) best minus runner-up similarity
@@ -56,17 +59,23 @@ class EncoderOutput:
     arrays: EncoderArrays
 
 
-def _as_images(images: Any, size: int) -> np.ndarray | jax.Array:
-    """uint8 images / PIL images (any size) -> (B, size, size, 3) normalised on the device (shortest edge,
-    center crop, the Hugging Face processor's pixels: `preprocessing.preprocess(device=True)`); float NHWC
-    passes through as already normalised."""
+def _check_checkpoint(path: Any, family: str) -> None:
+    if not is_checkpoint(path):
+        raise SedinoError(
+            f"{path} is not a converted {family} checkpoint (config.json and params/ inside): convert it "
+            f"with `sedino convert {family} SRC OUT`, or load raw sources with sedino_jax.load_encoder"
+        )
+
+
+def _as_images(images: Any, size: int) -> np.ndarray:
+    """uint8 images / PIL images (any size) -> (B, size, size, 3) normalised; float NHWC passes through."""
     from sedino_jax.towers.preprocessing import preprocess
 
     if isinstance(images, np.ndarray | jax.Array) and np.dtype(images.dtype).kind == "f":
         if images.ndim != 4 or images.shape[-1] != 3:
             raise ImageError(f"normalised images must be (B, H, W, 3) float, got {tuple(images.shape)}")
         return np.asarray(images, np.float32)
-    return preprocess(images, shortest_edge=size, crop_size=size, device=True)
+    return preprocess(images, shortest_edge=size, crop_size=size)
 
 
 class SedinoEncoder:
@@ -104,8 +113,8 @@ class SedinoEncoder:
         self.templates = templates
         self._text_cache: dict[str, np.ndarray] = {}
         registers = dinov2.config.num_register_tokens
-        aligner_config = dict(aligner.config)
-        module = dinov2.module
+        aligner_config = aligner.config
+        module = dinov2.module  # carries the DINOv2's compute options (preset) into the jitted path
 
         def image_path(dino_params, aligner_params, images, text, tag_mask, threshold):
             out = module.apply({"params": dino_params}, images)
@@ -113,7 +122,8 @@ class SedinoEncoder:
             tags = apply_aligner(aligner_params, text, aligner_config)  # (B, T, D)
             features, selection = select_heads(out.patch_tokens, logits, tags, tag_mask,
                                                threshold=threshold, mode=mode)
-            return EncoderArrays(features, out.patch_tokens, logits, selection)
+            return EncoderArrays(features=features, patch_tokens=out.patch_tokens, cls_logits=logits,
+                                 selection=selection)
 
         self._image_path = jax.jit(image_path)
 
@@ -121,25 +131,32 @@ class SedinoEncoder:
     @classmethod
     def load(
         cls,
-        dinov2: str | os.PathLike,
-        clip: str | os.PathLike,
-        aligner: str | os.PathLike | None = None,
+        dinov2: str | os.PathLike | Dinov2Model,
+        clip: str | os.PathLike | ClipModel,
+        aligner: str | os.PathLike | Aligner | None = None,
         *,
-        dtype: Any = jnp.float32,
+        dtype: Any = None,
+        preset: str | Dinov2Compute = "default",
         act: str = "gelu",
-        **kwargs,
+        **kwargs: Any,
     ) -> SedinoEncoder:
-        """From checkpoints (or anything the tower loaders take). Without `aligner`, a random φ (warned)."""
-        from sedino_jax.towers.clip import load_clip
-        from sedino_jax.towers.dinov2 import load_dinov2
-
-        dinov2_model = load_dinov2(dinov2, dtype=dtype)
-        clip_model = load_clip(clip, dtype=dtype)
+        """From converted checkpoint directories (or loaded models, used as they are). DINOv2 runs with
+        the compute `preset` ("default", "throughput"; `dtype` overrides its dtype), CLIP in `dtype`
+        (float32 by default). Without `aligner`, a random φ with activation `act` (warned). `kwargs` go
+        to the constructor. Raw sources (Hugging Face directories, PyTorch files, Hub ids) are converted
+        by `sedino_jax.load_encoder`, which takes the same arguments."""
+        if not isinstance(dinov2, Dinov2Model):
+            _check_checkpoint(dinov2, "dinov2")
+            dinov2 = Dinov2Model.from_checkpoint(dinov2, preset=preset, dtype=dtype)
+        if not isinstance(clip, ClipModel):
+            _check_checkpoint(clip, "clip")
+            clip = ClipModel.from_checkpoint(clip, dtype=jnp.float32 if dtype is None else dtype)
         if aligner is None:
-            phi = random_aligner_for(clip_model.config.projection_dim, dinov2_model.config.hidden_size, act)
-        else:
-            phi = load_aligner(aligner)
-        return cls(dinov2_model, clip_model, phi, **kwargs)
+            aligner = random_aligner_for(clip.config.projection_dim, dinov2.config.hidden_size, act)
+        elif not isinstance(aligner, Aligner):
+            _check_checkpoint(aligner, "aligner")
+            aligner = Aligner.from_checkpoint(aligner)
+        return cls(dinov2, clip, aligner, **kwargs)
 
     # -------------------------------------------------------------------------------------------- text
     def tag_features(self, tags: Sequence[str]) -> np.ndarray:

@@ -24,8 +24,7 @@ a fixed count with a mask; padded tags get head −1 and contribute nothing.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
+import flax.struct
 import jax
 import jax.numpy as jnp
 
@@ -43,7 +42,8 @@ def l2_normalize(x: jax.Array, axis: int = -1) -> jax.Array:
     return x / jnp.maximum(jnp.linalg.norm(x, axis=axis, keepdims=True), _EPS)
 
 
-class TagSelection(NamedTuple):
+@flax.struct.dataclass
+class TagSelection:
     """Per-tag results; leading axes (B, T) from `select_heads`, none from `select_heads_one`."""
 
     head: jax.Array  # () int32, −1 for a padded tag
@@ -116,7 +116,7 @@ def select_heads(
     # Σ_j w_j,p v_p = (Σ_j w_j,p) v_p: no (B, T, P, D) intermediate
     total_weight = selection.weights.sum(axis=1)  # (B, P)
     merged = (patches.astype(jnp.float32) * total_weight[..., None]).astype(patch_tokens.dtype)
-    selection = selection._replace(
+    selection = selection.replace(
         weights=selection.weights.reshape(batch, -1, h, w),
         dense_similarity=selection.dense_similarity.reshape(batch, -1, h, w),
     )

@@ -19,6 +19,7 @@ import functools
 from collections.abc import Sequence
 from typing import Any
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -126,11 +127,11 @@ class SegmentationConfig:
             raise SedinoError(f"bad window size {self.size} / stride {self.stride}")
 
 
-@dataclasses.dataclass
+@flax.struct.dataclass
 class SegmentationResult:
     labels: np.ndarray  # (H, W) int32: 0 = background, c + 1 = class c (c without a background channel)
     scores: np.ndarray  # (C [+ 1], H, W) float32, background channel first when present
-    class_names: list[str]  # label value -> name ("background" first when present)
+    class_names: list[str] = flax.struct.field(pytree_node=False)  # label value -> name ("background" first)
 
 
 def load_image(path: str) -> np.ndarray:
@@ -169,8 +170,9 @@ class Segmenter:
         if self.config.size % encoder.dinov2.config.patch_size:
             raise SedinoError(f"window size {self.config.size} is not a multiple of the patch "
                               f"{encoder.dinov2.config.patch_size}")
+        # the encoder's DINOv2 module carries its compute options (preset), so they hold here too
         module, registers = encoder.dinov2.module, encoder.dinov2.config.num_register_tokens
-        aligner_config = dict(encoder.aligner.config)
+        aligner_config = encoder.aligner.config
         cfg = self.config
 
         def window_scores(dino_params, aligner_params, window, class_text, synonym_mask):

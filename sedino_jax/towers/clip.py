@@ -21,17 +21,20 @@ import dataclasses
 import functools
 import os
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sedino_jax.checkpoint import ModelConfig, read_model_checkpoint
 from sedino_jax.errors import ImageError, SedinoError
-from sedino_jax.towers.image import CLIP_MEAN, CLIP_STD
 from sedino_jax.towers.layers import dot_product_attention, resize_bicubic
+from sedino_jax.towers.variants import decode_variant
 
+CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
+CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 _ACTIVATIONS = ("quick_gelu", "gelu", "gelu_new", "gelu_pytorch_tanh")
 
 
@@ -74,7 +77,12 @@ _VARIANTS = {
 
 
 @dataclasses.dataclass(frozen=True)
-class ClipConfig:
+class ClipConfig(ModelConfig):
+    """What a CLIP checkpoint is; `config.json` = `{"family": "clip", "text": {...}, "vision": {...},
+    "projection_dim": P}` (older checkpoints nest the same under "model": they still load)."""
+
+    family: ClassVar[str] = "clip"
+    title: ClassVar[str] = "CLIP"
     text: ClipTextConfig = ClipTextConfig()
     vision: ClipVisionConfig = ClipVisionConfig()
     projection_dim: int = 512
@@ -94,33 +102,34 @@ class ClipConfig:
             )
 
     @classmethod
-    def variant(cls, name: str) -> ClipConfig:
-        """OpenAI's configs by name: "B/32", "B/16", "L/14", "L/14-336"."""
-        size, _, rest = name.partition("/")
-        patch, _, resolution = rest.partition("-")
-        if size not in _VARIANTS or not patch.isdigit() or (resolution and not resolution.isdigit()):
-            raise SedinoError(
-                f"unknown CLIP variant {name!r}; expected e.g. 'B/32', 'B/16', 'L/14', 'L/14-336'"
-            )
-        t_width, t_heads, v_width, v_depth, v_heads, proj = _VARIANTS[size]
+    def from_variant(cls, name: str) -> ClipConfig:
+        """OpenAI's configs by name: "B/32", "B/16", "L/14", "L/14-336" ("ViT-B/16" too)."""
+        examples = "'B/32', 'B/16', 'L/14', 'L/14-336'"
+        variant = decode_variant(name, family="CLIP", sizes=_VARIANTS, resolutions=True, examples=examples)
+        if variant.patch is None:
+            raise SedinoError(f"CLIP variant {name!r} needs a patch size; expected one of {examples}")
+        t_width, t_heads, v_width, v_depth, v_heads, proj = _VARIANTS[variant.size]
         return cls(
             text=ClipTextConfig(width=t_width, mlp_dim=4 * t_width, num_heads=t_heads),
             vision=ClipVisionConfig(
-                image_size=int(resolution or 224), patch_size=int(patch), width=v_width,
+                image_size=variant.resolution or 224, patch_size=variant.patch, width=v_width,
                 mlp_dim=4 * v_width, depth=v_depth, num_heads=v_heads,
             ),
             projection_dim=proj,
         )
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
     @classmethod
-    def from_dict(cls, d: dict) -> ClipConfig:
+    def _from_fields(cls, fields: dict) -> ClipConfig:
+        fields = dict(fields.get("model", fields))  # the older layout nests the model under "model"
+        expected = {"text", "vision", "projection_dim"}
+        if set(fields) != expected:
+            raise SedinoError(
+                f"a CLIP config needs exactly the keys {sorted(expected)}, got {sorted(fields)}"
+            )
         return cls(
-            text=ClipTextConfig(**d["text"]),
-            vision=ClipVisionConfig(**d["vision"]),
-            projection_dim=d["projection_dim"],
+            text=ClipTextConfig(**fields["text"]),
+            vision=ClipVisionConfig(**fields["vision"]),
+            projection_dim=fields["projection_dim"],
         )
 
     @classmethod
@@ -344,15 +353,33 @@ def init_params(config: ClipConfig, rng: jax.Array | int = 0) -> dict:
 
 
 # ------------------------------------------------------------------------------------------ preprocessing
-def preprocess_images(images: Sequence[Any] | np.ndarray, size: int = 224, *, device: bool = False
-                      ) -> np.ndarray | jax.Array:
+def preprocess_images(images: Sequence[Any] | np.ndarray, size: int = 224) -> np.ndarray:
     """Hugging Face `CLIPImageProcessor`: RGB, shortest edge to `size` (PIL bicubic), center crop to
-    size×size, /255, CLIP mean/std. images: uint8 arrays (H, W, 3) / (B, H, W, 3) or PIL images -> float32
-    (B, S, S, 3). The DINOv2 processor's steps with CLIP's statistics (`preprocessing.preprocess`): on the
-    host with PIL (numpy out), or with `device=True` the same pixels computed on the device (jax.Array)."""
-    from sedino_jax.towers.preprocessing import preprocess
+    size×size, /255, CLIP mean/std. images: uint8 arrays (H, W, 3) or PIL images -> float32 (B, S, S, 3)."""
+    from PIL import Image
 
-    return preprocess(images, shortest_edge=size, crop_size=size, mean=CLIP_MEAN, std=CLIP_STD, device=device)
+    if isinstance(images, np.ndarray) and images.ndim == 4:
+        images = list(images)
+    out = np.empty((len(images), size, size, 3), np.float32)
+    for i, image in enumerate(images):
+        if isinstance(image, np.ndarray):
+            if image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] != 3:
+                raise ImageError(
+                    f"image {i}: expected a uint8 RGB array (H, W, 3), got {image.dtype} {image.shape}"
+                )
+            image = Image.fromarray(image)
+        elif not isinstance(image, Image.Image):
+            raise ImageError(f"image {i}: expected a uint8 array or a PIL image, got {type(image).__name__}")
+        image = image.convert("RGB")
+        width, height = image.size
+        short, long = min(width, height), max(width, height)
+        new_long = int(size * long / short)  # truncation, as transformers does
+        new_w, new_h = (size, new_long) if width <= height else (new_long, size)
+        array = np.asarray(image.resize((new_w, new_h), resample=Image.BICUBIC))  # (h, w, 3) uint8
+        top, left = (new_h - size) // 2, (new_w - size) // 2
+        crop = array[top : top + size, left : left + size].astype(np.float64) / 255.0
+        out[i] = ((crop - np.array(CLIP_MEAN)) / np.array(CLIP_STD)).astype(np.float32)
+    return out
 
 
 # ------------------------------------------------------------------------------------------ model object
@@ -362,9 +389,10 @@ def _bucket(n: int, max_batch: int) -> int:
 
 
 class ClipModel:
-    """CLIP with params on device and jitted encoders. Features are float32 whatever the compute dtype."""
+    """CLIP with its config and params on device, and jitted encoders: `ClipModel(config, params)`.
+    Features are float32 whatever the compute dtype."""
 
-    def __init__(self, params: Any, config: ClipConfig, *, dtype: Any = jnp.float32, max_batch: int = 256):
+    def __init__(self, config: ClipConfig, params: Any, *, dtype: Any = jnp.float32, max_batch: int = 256):
         self.config = config
         self.dtype = jnp.dtype(dtype)
         self.max_batch = max_batch
@@ -390,6 +418,13 @@ class ClipModel:
     @property
     def projection_dim(self) -> int:
         return self.config.projection_dim
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, **kwargs: Any) -> ClipModel:
+        """From a converted checkpoint directory (`sedino convert clip`); kwargs as the constructor's.
+        Raw sources (Hugging Face, OpenAI, open_clip, Hub ids) go through `sedino_jax.load_clip`."""
+        params, config = read_model_checkpoint(path, ClipConfig)
+        return cls(config, params, **kwargs)
 
     def tokenize(self, texts: Sequence[str]) -> np.ndarray:
         """int32 (B, 77), ids equal to Hugging Face `CLIPTokenizer` (see `sedino_jax.towers.tokenizer`)."""
@@ -436,11 +471,9 @@ class ClipModel:
         then resized to the (H // patch, W // patch) grid."""
         return self._batched(self._image_fn, self._check_images(images, interpolate_pos_encoding))[0]
 
-    def preprocess(self, images: Sequence[Any] | np.ndarray, *, device: bool = False
-                   ) -> np.ndarray | jax.Array:
-        """uint8 RGB arrays / PIL images -> (B, S, S, 3) as Hugging Face's `CLIPImageProcessor`; on the
-        host (PIL, numpy out) or, with `device=True`, the same pixels on the device (`towers.image`)."""
-        return preprocess_images(images, self.config.vision.image_size, device=device)
+    def preprocess(self, images: Sequence[Any]) -> np.ndarray:
+        """uint8 RGB arrays / PIL images -> (B, S, S, 3) as Hugging Face's `CLIPImageProcessor`."""
+        return preprocess_images(images, self.config.vision.image_size)
 
     def _check_ids(self, ids) -> np.ndarray:
         ids = np.asarray(ids)
@@ -472,20 +505,3 @@ class ClipModel:
                 f"with interpolate_pos_encoding=True), got {tuple(images.shape)}"
             )
         return np.asarray(images, np.float32)
-
-
-def load_clip(path_or_source: str | os.PathLike, *, dtype: Any = jnp.float32, **convert_options) -> ClipModel:
-    """A `ClipModel` from a converted checkpoint directory, or from any source `sedino convert clip` takes
-    (a Hugging Face CLIPModel directory, an OpenAI `.pt`, an open_clip state dict, a Hub id), converted in
-    memory. `convert_options` go to the converter (e.g. `hidden_act="gelu"` for open_clip's GELU models)."""
-    from sedino_jax.checkpoint import is_checkpoint, load_checkpoint
-
-    if is_checkpoint(path_or_source):
-        params, config = load_checkpoint(path_or_source)
-        if config.get("family") != "clip":
-            raise SedinoError(f"{path_or_source} holds a {config.get('family')!r} checkpoint, not a CLIP one")
-        return ClipModel(params, ClipConfig.from_dict(config["model"]), dtype=dtype)
-    from weights_conversion.clip import convert
-
-    params, config = convert(path_or_source, **convert_options)
-    return ClipModel(params, config, dtype=dtype)

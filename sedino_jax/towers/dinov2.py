@@ -1,6 +1,9 @@
 """DINOv2 ViT (S/B/L/g, with or without register tokens) in Flax, equal to the PyTorch references.
 
-The forward pass is a pure function of (params, images): `Dinov2(config).apply({"params": p}, images)`.
+The forward pass is a pure function of (params, images):
+`Dinov2(config, compute).apply({"params": p}, images)`.
+`Dinov2Config` says what a checkpoint is; `Dinov2Compute` says how to run it (dtypes, kernels), with named
+presets (`PRESETS`: "default", "throughput").
 Block parameters are stacked over layers (leading axis L), so the blocks can run unrolled or as a scan
 without changing the checkpoint. Every block uses fused attention (cuDNN on NVIDIA GPUs for 16-bit compute)
 except the last, which forms its q·k/√d logits explicitly because SeDINO reads them.
@@ -18,8 +21,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
-from typing import Any
+import os
+from typing import Any, ClassVar
 
 import flax.linen as nn
 import flax.struct
@@ -27,8 +30,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sedino_jax.checkpoint import ModelConfig, read_model_checkpoint
 from sedino_jax.errors import ImageError, SedinoError
 from sedino_jax.towers import kernels, layers
+from sedino_jax.towers.variants import decode_variant
 
 # width, depth, heads; head_dim is 64 in every released DINOv2
 VARIANTS = {"S": (384, 12, 6), "B": (768, 12, 12), "L": (1024, 24, 16), "g": (1536, 40, 24)}
@@ -49,8 +54,11 @@ def swiglu_hidden_dim(hidden_size: int, mlp_ratio: float = 4.0) -> int:
 
 
 @dataclasses.dataclass(frozen=True)
-class Dinov2Config:
+class Dinov2Config(ModelConfig):
     """What a DINOv2 checkpoint is: sizes, FFN kind, and the numerics rules of where it came from."""
+
+    family: ClassVar[str] = "dinov2"
+    title: ClassVar[str] = "DINOv2"
 
     hidden_size: int = 768
     num_layers: int = 12
@@ -82,10 +90,10 @@ class Dinov2Config:
     def from_variant(
         cls, variant: str, *, registers: int = 0, origin: str | None = None, **overrides
     ) -> Dinov2Config:
-        """ "S/14", "B/14", "L/14", "g/14" (SwiGLU); `registers=4` for the register models; overrides win."""
-        name, _, patch = variant.partition("/")
-        if name not in VARIANTS or patch not in ("", "14"):
-            raise SedinoError(f"unknown DINOv2 variant {variant!r}; expected one of S/14, B/14, L/14, g/14")
+        """ "S/14", "B/14", "L/14", "g/14" (SwiGLU; "ViT-B/14" too); `registers=4` for the register models;
+        overrides win."""
+        name = decode_variant(variant, family="DINOv2", sizes=VARIANTS, patches=(14,),
+                              examples="S/14, B/14, L/14, g/14").size
         width, depth, heads = VARIANTS[name]
         origin = origin or ("hf-registers" if registers else "hf")
         if origin not in INTERPOLATION_RULES:
@@ -105,27 +113,66 @@ class Dinov2Config:
         fields.update(overrides)
         return cls(**fields)
 
-    def to_dict(self) -> dict:
-        return {"family": "dinov2", **dataclasses.asdict(self)}
+
+def _dtype(value: Any) -> Any:
+    return None if value is None else jnp.dtype(value)
+
+
+@dataclasses.dataclass(frozen=True)
+class Dinov2Compute:
+    """How a DINOv2 runs (not what it is): the numbers it computes in and the kernels it uses.
+
+    Named presets are in `PRESETS`; `Dinov2Compute.preset("throughput", norm_impl="xla")` takes one and
+    overrides fields. Every option keeps the checkpoint; all but `residual_dtype` keep the float32 numerics
+    within rounding (see the README for the measured errors).
+    """
+
+    dtype: Any = jnp.float32  # compute dtype of matmuls and attention (LayerNorm/softmax stay float32)
+    param_dtype: Any = None  # dtype the matmul kernels are stored in; None: `dtype`
+    scan_layers: bool = False  # lax.scan over blocks (faster compile) instead of unrolled
+    attention_impl: str | None = None  # None: cuDNN on NVIDIA GPUs for 16-bit compute, XLA otherwise
+    residual_dtype: Any = jnp.float32  # bfloat16 halves the residual stream's memory traffic (less exact)
+    split_qkv: bool = False  # q, k, v from three matmuls, k/v biases folded (see _split_attention_params)
+    mlp_impl: str | None = None  # "pallas": fc1 + bias + GELU in one Pallas kernel; None/"xla": XLA (faster)
+    # bias + residual + LayerNorm: "pallas" (one Pallas kernel) or "xla"; None: Pallas for 16-bit compute on
+    # NVIDIA GPUs at >= 16,384 rows (batch >= 64 at 224), where it is faster (kernels.norm_implementation)
+    norm_impl: str | None = None
+
+    def __post_init__(self):
+        for name in ("dtype", "param_dtype", "residual_dtype"):  # hashable, comparable dtypes
+            object.__setattr__(self, name, _dtype(getattr(self, name)))
+        if self.attention_impl not in (None, "xla", "cudnn"):
+            raise SedinoError(f"attention_impl must be 'cudnn', 'xla' or None, got {self.attention_impl!r}")
+        kernels.mlp_implementation(self.mlp_impl)  # raises on an unknown name
+        kernels.norm_implementation(self.norm_impl)
+
+    @property
+    def kernel_dtype(self) -> Any:
+        return self.dtype if self.param_dtype is None else self.param_dtype
 
     @classmethod
-    def from_dict(cls, data: dict) -> Dinov2Config:
-        data = dict(data)
-        family = data.pop("family", "dinov2")
-        if family != "dinov2":
-            raise SedinoError(f"this checkpoint holds a {family!r} model, not DINOv2")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
+    def preset(cls, name: str | Dinov2Compute = "default", **overrides) -> Dinov2Compute:
+        """A preset by name (or a Dinov2Compute), with `overrides` replacing its fields; None values are
+        skipped, so callers can pass optional arguments straight through."""
+        if isinstance(name, Dinov2Compute):
+            base = name
+        elif name in PRESETS:
+            base = PRESETS[name]
+        else:
+            raise SedinoError(f"unknown DINOv2 compute preset {name!r}; expected one of {', '.join(PRESETS)}")
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(overrides) - fields)
         if unknown:
-            raise SedinoError(f"unknown DINOv2 config fields {unknown}; known: {sorted(known)}")
-        return cls(**data)
+            raise SedinoError(f"unknown DINOv2 compute options {unknown}; known: {sorted(fields)}")
+        return dataclasses.replace(base, **{k: v for k, v in overrides.items() if v is not None})
 
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
 
-    @classmethod
-    def from_json(cls, text: str) -> Dinov2Config:
-        return cls.from_dict(json.loads(text))
+PRESETS = {
+    # float32 everywhere: the reference numerics
+    "default": Dinov2Compute(),
+    # large batches on a GPU: bf16 matmuls and residual stream, split q/k/v (README: Throughput settings)
+    "throughput": Dinov2Compute(dtype=jnp.bfloat16, residual_dtype=jnp.bfloat16, split_qkv=True),
+}
 
 
 @flax.struct.dataclass
@@ -195,20 +242,27 @@ def _ffn(
     return jnp.dot(hidden.astype(dtype), last["kernel"].astype(dtype)), last["bias"]  # (B, T, D), (D,)
 
 
-def _split_attention_params(p: dict) -> tuple[dict, jax.Array, jax.Array, dict]:
-    """(q dense, k kernel, v kernel, output dense) with the k and v biases folded away, for fused attention.
+def _split_attention_params(p: dict, *, keep_k_bias: bool = False) -> tuple[dict, dict, dict, dict]:
+    """(q, k, v, output) dense params with the v bias (and, unless `keep_k_bias`, the k bias) folded away.
 
     softmax(q·(k + b_k)) = softmax(q·k): b_k adds a constant to each query's row of logits. Softmax rows
     sum to one, so b_v passes through the attention unchanged and joins the output projection's bias:
     (a + b_v) W_o + b_o = a W_o + (b_v W_o + b_o). What is left is one bias pass, on q, and three
     matmuls whose outputs are contiguous, instead of a fused qkv matmul and a copy of each strided slice.
+    The last block returns its logits, which b_k does shift, so it keeps b_k (`keep_k_bias`).
     """
     kernel, bias, out = p["qkv"]["kernel"], p["qkv"]["bias"], p["out"]
     w_q, w_k, w_v = jnp.split(kernel, 3, axis=1)
-    b_q, _, b_v = jnp.split(bias, 3)
+    b_q, b_k, b_v = jnp.split(bias, 3)
     hi = jax.lax.Precision.HIGHEST
     out_bias = out["bias"] + jnp.dot(b_v.astype(jnp.float32), out["kernel"].astype(jnp.float32), precision=hi)
-    return {"kernel": w_q, "bias": b_q}, w_k, w_v, {"kernel": out["kernel"], "bias": out_bias}
+    k = {"kernel": w_k, "bias": b_k} if keep_k_bias else {"kernel": w_k}
+    return {"kernel": w_q, "bias": b_q}, k, {"kernel": w_v}, {"kernel": out["kernel"], "bias": out_bias}
+
+
+def _project(x: jax.Array, p: dict, dtype: Any) -> jax.Array:
+    """x·W (+ b where `p` has a bias) in `dtype`."""
+    return _dense(x, p, dtype) if "bias" in p else jnp.dot(x.astype(dtype), p["kernel"].astype(dtype))
 
 
 def _add_and_norm(
@@ -238,13 +292,9 @@ def block(
     h: jax.Array,
     *,
     config: Dinov2Config,
-    dtype: Any,
+    compute: Dinov2Compute,
     next_norm: dict | None = None,
     explicit_logits: bool = False,
-    attention_impl: str | None = None,
-    split_qkv: bool = False,
-    mlp_impl: str | None = None,
-    norm_impl: str | None = None,
 ) -> tuple[jax.Array, jax.Array | None, dict]:
     """One pre-norm ViT block with LayerScale: (x, h = norm1(x)) -> (x, next_norm(x), out), out holding
     {"attn_logits": (B, H, T, T)} when `explicit_logits`. x (B, T, D); h in `dtype`; None without next_norm.
@@ -254,18 +304,17 @@ def block(
     The matmuls run in `dtype`; the residual stream keeps x's dtype (float32 by default, as under PyTorch
     autocast, where LayerScale's float32 gamma promotes each branch back to float32).
     """
+    dtype, attention_impl = compute.dtype, compute.attention_impl
     batch, tokens, width = x.shape
     heads, head_dim = config.num_heads, config.head_dim
     heads_shape = (batch, tokens, heads, head_dim)
     eps = config.layer_norm_eps
-    norm_choice = kernels.norm_implementation(norm_impl, dtype=dtype, rows=batch * tokens)
+    norm_choice = kernels.norm_implementation(compute.norm_impl, dtype=dtype, rows=batch * tokens)
     fused_norm = norm_choice == "pallas" and width % 64 == 0
     out, out_proj = {}, p["attn"]["out"]
-    if split_qkv and not explicit_logits:
-        q_proj, w_k, w_v, out_proj = _split_attention_params(p["attn"])
-        q = _dense(h, q_proj, dtype).reshape(heads_shape)
-        k = jnp.dot(h.astype(dtype), w_k.astype(dtype)).reshape(heads_shape)
-        v = jnp.dot(h.astype(dtype), w_v.astype(dtype)).reshape(heads_shape)
+    if compute.split_qkv:
+        q_proj, k_proj, v_proj, out_proj = _split_attention_params(p["attn"], keep_k_bias=explicit_logits)
+        q, k, v = (_project(h, proj, dtype).reshape(heads_shape) for proj in (q_proj, k_proj, v_proj))
     else:
         qkv = _dense(h, p["attn"]["qkv"], dtype).reshape(batch, tokens, 3, heads, head_dim)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]  # (B, T, H, Dh) each
@@ -284,7 +333,7 @@ def block(
     attn = jnp.dot(attn.reshape(batch, tokens, width).astype(dtype), out_proj["kernel"].astype(dtype))
     add_norm = functools.partial(_add_and_norm, eps=eps, dtype=dtype, fused=fused_norm)
     x, h = add_norm(x, attn, out_proj["bias"], p["ls1"], p["norm2"])  # (B, T, D) each
-    mlp, mlp_bias = _ffn(h, p["mlp"], config.ffn, dtype, mlp_impl)  # (B, T, D), (D,)
+    mlp, mlp_bias = _ffn(h, p["mlp"], config.ffn, dtype, compute.mlp_impl)  # (B, T, D), (D,)
     x, h = add_norm(x, mlp, mlp_bias, p["ls2"], next_norm)
     return x, h, out
 
@@ -312,15 +361,7 @@ class Dinov2(nn.Module):
     """DINOv2 forward pass. images (B, H, W, C) float32, normalised; H, W multiples of the patch size."""
 
     config: Dinov2Config
-    dtype: Any = jnp.float32  # compute dtype of matmuls and attention (LayerNorm/softmax stay float32)
-    scan_layers: bool = False  # lax.scan over blocks (faster compile) instead of unrolled
-    attention_impl: str | None = None  # None: cuDNN on NVIDIA GPUs for 16-bit compute, XLA otherwise
-    residual_dtype: Any = jnp.float32  # bfloat16 halves the residual stream's memory traffic (less exact)
-    split_qkv: bool = False  # q, k, v from three matmuls, k/v biases folded (see _split_attention_params)
-    mlp_impl: str | None = None  # "pallas": fc1 + bias + GELU in one Pallas kernel; None/"xla": XLA (faster)
-    # bias + residual + LayerNorm: "pallas" (one Pallas kernel) or "xla"; None: Pallas for 16-bit compute on
-    # NVIDIA GPUs at >= 16,384 rows (batch >= 64 at 224), where it is faster (kernels.norm_implementation)
-    norm_impl: str | None = None
+    compute: Dinov2Compute = Dinov2Compute()  # dtypes and kernels; param_dtype is the caller's business
 
     def _init_blocks(self, rng: jax.Array) -> dict:
         c = self.config
@@ -350,7 +391,7 @@ class Dinov2(nn.Module):
 
     @nn.compact
     def __call__(self, images: jax.Array, *, hidden_layers: tuple[int, ...] = ()) -> Dinov2Output:
-        c = self.config
+        c, compute = self.config, self.compute
         check_images(images, c)
         batch, height, width, _ = images.shape
         p, d, r = c.patch_size, c.hidden_size, c.num_register_tokens
@@ -374,28 +415,22 @@ class Dinov2(nn.Module):
         patches = images.reshape(batch, gh, p, gw, p, c.num_channels).transpose(0, 1, 3, 2, 4, 5)
         patches = patches.reshape(batch, gh * gw, p * p * c.num_channels)  # (B, N, p*p*C), (y, x, c) order
         kernel = patch_kernel["kernel"].reshape(p * p * c.num_channels, d)
-        x = _dense(patches, {"kernel": kernel, "bias": patch_kernel["bias"]}, self.dtype).astype(jnp.float32)
+        x = _dense(patches, {"kernel": kernel, "bias": patch_kernel["bias"]}, compute.dtype)
+        x = x.astype(jnp.float32)
         x = jnp.concatenate([jnp.broadcast_to(cls_token.astype(jnp.float32), (batch, 1, d)), x], axis=1)
         x = x + interpolated_pos_embed(pos_embed, c, (gh, gw))  # (B, 1 + N, D)
         if r:
             regs = jnp.broadcast_to(register_tokens.astype(jnp.float32), (batch, r, d))
             x = jnp.concatenate([x[:, :1], regs, x[:, 1:]], axis=1)  # (B, T = 1 + R + N, D)
-        x = x.astype(self.residual_dtype)
+        x = x.astype(compute.residual_dtype)
 
         wanted = sorted({i % (c.num_layers + 1) for i in hidden_layers})
         hidden = {0: x} if 0 in wanted else {}
-        run_block = functools.partial(
-            block,
-            config=c,
-            dtype=self.dtype,
-            attention_impl=self.attention_impl,
-            split_qkv=self.split_qkv,
-            mlp_impl=self.mlp_impl,
-            norm_impl=self.norm_impl,
-        )
-        h = _layer_norm(x, _take_layer(blocks["norm1"], 0), c.layer_norm_eps).astype(self.dtype)  # (B, T, D)
+        run_block = functools.partial(block, config=c, compute=compute)
+        h = _layer_norm(x, _take_layer(blocks["norm1"], 0), c.layer_norm_eps)
+        h = h.astype(compute.dtype)  # (B, T, D)
         body_layers = c.num_layers - 1  # all but the last, which forms explicit logits
-        if self.scan_layers and body_layers > 0:
+        if compute.scan_layers and body_layers > 0:
             keep = any(0 < i <= body_layers for i in wanted)
 
             def step(carry, i):
@@ -447,8 +482,10 @@ def cast_matmul_weights(params: Any, dtype: Any) -> Any:
 
 
 class Dinov2Model:
-    """A DINOv2 tower with its params and config: `model(images, hidden_layers=())` -> Dinov2Output.
+    """A DINOv2 tower with its config and params: `model(images, hidden_layers=())` -> Dinov2Output.
 
+    `Dinov2Model(config, params, preset="throughput", norm_impl="xla")`: how it runs is a `Dinov2Compute`,
+    a preset name (or a Dinov2Compute) with fields overridden by keyword. `model.compute` holds it, and
     `model.module.apply({"params": model.params}, images)` is the same pure function, unjitted.
     """
 
@@ -457,29 +494,15 @@ class Dinov2Model:
         config: Dinov2Config,
         params: Any,
         *,
-        dtype: Any = jnp.float32,
-        param_dtype: Any = None,
-        scan_layers: bool = False,
-        attention_impl: str | None = None,
-        residual_dtype: Any = jnp.float32,
-        split_qkv: bool = False,
-        mlp_impl: str | None = None,
-        norm_impl: str | None = None,
+        preset: str | Dinov2Compute = "default",
+        **compute_options: Any,
     ):
         self.config = config
-        self.dtype = jnp.dtype(dtype)
-        self.module = Dinov2(
-            config,
-            dtype=self.dtype,
-            scan_layers=scan_layers,
-            attention_impl=attention_impl,
-            residual_dtype=residual_dtype,
-            split_qkv=split_qkv,
-            mlp_impl=mlp_impl,
-            norm_impl=norm_impl,
-        )
+        self.compute = Dinov2Compute.preset(preset, **compute_options)
+        self.dtype = self.compute.dtype
+        self.module = Dinov2(config, self.compute)
         params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params)
-        kernel_dtype = self.dtype if param_dtype is None else jnp.dtype(param_dtype)
+        kernel_dtype = self.compute.kernel_dtype
         self.params = cast_matmul_weights(params, kernel_dtype) if kernel_dtype != jnp.float32 else params
         self._forward = jax.jit(self.module.apply, static_argnames=("hidden_layers",))
 
@@ -507,28 +530,16 @@ class Dinov2Model:
         self._variables = {"params": value}
 
     @classmethod
-    def random(cls, config: Dinov2Config, *, seed: int = 0, **kwargs) -> Dinov2Model:
-        """Random weights (for benchmarks and smoke tests)."""
+    def random(cls, config: Dinov2Config, *, seed: int = 0, **kwargs: Any) -> Dinov2Model:
+        """Random weights (for benchmarks and smoke tests); kwargs as the constructor's."""
         size = 2 * config.patch_size
         dummy = jnp.zeros((1, size, size, config.num_channels))
         params = jax.jit(Dinov2(config).init)(jax.random.key(seed), dummy)
         return cls(config, params["params"], **kwargs)
 
-
-def load_dinov2(path_or_source: Any, *, dtype: Any = jnp.float32, **kwargs) -> Dinov2Model:
-    """A DINOv2 model from a converted checkpoint directory, or from anything `sedino convert dinov2` takes
-    (a Hugging Face directory, a facebookresearch `.pth`, a Hub id), converted in memory.
-
-    kwargs: `param_dtype` (matmul weights; default: `dtype`), `scan_layers`, `attention_impl`,
-    `residual_dtype`, `split_qkv`, `mlp_impl`, `norm_impl` (see `Dinov2`).
-    """
-    from sedino_jax.checkpoint import is_checkpoint, load_checkpoint
-
-    if is_checkpoint(path_or_source):
-        params, config_dict = load_checkpoint(path_or_source)
-        config = Dinov2Config.from_dict(config_dict)
-    else:
-        from weights_conversion.dinov2 import convert
-
-        params, config = convert(path_or_source)
-    return Dinov2Model(config, params, dtype=dtype, **kwargs)
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, **kwargs: Any) -> Dinov2Model:
+        """From a converted checkpoint directory (`sedino convert dinov2`); kwargs as the constructor's.
+        Raw sources (Hugging Face, facebookresearch, Hub ids) go through `sedino_jax.load_dinov2`."""
+        params, config = read_model_checkpoint(path, Dinov2Config)
+        return cls(config, params, **kwargs)

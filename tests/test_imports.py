@@ -1,0 +1,157 @@
+"""The package's import graph, drawn from the code with `ast`: no cycle, and no import from a lower layer
+to a higher one.
+
+Layers, low to high (a module may import its own layer and any lower one):
+    base        sedino_jax.errors, sedino_jax.checkpoint
+    towers      sedino_jax.towers.*
+    encoder     sedino_jax.encoder.*
+    conversion  weights_conversion.* (reads PyTorch weights into the towers' and the aligner's configs)
+    loading     sedino_jax.loading and the `sedino_jax` facade (checkpoints or raw sources)
+    users       train.*, eval.*, sedino_jax.policies.*
+    commands    every `*.cli` module and sedino_jax.demo
+The simulator (sedino_jax.sim.*) stands apart: it imports only base and itself, and only users and
+commands import it. Imports inside functions and under `if TYPE_CHECKING:` count like the others.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("sedino_jax", "weights_conversion", "train", "eval")
+LAYERS = ("base", "towers", "encoder", "conversion", "loading", "users", "commands")
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def _modules() -> dict[str, Path]:
+    return {_module_name(p): p for pkg in PACKAGES for p in sorted((ROOT / pkg).rglob("*.py"))}
+
+
+def _imports(name: str, path: Path, modules: dict[str, Path]) -> set[str]:
+    """The package modules `name` imports (anywhere in its body)."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found: set[str] = set()
+
+    def resolve(target: str) -> str | None:  # the module itself, else its nearest package in `modules`
+        while target and target not in modules:
+            target = target.rpartition(".")[0]
+        return target or None
+
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            targets = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join([*anchor, *([base] if base else [])])
+            # `from pkg import mod` imports pkg.mod where that is a module, else a name of pkg
+            targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base for a in node.names]
+        else:
+            continue
+        found.update(t for t in map(resolve, targets) if t and t != name)
+    return found
+
+
+def layer(name: str) -> str:
+    if name.rpartition(".")[2] == "cli" or name == "sedino_jax.demo":
+        return "commands"
+    if name in ("sedino_jax.errors", "sedino_jax.checkpoint"):
+        return "base"
+    if name in ("sedino_jax", "sedino_jax.loading"):
+        return "loading"
+    for prefix, group in (("sedino_jax.towers", "towers"), ("sedino_jax.encoder", "encoder"),
+                          ("weights_conversion", "conversion"), ("sedino_jax.sim", "sim"),
+                          ("sedino_jax.policies", "users"), ("train", "users"), ("eval", "users")):
+        if name == prefix or name.startswith(prefix + "."):
+            return group
+    raise AssertionError(f"{name} belongs to no layer: add it to tests/test_imports.py")
+
+
+def _allowed(source: str, target: str) -> bool:
+    src, dst = layer(source), layer(target)
+    if src == "sim":
+        return dst in ("base", "sim")
+    if dst == "sim":
+        return src in ("sim", "users", "commands")
+    return LAYERS.index(dst) <= LAYERS.index(src)
+
+
+@pytest.fixture(scope="module")
+def graph() -> dict[str, set[str]]:
+    modules = _modules()
+    return {name: _imports(name, path, modules) for name, path in modules.items()}
+
+
+def test_the_graph_is_drawn_from_the_code(graph):
+    # a few edges this test must see, so that a parser that finds nothing cannot pass the checks below
+    assert "sedino_jax.towers.kernels" in graph["sedino_jax.towers.dinov2"]  # from sedino_jax.towers import
+    assert "weights_conversion.dinov2" in graph["sedino_jax.loading"]  # inside a function
+    assert "sedino_jax.towers.clip" in graph["weights_conversion.clip"]  # under TYPE_CHECKING
+    assert {"sedino_jax.towers", "sedino_jax.encoder", "weights_conversion"} <= set(graph)
+
+
+def test_no_import_from_a_lower_layer_to_a_higher_one(graph):
+    bad = sorted(f"{src} ({layer(src)}) imports {dst} ({layer(dst)})"
+                 for src, targets in graph.items() for dst in targets if not _allowed(src, dst))
+    assert not bad, "\n".join(bad)
+
+
+def test_nothing_below_loading_imports_the_converters(graph):
+    below = ("base", "towers", "encoder")
+    bad = sorted(src for src, targets in graph.items()
+                 if layer(src) in below and any(layer(t) == "conversion" for t in targets))
+    assert not bad
+
+
+def test_no_import_cycle(graph):
+    # Tarjan's strongly connected components: a cycle is a component of more than one module
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    cycles: list[list[str]] = []
+
+    def visit(node: str) -> None:
+        index[node] = low[node] = len(index)
+        stack.append(node)
+        for nxt in graph.get(node, ()):
+            if nxt not in index:
+                visit(nxt)
+                low[node] = min(low[node], low[nxt])
+            elif nxt in stack:
+                low[node] = min(low[node], index[nxt])
+        if low[node] == index[node]:
+            component = []
+            while True:
+                member = stack.pop()
+                component.append(member)
+                if member == node:
+                    break
+            if len(component) > 1:
+                cycles.append(sorted(component))
+
+    for node in sorted(graph):
+        if node not in index:
+            visit(node)
+    assert not cycles, cycles
+
+
+def test_a_cycle_and_an_upward_import_would_be_caught(tmp_path):
+    """The checks above on a made-up graph: they can fail."""
+    assert not _allowed("sedino_jax.towers.dinov2", "weights_conversion.dinov2")
+    assert not _allowed("sedino_jax.encoder.encoder", "sedino_jax.loading")
+    assert not _allowed("sedino_jax.sim.env", "sedino_jax.towers.dinov2")
+    assert _allowed("sedino_jax.loading", "weights_conversion.dinov2")
+    path = tmp_path / "m.py"
+    path.write_text("from . import other\nimport weights_conversion.dinov2\n")
+    modules = {"pkg.m": path, "pkg.other": path, "weights_conversion.dinov2": path}
+    assert _imports("pkg.m", path, modules) == {"pkg.other", "weights_conversion.dinov2"}

@@ -67,15 +67,17 @@ def _check_checkpoint(path: Any, family: str) -> None:
         )
 
 
-def _as_images(images: Any, size: int) -> np.ndarray:
-    """uint8 images / PIL images (any size) -> (B, size, size, 3) normalised; float NHWC passes through."""
+def _as_images(images: Any, size: int) -> np.ndarray | jax.Array:
+    """uint8 images / PIL images (any size) -> (B, size, size, 3) normalised on the device (shortest edge,
+    center crop, the Hugging Face processor's pixels: `preprocessing.preprocess(device=True)`); float NHWC
+    passes through as already normalised."""
     from sedino_jax.towers.preprocessing import preprocess
 
     if isinstance(images, np.ndarray | jax.Array) and np.dtype(images.dtype).kind == "f":
         if images.ndim != 4 or images.shape[-1] != 3:
             raise ImageError(f"normalised images must be (B, H, W, 3) float, got {tuple(images.shape)}")
         return np.asarray(images, np.float32)
-    return preprocess(images, shortest_edge=size, crop_size=size)
+    return preprocess(images, shortest_edge=size, crop_size=size, device=True)
 
 
 class SedinoEncoder:

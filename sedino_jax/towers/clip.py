@@ -30,11 +30,10 @@ import numpy as np
 
 from sedino_jax.checkpoint import ModelConfig, read_model_checkpoint
 from sedino_jax.errors import ImageError, SedinoError
+from sedino_jax.towers.image import CLIP_MEAN, CLIP_STD
 from sedino_jax.towers.layers import dot_product_attention, resize_bicubic
 from sedino_jax.towers.variants import decode_variant
 
-CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
-CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 _ACTIVATIONS = ("quick_gelu", "gelu", "gelu_new", "gelu_pytorch_tanh")
 
 
@@ -353,33 +352,15 @@ def init_params(config: ClipConfig, rng: jax.Array | int = 0) -> dict:
 
 
 # ------------------------------------------------------------------------------------------ preprocessing
-def preprocess_images(images: Sequence[Any] | np.ndarray, size: int = 224) -> np.ndarray:
+def preprocess_images(images: Sequence[Any] | np.ndarray, size: int = 224, *, device: bool = False
+                      ) -> np.ndarray | jax.Array:
     """Hugging Face `CLIPImageProcessor`: RGB, shortest edge to `size` (PIL bicubic), center crop to
-    size×size, /255, CLIP mean/std. images: uint8 arrays (H, W, 3) or PIL images -> float32 (B, S, S, 3)."""
-    from PIL import Image
+    size×size, /255, CLIP mean/std. images: uint8 arrays (H, W, 3) / (B, H, W, 3) or PIL images -> float32
+    (B, S, S, 3). The DINOv2 processor's steps with CLIP's statistics (`preprocessing.preprocess`): on the
+    host with PIL (numpy out), or with `device=True` the same pixels computed on the device (jax.Array)."""
+    from sedino_jax.towers.preprocessing import preprocess
 
-    if isinstance(images, np.ndarray) and images.ndim == 4:
-        images = list(images)
-    out = np.empty((len(images), size, size, 3), np.float32)
-    for i, image in enumerate(images):
-        if isinstance(image, np.ndarray):
-            if image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] != 3:
-                raise ImageError(
-                    f"image {i}: expected a uint8 RGB array (H, W, 3), got {image.dtype} {image.shape}"
-                )
-            image = Image.fromarray(image)
-        elif not isinstance(image, Image.Image):
-            raise ImageError(f"image {i}: expected a uint8 array or a PIL image, got {type(image).__name__}")
-        image = image.convert("RGB")
-        width, height = image.size
-        short, long = min(width, height), max(width, height)
-        new_long = int(size * long / short)  # truncation, as transformers does
-        new_w, new_h = (size, new_long) if width <= height else (new_long, size)
-        array = np.asarray(image.resize((new_w, new_h), resample=Image.BICUBIC))  # (h, w, 3) uint8
-        top, left = (new_h - size) // 2, (new_w - size) // 2
-        crop = array[top : top + size, left : left + size].astype(np.float64) / 255.0
-        out[i] = ((crop - np.array(CLIP_MEAN)) / np.array(CLIP_STD)).astype(np.float32)
-    return out
+    return preprocess(images, shortest_edge=size, crop_size=size, mean=CLIP_MEAN, std=CLIP_STD, device=device)
 
 
 # ------------------------------------------------------------------------------------------ model object
@@ -471,9 +452,11 @@ class ClipModel:
         then resized to the (H // patch, W // patch) grid."""
         return self._batched(self._image_fn, self._check_images(images, interpolate_pos_encoding))[0]
 
-    def preprocess(self, images: Sequence[Any]) -> np.ndarray:
-        """uint8 RGB arrays / PIL images -> (B, S, S, 3) as Hugging Face's `CLIPImageProcessor`."""
-        return preprocess_images(images, self.config.vision.image_size)
+    def preprocess(self, images: Sequence[Any] | np.ndarray, *, device: bool = False
+                   ) -> np.ndarray | jax.Array:
+        """uint8 RGB arrays / PIL images -> (B, S, S, 3) as Hugging Face's `CLIPImageProcessor`; on the
+        host (PIL, numpy out) or, with `device=True`, the same pixels on the device (`towers.image`)."""
+        return preprocess_images(images, self.config.vision.image_size, device=device)
 
     def _check_ids(self, ids) -> np.ndarray:
         ids = np.asarray(ids)

@@ -15,13 +15,17 @@ different sizes or PIL images). `towers.image.preprocess` is the same computatio
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 from PIL import Image
 
 from sedino_jax.errors import ImageError
+from sedino_jax.towers import image as image_ops
 from sedino_jax.towers.image import IMAGENET_MEAN, IMAGENET_STD, center_crop, normalize, shortest_edge_size
 
 __all__ = [
@@ -35,7 +39,7 @@ def _to_pil_rgb(image: Any) -> Image.Image:
     array = np.asarray(image)
     if array.dtype != np.uint8:
         raise ImageError(
-            f"expected uint8 images (H, W, 3) with values 0..255 or PIL images, got dtype {array.dtype}; "
+            f"expected uint8 RGB images (H, W, 3) with values 0..255 or PIL images, got dtype {array.dtype}; "
             "images that are already floats should be normalised directly"
         )
     if array.ndim == 2 or (array.ndim == 3 and array.shape[-1] in (1, 4)):
@@ -62,6 +66,11 @@ def _as_image_list(images: Any) -> list[Image.Image]:
     )
 
 
+@functools.partial(jax.jit, static_argnames=("size", "crop", "mean", "std"))
+def _on_device(images: jax.Array, size: int, crop: tuple[int, int], mean: tuple, std: tuple) -> jax.Array:
+    return image_ops.preprocess(images, size=size, crop=crop, mean=mean, std=std, round_uint8=True)
+
+
 def preprocess(
     images: Any,
     *,
@@ -69,13 +78,25 @@ def preprocess(
     crop_size: int | tuple[int, int] = 224,
     mean: Sequence[float] = IMAGENET_MEAN,
     std: Sequence[float] = IMAGENET_STD,
-) -> np.ndarray:
+    device: bool = False,
+) -> np.ndarray | jax.Array:
     """Hugging Face's DINOv2 image processor: images -> (B, crop_h, crop_w, 3) float32, normalised.
 
     `images`: a PIL image, a uint8 array (H, W, 3) or (B, H, W, 3), or a list of those (sizes may differ).
     Defaults are `facebook/dinov2-*`'s (shortest edge 256, crop 224); SeDINO/Talk2DINO use 448 / 448.
+    device=False: PIL and numpy on the host -> numpy. device=True: the same pixels from `image.preprocess`
+    on the device -> a jax.Array (a uint8 batch goes over in one jitted call; a list, one call per image).
     """
     crop_hw = (crop_size, crop_size) if isinstance(crop_size, int) else tuple(crop_size)
+    if device:
+        mean, std = tuple(float(m) for m in mean), tuple(float(s) for s in std)
+        if isinstance(images, np.ndarray | jax.Array) and images.ndim == 4 and images.dtype == np.uint8:
+            if images.shape[-1] != 3:
+                raise ImageError(f"expected uint8 RGB images (B, H, W, 3), got {tuple(images.shape)}")
+            return _on_device(jnp.asarray(images), shortest_edge, crop_hw, mean, std)
+        arrays = [np.asarray(image) for image in _as_image_list(images)]  # (H, W, 3) uint8 each
+        return jnp.concatenate([_on_device(jnp.asarray(a)[None], shortest_edge, crop_hw, mean, std)
+                                for a in arrays])
     out = []
     for image in _as_image_list(images):
         new_h, new_w = shortest_edge_size(image.height, image.width, shortest_edge)

@@ -1,0 +1,320 @@
+"""`train_aligner(config)`: the whole run — sources, feature cache, training, validation, checkpoints, report.
+
+Outputs under OUT:
+    metrics.jsonl     one {"step", "loss", "lr", "temperature", "steps_per_s"[, "val_loss", "recall@1_i2t",
+                      "recall@1_t2i", "recall@5_i2t", "recall@5_t2i"]} line per logged step; "loss" is the
+                      mean training loss of the steps since the previous line
+    tensorboard/      TensorBoard event files of the same scalars
+    checkpoints/      Orbax CheckpointManager: the train state every `save_every` steps (async, keep-N)
+    best/             Orbax CheckpointManager: φ with the lowest validation loss
+    aligner/          the final φ in the aligner checkpoint format (`--aligner` of encode / segment)
+    aligner_best/     the best-validation φ in the same format (when validation ran)
+    curves.png        training and validation loss against steps
+    skipped.txt       the images that could not be read (when any)
+    report.json       what `--json` writes
+
+Determinism: the pairs of epoch e are np.random.default_rng([seed, e]).permutation, so the batch of any step
+is a function of (seed, step) alone, and φ's initialisation of the seed; nothing else is random. A resumed
+run restores the state of the latest complete checkpoint and continues with the same batches, so its losses
+equal an uninterrupted run's step for step. Jitted chunks of steps never cross a multiple of `log_every`,
+`eval_every` or `save_every`, so both runs compile the same programs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sedino_jax.errors import SedinoError
+from train.config import AlignerTrainConfig, validate
+
+# Test hook: kill the process (SIGKILL) right after the async save of this step has been started.
+_KILL_AFTER_SAVE_ENV = "SEDINO_TRAIN_KILL_AFTER_SAVE"
+
+
+@dataclasses.dataclass
+class Split:
+    """Device-ready pairs of one split: image rows into `heads`, text rows into `text`."""
+
+    heads: np.ndarray  # (N, H, D)
+    text: np.ndarray  # (U, P)
+    pair_image: np.ndarray  # (M,)
+    pair_text: np.ndarray  # (M,)
+    captions: list[str]  # (M,)
+
+    @property
+    def num_pairs(self) -> int:
+        return len(self.pair_image)
+
+
+def _split_from(features, images: np.ndarray) -> Split:
+    """The pairs of `images` (indices into features), images re-indexed densely."""
+    images = np.asarray(sorted(images), np.int64)
+    remap = np.full(len(features.ok), -1, np.int64)
+    remap[images] = np.arange(len(images))
+    keep = remap[features.pair_image] >= 0
+    return Split(features.heads[images], features.text, remap[features.pair_image[keep]],
+                 features.pair_text[keep], [c for c, k in zip(features.captions, keep, strict=True) if k])
+
+
+def batch_indices(split: Split, seed: int, step: int, count: int, batch_size: int) -> tuple[np.ndarray,
+                                                                                           np.ndarray]:
+    """(image_idx, text_idx), each (count, B), of steps step .. step + count - 1 (0-based)."""
+    per_epoch = split.num_pairs // batch_size
+    rows, cache = [], {}
+    for s in range(step, step + count):
+        epoch, k = divmod(s, per_epoch)
+        if epoch not in cache:
+            cache[epoch] = np.random.default_rng([seed, epoch]).permutation(split.num_pairs)
+        rows.append(cache[epoch][k * batch_size : (k + 1) * batch_size])
+    pairs = np.stack(rows)  # (count, B)
+    return split.pair_image[pairs].astype(np.int32), split.pair_text[pairs].astype(np.int32)
+
+
+def _next_boundary(step: int, total: int, config: AlignerTrainConfig) -> int:
+    nxt = [total, step + config.steps_per_call]
+    for every in (config.log_every, config.eval_every, config.save_every):
+        nxt.append((step // every + 1) * every)
+    return min(nxt)
+
+
+def _truncate_metrics(path: Path, after_step: int) -> None:
+    """Drop metric lines past the restored step (they belong to the interrupted tail)."""
+    if not path.is_file():
+        return
+    keep = [line for line in path.read_text().splitlines() if line.strip()
+            and json.loads(line)["step"] <= after_step]
+    path.write_text("".join(line + "\n" for line in keep))
+
+
+def plot_curves(metrics_path: Path, out: Path) -> None:
+    """curves.png: training loss and validation loss against steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=120)
+    ax.plot([r["step"] for r in rows], [r["loss"] for r in rows], label="train", lw=1.2)
+    val = [r for r in rows if "val_loss" in r]
+    if val:
+        ax.plot([r["step"] for r in val], [r["val_loss"] for r in val], "o-", label="validation", lw=1.5,
+                ms=3)
+    ax.set_xlabel("step")
+    ax.set_ylabel("InfoNCE loss")
+    ax.set_title("aligner φ training")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+
+
+def _validate_paths(config: AlignerTrainConfig) -> None:
+    from train.features import checkpoint_family
+
+    for name, value in (("--data", config.data), ("--dinov2", config.dinov2), ("--clip", config.clip),
+                        ("--out", config.out)):
+        if not value:
+            raise SedinoError(f"{name} is required")
+    checkpoint_family(config.dinov2, "dinov2", "--dinov2")
+    checkpoint_family(config.clip, "clip", "--clip")
+
+
+def _features(data, config: AlignerTrainConfig, mesh, progress: bool, towers=None):
+    from train.features import extract_features
+
+    return extract_features(
+        data, dinov2=config.dinov2, clip=config.clip, image_size=config.image_size, preset=config.preset,
+        bf16=config.bf16, cache_dir=config.cache_dir, cache_dtype=config.cache_dtype,
+        extract_batch=config.extract_batch, text_batch=config.text_batch, shard_size=config.shard_size,
+        workers=config.workers, mesh=mesh, progress=progress, towers=towers)
+
+
+def _validation_metrics(params, val: Split, config, loss_fn, scores_fn, batch: int) -> dict:
+    """Validation loss over consecutive batches of the val pairs, and recall@1/@5 over all of them."""
+    from train.aligner import recall_at_k
+
+    heads = jnp.asarray(val.heads)
+    text_table = jnp.asarray(val.text)
+    losses = []
+    for start in range(0, val.num_pairs - batch + 1, batch):
+        sl = slice(start, start + batch)
+        losses.append(float(loss_fn(params, heads[val.pair_image[sl]], text_table[val.pair_text[sl]])))
+    text = text_table[val.pair_text]  # (M, P)
+    scores = np.concatenate([np.asarray(scores_fn(params, heads[i : i + 256], text))
+                             for i in range(0, heads.shape[0], 256)])  # (N, M)
+    recall = recall_at_k(scores, val.pair_image, val.captions)
+    out = {"val_loss": float(np.mean(losses))}
+    for k in (1, 5):
+        out[f"recall@{k}_i2t"] = recall[k]["image_to_text"]
+        out[f"recall@{k}_t2i"] = recall[k]["text_to_image"]
+    return out
+
+
+def train_aligner(config: AlignerTrainConfig, *, resume: bool = False, progress: bool = True,
+                  towers: tuple | None = None) -> dict:
+    """Run one training (see the module docstring); returns the report `--json` writes."""
+    import orbax.checkpoint as ocp
+    from tqdm import tqdm
+
+    from sedino_jax.encoder.aligner import Aligner
+    from train.aligner import TrainState, init_params, make_eval_fns, make_optimizer, make_train_chunk
+    from train.data import parse_source
+    from train.features import make_mesh
+
+    started = time.perf_counter()
+    validate(config)
+    _validate_paths(config)
+    out = Path(config.out).absolute()
+    ckpt_dir, best_dir, metrics_path = out / "checkpoints", out / "best", out / "metrics.jsonl"
+    if not resume and ckpt_dir.is_dir() and any(p.name.isdigit() for p in ckpt_dir.iterdir()):
+        raise SedinoError(f"{out} already holds a run's checkpoints; pass --resume to continue it or choose "
+                          "another --out")
+    mesh = make_mesh()
+    devices = mesh.devices.size
+    if config.batch_size % devices:
+        raise SedinoError(f"batch size {config.batch_size} is not a multiple of the {devices} devices")
+
+    # ---- data and features
+    train_data = parse_source(config.data, config)
+    val_data = parse_source(config.val_data, config) if config.val_data else None
+    out.mkdir(parents=True, exist_ok=True)
+    features = _features(train_data, config, mesh, progress, towers)
+    skipped = list(features.skipped)
+    good = np.flatnonzero(features.ok)
+    if val_data is not None:
+        val_features = _features(val_data, config, mesh, progress, towers)
+        skipped += val_features.skipped
+        val = _split_from(val_features, np.flatnonzero(val_features.ok))
+        train = _split_from(features, good)
+    else:
+        order = np.random.default_rng([config.seed, 2**31 - 1]).permutation(good)
+        n_val = min(config.val_max_images, int(round(config.val_fraction * len(good))))
+        n_val = max(n_val, 1) if config.val_fraction > 0 and len(good) > 1 else 0
+        val = _split_from(features, order[:n_val]) if n_val else None
+        train = _split_from(features, order[n_val:])
+    if skipped:
+        (out / "skipped.txt").write_text("".join(name + "\n" for name in skipped))
+        shown = ", ".join(skipped[: config.max_skipped_names])
+        extra = len(skipped) - config.max_skipped_names
+        more = f" and {extra} more" if extra > 0 else ""
+        print(f"skipped {len(skipped)} unreadable image(s): {shown}{more} (all in {out / 'skipped.txt'})")
+    if train.num_pairs < config.batch_size:
+        raise SedinoError(f"{train.num_pairs} training pairs are fewer than the batch size "
+                          f"{config.batch_size}")
+    per_epoch = train.num_pairs // config.batch_size
+    total = config.steps or config.epochs * per_epoch
+    val_batch = min(config.batch_size, val.num_pairs) if val is not None else 0
+
+    # ---- model, optimiser, state
+    text_dim, vision_dim = features.text.shape[-1], features.heads.shape[-1]
+    phi = Aligner.random(text_dim, vision_dim, act=config.act, hidden_layers=config.hidden_layers,
+                         seed=config.seed)
+    aligner_config = phi.config
+    optimizer, schedule = make_optimizer(config, total)
+    params = init_params(phi.params, config)
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    state = jax.device_put(TrainState(jnp.zeros((), jnp.int32), params, optimizer.init(params)), replicated)
+    chunk_fn = make_train_chunk(config, aligner_config, optimizer, mesh)
+    loss_fn, scores_fn = make_eval_fns(config, aligner_config)
+    heads_table = jax.device_put(jnp.asarray(train.heads), replicated)
+    text_table = jax.device_put(jnp.asarray(train.text), replicated)
+
+    manager = ocp.CheckpointManager(ckpt_dir, options=ocp.CheckpointManagerOptions(
+        max_to_keep=config.keep, enable_async_checkpointing=True, create=True, cleanup_tmp_directories=True))
+    best_manager = ocp.CheckpointManager(best_dir, options=ocp.CheckpointManagerOptions(
+        max_to_keep=1, best_fn=lambda m: m["val_loss"], best_mode="min", create=True))
+    if resume and manager.latest_step() is not None:
+        restored_step = manager.latest_step()
+        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=replicated), state)
+        state = manager.restore(restored_step, args=ocp.args.StandardRestore(abstract))
+        _truncate_metrics(metrics_path, restored_step)
+        print(f"resumed from {ckpt_dir / str(restored_step)} (step {restored_step} of {total})")
+    else:  # a fresh run (or --resume with nothing saved yet)
+        metrics_path.unlink(missing_ok=True)
+
+    from tensorboardX import SummaryWriter
+
+    writer = SummaryWriter(str(out / "tensorboard"))
+    step = int(state.step)
+    window: list[float] = []
+    last_line: dict[str, Any] = {}
+    last_val: dict[str, Any] = {}
+    kill_at = int(os.environ.get(_KILL_AFTER_SAVE_ENV, "-1"))
+    bar = tqdm(total=total, initial=step, unit="step", desc="train φ", disable=not progress,
+               dynamic_ncols=True)
+    tick = time.perf_counter()
+    ticks_from = step
+    with open(metrics_path, "a") as metrics_file:
+        while step < total:
+            count = _next_boundary(step, total, config) - step
+            image_idx, text_idx = batch_indices(train, config.seed, step, count, config.batch_size)
+            state, losses = chunk_fn(state, heads_table, text_table, image_idx, text_idx)
+            losses = np.asarray(losses)
+            window.extend(losses.tolist())
+            step += count
+            bar.update(count)
+            bar.set_postfix(loss=f"{losses[-1]:.4f}")
+            line: dict[str, Any] = {}
+            if step % config.log_every == 0 or step == total:
+                now = time.perf_counter()
+                line = {"step": step, "loss": float(np.mean(window)), "lr": float(schedule(step - 1)),
+                        "temperature": float(1.0 / np.exp(state.params["log_scale"]))
+                        if "log_scale" in state.params else config.temperature,
+                        "steps_per_s": (step - ticks_from) / max(now - tick, 1e-9)}
+                tick, ticks_from, window = now, step, []
+            if val is not None and (step % config.eval_every == 0 or step == total):
+                last_val = _validation_metrics(state.params, val, config, loss_fn, scores_fn, val_batch)
+                best_manager.save(step, args=ocp.args.StandardSave({"phi": state.params["phi"]}),
+                                  metrics={"val_loss": last_val["val_loss"]})
+                line = {**(line or {"step": step, "loss": float(losses[-1])}), **last_val}
+            if line:
+                metrics_file.write(json.dumps(line) + "\n")
+                metrics_file.flush()
+                for key, value in line.items():
+                    if key != "step":
+                        group = "val" if key.startswith(("val", "recall")) else "train"
+                        writer.add_scalar(f"{group}/{key}", value, step)
+                last_line = {**last_line, **line}
+            if step % config.save_every == 0 or step == total:
+                manager.save(step, args=ocp.args.StandardSave(state), force=True)
+                if step == kill_at:
+                    os.kill(os.getpid(), signal.SIGKILL)
+    bar.close()
+    manager.wait_until_finished()
+    best_manager.wait_until_finished()
+    writer.close()
+
+    final_phi = Aligner(config=aligner_config, params=jax.device_get(state.params["phi"]))
+    final_phi.save(out / "aligner", overwrite=True)
+    if best_manager.best_step() is not None:
+        best = best_manager.restore(best_manager.best_step(), args=ocp.args.StandardRestore())
+        Aligner(config=aligner_config, params=jax.device_get(best["phi"])).save(out / "aligner_best",
+                                                                                 overwrite=True)
+    manager.close()
+    best_manager.close()
+    if metrics_path.stat().st_size:
+        plot_curves(metrics_path, out / "curves.png")
+    report = {
+        "steps": step,
+        "final_loss": last_line.get("loss"),
+        "val_loss": last_val.get("val_loss"),
+        **{f"recall@{k}": {"image_to_text": last_val.get(f"recall@{k}_i2t"),
+                           "text_to_image": last_val.get(f"recall@{k}_t2i")} for k in (1, 5)},
+        "images_skipped": len(skipped),
+        "checkpoint": str(out / "aligner"),
+        "seconds": time.perf_counter() - started,
+    }
+    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    return report

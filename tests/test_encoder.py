@@ -135,3 +135,59 @@ def test_bad_inputs(towers, encoder, photos):
         SedinoEncoder(dinov2, clip, Aligner.random(16, 48), image_size=SIZE)
     with pytest.raises(SedinoError, match="multiple of the patch"):
         SedinoEncoder(*towers, image_size=50)
+
+
+@pytest.fixture(scope="module")
+def checkpoints(towers, tmp_path_factory):
+    from sedino_jax.checkpoint import save_checkpoint
+
+    dinov2, clip, aligner = towers
+    root = tmp_path_factory.mktemp("encoder_checkpoints")
+    save_checkpoint(root / "dino", dinov2.params, dinov2.config.to_dict())
+    # CLIP in the older layout, the model nested under "model": it must still load
+    nested = {k: v for k, v in clip.config.to_dict().items() if k != "family"}
+    save_checkpoint(root / "clip", clip.params, {"family": "clip", "model": nested, "source": "test"})
+    aligner.save(root / "phi")
+    return root
+
+
+def test_load_with_a_preset_reaches_the_segmenter(towers, checkpoints, photos):
+    import jax.numpy as jnp
+
+    from sedino_jax.encoder.segmentation import Segmenter
+    from sedino_jax.towers.dinov2 import PRESETS
+
+    dinov2, clip, aligner = towers
+    paths = (checkpoints / "dino", checkpoints / "clip", checkpoints / "phi")
+    fast = SedinoEncoder.load(*paths, preset="throughput", image_size=SIZE, max_tags=4)
+    assert fast.dinov2.compute == fast.dinov2.module.compute == PRESETS["throughput"]
+    assert fast.clip.config == clip.config and fast.clip.dtype == jnp.float32
+    np.testing.assert_array_equal(np.asarray(fast.aligner.params["dense_0"]["kernel"]),
+                                  np.asarray(aligner.params["dense_0"]["kernel"]))
+    plain = SedinoEncoder(*towers, image_size=SIZE, max_tags=4)
+    image = photos["astronaut"]
+    ours, ref = (Segmenter(e, size=SIZE)(image, "person,wall").scores for e in (fast, plain))
+    # the segmenter ran DINOv2 in bf16 (different numbers), close to the float32 one
+    assert not np.array_equal(ours, ref) and np.abs(ours - ref).max() < 0.05
+
+
+def test_load_takes_checkpoints_or_models_not_raw_sources(towers, checkpoints, tmp_path):
+    dinov2, clip, aligner = towers
+    encoder = SedinoEncoder.load(dinov2, checkpoints / "clip", aligner, image_size=SIZE)
+    assert encoder.dinov2 is dinov2 and encoder.aligner is aligner
+    (tmp_path / "hf").mkdir()
+    with pytest.raises(SedinoError, match="not a converted dinov2 checkpoint.*load_encoder"):
+        SedinoEncoder.load(tmp_path / "hf", checkpoints / "clip")
+    with pytest.raises(SedinoError, match="holds a 'clip' model, expected 'dinov2'"):
+        SedinoEncoder.load(checkpoints / "clip", checkpoints / "clip")
+
+
+def test_cli_presets_are_the_models_presets():
+    import argparse
+
+    from sedino_jax.encoder.cli import add_preset_argument
+    from sedino_jax.towers.dinov2 import PRESETS
+
+    parser = argparse.ArgumentParser()
+    add_preset_argument(parser)
+    assert parser._actions[-1].choices == tuple(PRESETS)

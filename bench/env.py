@@ -35,7 +35,7 @@ def time_env(
     @jax.jit
     def run(states, key):
         def body(states, k):
-            actions = jax.random.uniform(k, (num_envs, 5), minval=-1, maxval=1)
+            actions = jax.random.uniform(k, (num_envs, env.action_size), minval=-1, maxval=1)
             states = jax.vmap(env.step)(states, actions)
             return states, states.obs["rgb"][:, 0, 0, 0] if "rgb" in states.obs else states.reward
 
@@ -98,7 +98,7 @@ def expert_success(seeds: int) -> dict:
     env = TabletopEnv(EnvConfig(suite="all"))
     n = env.num_tasks * seeds
     t0 = time.perf_counter()
-    result = rollout.evaluate(env, "expert", num_envs=n, episodes=n, seed=0, progress=False)
+    result = rollout.evaluate(env, "expert", num_envs=n, episodes=n, seed=0, progress=False).summary()
     result["wall_s"] = time.perf_counter() - t0
     per_suite = {}
     for k, suite in enumerate(SUITES):

@@ -85,9 +85,9 @@ def run_demo(args: argparse.Namespace) -> int:
     print(f"[1/3] expert rollouts: {args.num_envs} worlds of the {args.suite!r} suite on "
           f"{summary['device']}")
     env = TabletopEnv(EnvConfig(suite=args.suite))
-    result = evaluate(env, "expert", num_envs=args.num_envs, seed=args.seed, record=min(args.num_envs, 4))
-    save_gif(result.pop("_frames"), str(out_dir / "rollout.gif"))
-    summary["rollout"] = result
+    rollout = evaluate(env, "expert", num_envs=args.num_envs, seed=args.seed, record=min(args.num_envs, 4))
+    save_gif(rollout.frames, str(out_dir / "rollout.gif"))
+    result = summary["rollout"] = rollout.summary()
     print(f"      success {result['success_rate']:.3f} over {result['episodes']} episodes, "
           f"{result['steps_per_second']:.0f} env steps/s; wrote {out_dir / 'rollout.gif'}")
 

@@ -43,7 +43,7 @@ def _world(tree, i):
 
 def test_scene_follows_the_mjx_rules():
     m = scene.build_model()
-    assert m.nmat >= 1  # mjx.ray needs a material (DESIGN.md §4)
+    assert m.nmat >= 1  # mjx.ray fails inside jit without a material
     assert not np.any(m.geom_type == mujoco.mjtGeom.mjGEOM_CYLINDER)  # no cylinder rays in mjx.ray
     assert np.all(m.geom_contype == 0) and np.all(m.geom_conaffinity == 0)  # contacts only from <pair>s
     assert m.npair == len(scene.MOVABLE) * 3 + 4
@@ -94,6 +94,62 @@ def test_step_is_deterministic_and_vmap_equals_a_loop(env, vstep, batch):
     # the controller moved the TCP the commanded way (world 0: +x, world 2: -y, +z)
     moved = np.asarray(s1.obs["proprio"][:, :3] - batch.obs["proprio"][:, :3])
     assert moved[0, 0] > 0.005 and moved[2, 1] < -0.005 and moved[2, 2] > 0.005
+
+
+def test_action_size_and_observation_spec_match_the_env(env):
+    assert env.action_size == 5
+    traced = jax.eval_shape(env.reset, jax.random.PRNGKey(0), 0).obs
+    assert env.observation_spec == {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in traced.items()}
+    assert set(env.observation_spec) == {"proprio"}
+    cam = TabletopEnv(EnvConfig(suite="spatial", camera="wrist", image_size=(8, 12)))
+    traced = jax.eval_shape(cam.reset, jax.random.PRNGKey(0), 0).obs
+    assert cam.observation_spec == {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in traced.items()}
+    assert cam.observation_spec["rgb"].shape == (8, 12, 3) and cam.observation_spec["rgb"].dtype == jnp.uint8
+
+
+def test_wrong_action_shapes_and_task_ids_are_errors(env, vstep, batch):
+    from sedino_jax.sim.wrappers import VmapWrapper
+
+    one = _world(batch, 0)
+    for bad in (jnp.zeros(4), jnp.zeros((1, 5)), jnp.zeros(())):
+        with pytest.raises(SedinoError, match=r"expected \(5,\)"):
+            env.step(one, bad)
+        with pytest.raises(SedinoError, match=r"expected \(5,\)"):
+            jax.jit(env.step)(one, bad)  # shapes are static: the check holds under jit
+    with pytest.raises(SedinoError, match=r"expected \(5,\)"):
+        vstep(batch, jnp.zeros((3, 6)))  # and under vmap
+    batched = VmapWrapper(env)
+    with pytest.raises(SedinoError, match=r"actions of shape \(5,\) for 3 worlds"):
+        batched.step(batch, jnp.zeros(5))
+    key = jax.random.PRNGKey(0)
+    for task in (env.num_tasks, -1, 1000):
+        with pytest.raises(
+            SedinoError, match=f"task id {task} out of range.*expected 0..{env.num_tasks - 1}"
+        ):
+            env.reset(key, task)
+    with pytest.raises(SedinoError, match="task id 40 out of range"):
+        batched.reset(jax.random.split(key, 2), jnp.asarray([3, 40]))
+    with pytest.raises(SedinoError, match="task ids must be integers"):
+        env.reset(key, 1.5)
+
+
+def test_friction_reaches_the_finger_contacts():
+    pair_friction = {}
+    for friction in (0.7, 2.0):
+        env = TabletopEnv(EnvConfig(suite="spatial", friction=friction))
+        m = env.mj_model
+        names = [
+            (m.geom(int(m.pair_geom1[p])).name, m.geom(int(m.pair_geom2[p])).name) for p in range(m.npair)
+        ]
+        fingers = [
+            p for p, (a, _) in enumerate(names) if a.startswith("finger_") and names[p][1] != "table_plane"
+        ]
+        assert len(fingers) == 2 * (len(scene.MOVABLE) + 1)  # both pads x (objects + drawer handle)
+        np.testing.assert_allclose(m.pair_friction[fingers, :2], friction)
+        pair_friction[friction] = np.asarray(env.mjx_model.pair_friction)[fingers, 0]
+    np.testing.assert_allclose(pair_friction[0.7], 0.7, rtol=1e-6)  # and the MJX model the env steps
+    with pytest.raises(SedinoError, match="friction must be a positive number"):
+        TabletopEnv(EnvConfig(friction=float("nan")))
 
 
 def test_out_of_range_actions_are_clipped(vstep, batch):
@@ -224,9 +280,7 @@ def test_ray_primitive_tests_match_mju_ray_geom(name):
         vec = target - pnt
         vec /= np.linalg.norm(vec, axis=-1, keepdims=True)
         vec[: n // 4] = rng.normal(size=(n // 4, 3))  # and some go anywhere, not unit length
-        expected = np.array(
-            [mujoco.mju_rayGeom(pos, mat, size, pnt[i], vec[i], geom_type) for i in range(n)]
-        )
+        expected = np.array([mujoco.mju_rayGeom(pos, mat, size, pnt[i], vec[i], geom_type) for i in range(n)])
         rot = mat.reshape(3, 3)
         got = np.asarray(render.ray_geom(int(geom_type), size, (pnt - pos) @ rot, vec @ rot))  # geom frame
         got = np.where(np.isinf(got), -1.0, got)

@@ -26,7 +26,21 @@ def register(subparsers) -> None:
     rollout.add_argument("--video", metavar="OUT.gif", help="GIF of the first worlds (agentview)")
     rollout.add_argument("--video-worlds", type=int, default=4)
     rollout.add_argument(
-        "--demos", metavar="OUT.npz", help="save the episodes (proprio, actions, masks, task ids)"
+        "--demos",
+        metavar="OUT.npz",
+        help="save every episode's steps (images of --cameras, proprio, actions, valid mask, task ids, "
+        "instructions, success)",
+    )
+    rollout.add_argument(
+        "--cameras",
+        default="agentview,wrist",
+        help="comma list of cameras whose images --demos records ('none' for none; default agentview,wrist)",
+    )
+    rollout.add_argument(
+        "--image-size", type=int, default=224, help="side of the --demos images in pixels, <= 224"
+    )
+    rollout.add_argument(
+        "--max-steps", type=int, default=None, help="cap every task's step budget (default: the task's own)"
     )
     rollout.set_defaults(func=_rollout)
 
@@ -100,16 +114,32 @@ def _picture(args: argparse.Namespace) -> int:
     return 0
 
 
-def _rollout(args: argparse.Namespace) -> int:
-    import numpy as np
-
+def _check_output(path: str | None) -> None:
+    """Before any work: OUT must be a writable file path (not a folder) in an existing folder."""
     from sedino_jax.errors import SedinoError
+
+    if not path:
+        return
+    folder = os.path.dirname(path) or "."
+    if os.path.isdir(path):
+        raise SedinoError(f"output {path!r} is a folder; expected a file path")
+    if not os.path.isdir(folder):
+        raise SedinoError(f"output folder {folder!r} does not exist")
+    if not os.access(folder, os.W_OK) or (os.path.exists(path) and not os.access(path, os.W_OK)):
+        raise SedinoError(f"output {path!r} is not writable")
+
+
+def _rollout(args: argparse.Namespace) -> int:
     from sedino_jax.sim import rollout
     from sedino_jax.sim.env import EnvConfig, TabletopEnv
 
     for path in (args.json, args.video, args.demos):
-        if path and os.path.dirname(path) and not os.path.isdir(os.path.dirname(path)):
-            raise SedinoError(f"output folder {os.path.dirname(path)!r} does not exist")
+        _check_output(path)
+    # every count and option is checked before the env is built and the episode compiled
+    rollout.check_counts(args.num_envs, args.episodes, args.seed)
+    cameras = tuple(c.strip() for c in args.cameras.split(",") if c.strip() and c.strip() != "none")
+    cameras, image_size = rollout.check_cameras(cameras, args.image_size)
+    record = rollout.check_int("--video-worlds", args.video_worlds, 1) if args.video else 0
     env = TabletopEnv(EnvConfig(suite=args.suite))
     result = rollout.evaluate(
         env,
@@ -117,29 +147,27 @@ def _rollout(args: argparse.Namespace) -> int:
         num_envs=args.num_envs,
         episodes=args.episodes,
         seed=args.seed,
-        record=args.video_worlds if args.video else 0,
+        record=record,
         demos=bool(args.demos),
+        cameras=cameras,
+        image_size=image_size,
+        max_steps=args.max_steps,
     )
-    frames, demos = result.pop("_frames", None), result.pop("_demos", None)
-    for t, row in result["per_task"].items():
+    summary = result.summary()
+    for t, row in summary["per_task"].items():
         print(f"task {t:>2}: {row['success_rate']:.3f} over {row['episodes']:4d}  {row['instruction']}")
     print(
-        f"{args.suite} / {args.policy}: success {result['success_rate']:.3f} "
-        f"over {result['episodes']} episodes, "
-        f"{result['steps_per_second']:.0f} env steps/s on {result['device']}"
+        f"{args.suite} / {args.policy}: success {summary['success_rate']:.3f} "
+        f"over {summary['episodes']} episodes, "
+        f"{summary['steps_per_second']:.0f} env steps/s on {summary['device']}"
     )
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(result, f, indent=2)
-    if args.video and frames is not None:
-        rollout.save_gif(frames, args.video)
+            json.dump(summary, f, indent=2)
+    if args.video and result.frames is not None:
+        rollout.save_gif(result.frames, args.video)
         print(f"wrote {args.video}")
-    if args.demos and demos:
-        # (T, N, ...) per round for the per-step arrays, (N,) for task ids and success
-        stacked = {
-            k: np.concatenate([d[k] for d in demos], axis=0 if k in ("task_id", "success") else 1)
-            for k in demos[0]
-        }
-        np.savez_compressed(args.demos, **stacked)
+    if args.demos and result.demos is not None:
+        rollout.save_demos(result.demos, args.demos)
         print(f"wrote {args.demos}")
     return 0

@@ -10,7 +10,7 @@ Two ray casters give the same hits (the geoms `mjx.ray` would test, by the same 
   every intermediate in registers. Each ray is turned into each geom's frame by one 3×3 product with the
   camera-to-geom rotation, and pixel directions are compile-time constants.
 - "mjx": `mjx.ray` per pixel (the reference; its per-ray matmuls, concatenations and gathers go through
-  device memory: rendering 64×64 at 4,096 worlds took ~72 ms per step on an H100 against ~14 ms fused).
+  device memory, so it is several times slower on a GPU: bench/env.py times both).
 """
 
 from __future__ import annotations

@@ -1,93 +1,249 @@
 """Batched evaluation and demonstration collection: one jitted `lax.scan` per episode for N worlds.
 
-Episode e runs task e % num_tasks from seed `seed + e`; rounds of `num_envs` worlds run until `episodes`
-episodes are done. A world's episode ends at its task's first success or after the task's step budget.
+Episode e runs task e % num_tasks from the PRNG key `PRNGKey(seed + e)` (split into the reset, policy-init
+and per-step policy keys); rounds of `num_envs` worlds run until `episodes` episodes are done. A world's
+episode ends at its task's first success or after the task's step budget (capped by `max_steps`); the scan
+runs the longest budget for every world and masks what comes after an episode's end.
+
+`evaluate` takes any `policy.Policy` (or the names "expert" / "random") and returns a `RolloutResult`.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from sedino_jax.errors import SedinoError
-from sedino_jax.sim import expert as expert_lib
-from sedino_jax.sim.env import TabletopEnv
+from sedino_jax.sim import render
+from sedino_jax.sim.env import CAMERAS, TabletopEnv
+from sedino_jax.sim.policy import PRIVILEGED, ExpertPolicy, Policy, RandomPolicy, is_privileged, policy_name
 
 POLICIES = ("expert", "random")
 # On XLA:CPU (jaxlib 0.10.2, 2 cores) a vmapped step over 40 worlds never returned (all threads parked on a
 # futex) while 10 worlds ran; until that is understood, CPU rollouts run rounds of at most this many worlds.
 CPU_MAX_WORLDS = 8
+DEMO_CAMERAS = ("agentview", "wrist")
+MAX_IMAGE_SIZE = 224
 
 
-def make_policy(env: TabletopEnv, name: str) -> tuple[Callable, Callable]:
-    """(init(state) -> pstate, act(state, pstate, rng) -> (action, pstate)), both for one world."""
-    if name == "expert":
-        return expert_lib.init, lambda state, ps, rng: expert_lib.act(env, state, ps)
-    if name == "random":
-        return (
-            lambda state: jnp.zeros(()),
-            lambda state, ps, rng: (jax.random.uniform(rng, (5,), minval=-1.0, maxval=1.0), ps),
+@struct.dataclass
+class Demos:
+    """Demonstrations, episode-major: E episodes of T = episode_steps steps. Step t holds the observation the
+    action was taken from and that action; `valid[e, t]` is t < length[e] (the steps after an episode's end
+    are padding). Images are uint8: E * T * S * S * 3 bytes per camera (one 220-step episode of two 224x224
+    cameras is 66 MB)."""
+
+    images: dict  # camera -> (E, T, S, S, 3) uint8
+    proprio: np.ndarray  # (E, T, 12) float32
+    action: np.ndarray  # (E, T, 5) float32
+    valid: np.ndarray  # (E, T) bool
+    task_id: np.ndarray  # (E,) int32
+    success: np.ndarray  # (E,) bool
+    length: np.ndarray  # (E,) int32
+    instruction: tuple = struct.field(pytree_node=False, default=())  # (E,) str
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Flat name -> array dict (what `save_demos` writes): images under `image_<camera>`."""
+        out = {f"image_{cam}": im for cam, im in self.images.items()}
+        out.update(
+            proprio=self.proprio,
+            action=self.action,
+            valid=self.valid,
+            task_id=self.task_id,
+            success=self.success,
+            length=self.length,
+            instruction=np.asarray(self.instruction, dtype=str),
         )
-    raise SedinoError(f"unknown policy {name!r}; expected one of {', '.join(POLICIES)}")
+        return out
+
+
+@struct.dataclass
+class RolloutResult:
+    """Per-episode arrays (E episodes, T = episode_steps), optional frames and demonstrations, and the run's
+    summary fields. `summary()` gives the JSON of `sedino env rollout --json`."""
+
+    episode: np.ndarray  # (E,) int32 episode index e
+    task_id: np.ndarray  # (E,) int32 = e % num_tasks
+    seed: np.ndarray  # (E,) int64 = seed + e, the episode's PRNGKey seed
+    success: np.ndarray  # (E,) bool
+    length: np.ndarray  # (E,) int32 steps until the first success or the step budget
+    tcp_path: np.ndarray  # (E, T + 1, 3) float32 end-effector (TCP) position at reset and after each step
+    tcp_valid: np.ndarray  # (E, T + 1) bool: position t belongs to the episode (t <= length)
+    frames: np.ndarray | None = None  # (F, record, H, W, 3) uint8 agentview frames of the first worlds
+    demos: Demos | None = None
+    suite: str = struct.field(pytree_node=False, default="")
+    policy: str = struct.field(pytree_node=False, default="")
+    num_envs: int = struct.field(pytree_node=False, default=0)  # worlds per round
+    episode_steps: int = struct.field(pytree_node=False, default=0)  # scan length T
+    steps_per_second: float = struct.field(pytree_node=False, default=0.0)  # compile excluded
+    device: str = struct.field(pytree_node=False, default="")
+    instructions: tuple = struct.field(pytree_node=False, default=())  # (num_tasks,) str
+
+    def summary(self) -> dict:
+        """{"success_rate", "per_task": {task: {"instruction", "episodes", "success_rate", "mean_length"}},
+        "steps_per_second", "episodes", "num_envs", "episode_steps", "suite", "policy", "device"}."""
+        task_id, success = np.asarray(self.task_id), np.asarray(self.success, bool)
+        length = np.asarray(self.length)
+        per_task = {}
+        for t in np.unique(task_id):
+            mask = task_id == t
+            per_task[str(int(t))] = {
+                "instruction": self.instructions[int(t)] if int(t) < len(self.instructions) else "",
+                "episodes": int(mask.sum()),
+                "success_rate": float(success[mask].mean()),
+                "mean_length": float(length[mask].mean()),
+            }
+        return {
+            "success_rate": float(success.mean()) if success.size else 0.0,
+            "per_task": per_task,
+            "steps_per_second": float(self.steps_per_second),
+            "episodes": int(success.size),
+            "num_envs": int(self.num_envs),
+            "episode_steps": int(self.episode_steps),
+            "suite": self.suite,
+            "policy": self.policy,
+            "device": self.device,
+        }
+
+
+def resolve_policy(env: TabletopEnv, policy: Policy | str) -> Policy:
+    """A Policy object; the names "expert" and "random" give ExpertPolicy(env) and RandomPolicy."""
+    if isinstance(policy, str):
+        if policy == "expert":
+            return ExpertPolicy(env)
+        if policy == "random":
+            return RandomPolicy(env.action_size)
+        raise SedinoError(f"unknown policy {policy!r}; expected one of {', '.join(POLICIES)} or a Policy")
+    if not (callable(getattr(policy, "init", None)) and callable(getattr(policy, "act", None))):
+        raise SedinoError(
+            f"policy {policy!r} has no init/act; expected a sim.policy.Policy or one of {', '.join(POLICIES)}"
+        )
+    return policy
+
+
+def check_int(name: str, value: Any, lo: int, hi: int | None = None) -> int:
+    """`value` as an int in lo..hi (hi None: no upper bound), else a SedinoError naming `name`."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise SedinoError(f"{name} must be an integer, got {value!r}")
+    if value < lo or (hi is not None and value > hi):
+        expected = f">= {lo}" if hi is None else f"in {lo}..{hi}"
+        raise SedinoError(f"{name} must be {expected}, got {value}")
+    return int(value)
+
+
+def check_counts(num_envs: int, episodes: int | None, seed: int = 0) -> tuple[int, int]:
+    """(num_envs, episodes) validated: both >= 1 (episodes None = num_envs), seed + episodes within int32."""
+    num_envs = check_int("--num-envs", num_envs, 1)
+    episodes = num_envs if episodes is None else check_int("--episodes", episodes, 1)
+    check_int("--seed", seed, -(2**31), 2**31 - 1 - episodes)  # PRNGKey(seed + e) takes an int32
+    return num_envs, episodes
+
+
+def plan_rounds(num_envs: int, episodes: int, backend: str) -> tuple[int, int, str | None]:
+    """(worlds per round, rounds, note or None). On the CPU a round has at most CPU_MAX_WORLDS worlds."""
+    worlds = num_envs
+    note = None
+    if backend == "cpu" and num_envs > CPU_MAX_WORLDS:
+        worlds = CPU_MAX_WORLDS
+    rounds = math.ceil(episodes / worlds)
+    if worlds != num_envs:
+        note = (
+            f"note: on CPU the worlds run in rounds of at most {CPU_MAX_WORLDS} (an XLA:CPU hang, see "
+            f"rollout.py): {episodes} episodes as {rounds} rounds of {worlds} worlds, not {num_envs} at once"
+        )
+    return worlds, rounds, note
+
+
+def check_cameras(cameras: Sequence[str], image_size: int) -> tuple[tuple[str, ...], int]:
+    cameras = tuple(cameras)
+    unknown = [c for c in cameras if c not in CAMERAS]
+    if unknown:
+        raise SedinoError(f"unknown camera {unknown[0]!r}; expected some of {', '.join(CAMERAS)}")
+    if len(set(cameras)) != len(cameras):
+        raise SedinoError(f"camera listed twice in {','.join(cameras)}")
+    return cameras, check_int("--image-size", image_size, 1, MAX_IMAGE_SIZE)
 
 
 def episode_fn(
     env: TabletopEnv,
-    policy: str,
+    policy: Policy | str,
     num_steps: int,
     record: int = 0,
     record_every: int = 2,
     record_size: tuple[int, int] = (96, 96),
     demos: bool = False,
+    cameras: Sequence[str] = (),
+    image_size: tuple[int, int] = (224, 224),
+    max_steps: int | None = None,
 ) -> Callable:
-    """A jittable fn(rngs (N, 2), task_ids (N,)) -> dict with success (N,), length (N,), and optionally
-    frames (T', record, H, W, 3) of the first `record` worlds from the agentview camera and demonstrations."""
-    init, act = make_policy(env, policy)
-    limits = env.tables.max_steps
+    """A jittable fn(rngs (N, 2), task_ids (N,), params=None, instruction_features=None (N, P)) -> dict:
+    success (N,), length (N,), tcp (T + 1, N, 3); with `record`, frames (T', record, H, W, 3) of the first
+    worlds (agentview); with `demos`, per step (T, N, ...): proprio, action and `image_<camera>` for each of
+    `cameras`, rendered in the scan from the state the action was taken in."""
+    policy = resolve_policy(env, policy)
+    privileged = is_privileged(policy)
+    obs_spec = env.observation_spec
+    limits = env.tables.max_steps  # (num_tasks,)
+    if max_steps is not None:
+        limits = jnp.minimum(limits, max_steps)
+    camera_ids = {cam: env.mj_model.camera(cam).id for cam in cameras}
 
     def one_world(rng, task_id):
-        k_reset, k_policy = jax.random.split(rng)
+        k_reset, k_init, k_act = jax.random.split(rng, 3)
         state = env.reset(k_reset, task_id)
-        return state, init(state), k_policy
+        return state, policy.init(k_init, obs_spec), k_act
 
-    def run(rngs, task_ids):
-        from sedino_jax.sim import render
+    def draw(states, camera_id, size):
+        return jax.vmap(lambda d, c: render.render(env, d, camera_id, size, c, env.config.ray_caster)["rgb"])(
+            states.data, states.info["geom_rgb"]
+        )
 
-        states, pstates, keys = jax.vmap(one_world)(rngs, task_ids)
+    def run(rngs, task_ids, params=None, instruction_features=None):
         n = task_ids.shape[0]
+        if instruction_features is None:
+            instruction_features = jnp.zeros((n, 1), jnp.float32)  # (N, 1)
+        states, pstates, keys = jax.vmap(one_world)(rngs, task_ids)
+        act = jax.vmap(policy.act, in_axes=(None, 0, 0, 0, 0))
         camera = env.mj_model.camera("agentview").id
 
         def body(carry, t):
             states, pstates, keys, finished, success, length = carry
             keys, k_act = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
             obs = states.obs
-            actions, pstates = jax.vmap(act)(states, pstates, k_act)
+            if privileged:
+                obs = dict(obs, **{PRIVILEGED: states.replace(obs={})})
+            actions, pstates = act(params, pstates, obs, instruction_features, k_act)
+            actions = jnp.asarray(actions, jnp.float32)  # (N, 5)
+            out = {}
+            if demos:
+                out.update(proprio=states.obs["proprio"], action=actions)
+                for cam, cid in camera_ids.items():
+                    out[f"image_{cam}"] = draw(states, cid, image_size)  # (N, S, S, 3) uint8
             states = jax.vmap(env.step)(states, actions)
-            newly = ~finished & states.info["success"]
-            success = success | newly
+            success = success | (~finished & states.info["success"])
             length = jnp.where(finished, length, t + 1)
             finished = finished | states.info["success"] | (t + 1 >= limits[task_ids])
-            out = {}
+            out["tcp"] = states.obs["proprio"][:, :3]
             if record:
                 sub = jax.tree.map(lambda x: x[:record], states)
                 out["frames"] = jax.lax.cond(
                     t % record_every == 0,
-                    lambda: jax.vmap(lambda d, c: render.render(env, d, camera, record_size, c)["rgb"])(
-                        sub.data, sub.info["geom_rgb"]
-                    ),
+                    lambda: draw(sub, camera, record_size),
                     lambda: jnp.zeros((record, *record_size, 3), jnp.uint8),
                 )
-            if demos:
-                out.update(proprio=obs["proprio"], action=actions, active=~finished | newly)
             return (states, pstates, keys, finished, success, length), out
 
+        tcp0 = states.obs["proprio"][:, :3]  # (N, 3)
         init_carry = (states, pstates, keys, jnp.zeros(n, bool), jnp.zeros(n, bool), jnp.zeros(n, jnp.int32))
         (_, _, _, _, success, length), out = jax.lax.scan(body, init_carry, jnp.arange(num_steps))
+        out["tcp"] = jnp.concatenate([tcp0[None], out["tcp"]])  # (T + 1, N, 3)
         if record:
             out["frames"] = out["frames"][::record_every]
         return dict(out, success=success, length=length)
@@ -97,82 +253,139 @@ def episode_fn(
 
 def evaluate(
     env: TabletopEnv,
-    policy: str = "expert",
+    policy: Policy | str = "expert",
+    params: Any = None,
+    *,
+    instruction_features: Any = None,
     num_envs: int = 16,
     episodes: int | None = None,
     seed: int = 0,
     record: int = 0,
     progress: bool = True,
     demos: bool = False,
-) -> dict:
-    """Success rate overall and per task, env steps per second (compile excluded), optional frames."""
+    cameras: Sequence[str] = DEMO_CAMERAS,
+    image_size: int = 224,
+    max_steps: int | None = None,
+) -> RolloutResult:
+    """Run `episodes` episodes (default: one round of `num_envs`) of `policy` in rounds of `num_envs` parallel
+    worlds. `instruction_features` (num_tasks, P): the row of each world's task is passed to `policy.act`
+    (default zeros (num_tasks, 1)). `record` > 0 keeps agentview frames of that many first worlds of the
+    first round; `demos` keeps every episode's steps with `cameras` images of `image_size`^2 pixels;
+    `max_steps` caps every task's step budget. Counts and shapes are checked before anything compiles."""
     from tqdm import tqdm
 
-    episodes = num_envs if episodes is None else episodes
-    if num_envs < 1 or episodes < 1:
-        raise SedinoError(f"--num-envs and --episodes must be >= 1 (got {num_envs}, {episodes})")
-    if jax.default_backend() == "cpu" and num_envs > CPU_MAX_WORLDS:
-        print(f"note: on CPU the worlds run in rounds of {CPU_MAX_WORLDS} (XLA:CPU hang, see rollout.py)")
-        num_envs = CPU_MAX_WORLDS
-    num_steps = int(np.max(np.asarray(env.tables.max_steps)))
-    run = jax.jit(episode_fn(env, policy, num_steps, record=min(record, num_envs), demos=demos))
-    rounds = math.ceil(episodes / num_envs)
-    task_of, succ_of, len_of, frames, demo_rounds = [], [], [], None, []
-    compiled, elapsed = None, 0.0
-    bar = tqdm(range(rounds), desc=f"{env.config.suite}/{policy}", unit="round", disable=not progress)
+    policy = resolve_policy(env, policy)
+    name = policy_name(policy)
+    num_envs, episodes = check_counts(num_envs, episodes, seed)
+    record = check_int("record", record, 0)
+    if max_steps is not None:
+        max_steps = check_int("--max-steps", max_steps, 1)
+    cameras, image_size = check_cameras(cameras if demos else (), image_size)
+    if instruction_features is None:
+        instruction_features = np.zeros((env.num_tasks, 1), np.float32)
+    feats = jnp.asarray(instruction_features)
+    if feats.ndim != 2 or feats.shape[0] != env.num_tasks:
+        raise SedinoError(
+            f"instruction_features of shape {tuple(feats.shape)}; expected ({env.num_tasks}, P): one row per "
+            f"task of suite {env.config.suite!r}"
+        )
+    num_envs, rounds, note = plan_rounds(num_envs, episodes, jax.default_backend())
+    if note:
+        print(note)
+    limits = np.asarray(env.tables.max_steps)
+    num_steps = int(limits.max() if max_steps is None else min(limits.max(), max_steps))
+    if demos and cameras:
+        gb = episodes * num_steps * len(cameras) * image_size * image_size * 3 / 1e9
+        print(
+            f"note: the demonstrations hold {gb:.2f} GB of uint8 images ({episodes} episodes x {num_steps} "
+            f"steps x {len(cameras)} cameras x {image_size}x{image_size}x3)"
+        )
+    run = jax.jit(
+        episode_fn(
+            env,
+            policy,
+            num_steps,
+            record=min(record, num_envs),
+            demos=demos,
+            cameras=cameras,
+            image_size=(image_size, image_size),
+            max_steps=max_steps,
+        )
+    )
+    parts: dict[str, list] = {}
+    frames, compiled, elapsed = None, None, 0.0
+    bar = tqdm(range(rounds), desc=f"{env.config.suite}/{name}", unit="round", disable=not progress)
     for r in bar:
         ep = np.arange(r * num_envs, (r + 1) * num_envs)
-        rngs = jax.vmap(lambda e: jax.random.fold_in(jax.random.PRNGKey(seed), e))(jnp.asarray(ep))
+        rngs = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seed + ep, jnp.int32))  # (N, 2)
         task_ids = jnp.asarray(ep % env.num_tasks, jnp.int32)
+        args = (rngs, task_ids, params, feats[task_ids])
         if compiled is None:
             t0 = time.perf_counter()
-            compiled = run.lower(rngs, task_ids).compile()
+            compiled = run.lower(*args).compile()
             bar.write(
                 f"compiled the {num_envs}-world episode ({num_steps} steps) "
                 f"in {time.perf_counter() - t0:.1f} s"
             )
         t0 = time.perf_counter()
-        out = jax.block_until_ready(compiled(rngs, task_ids))
+        out = jax.device_get(jax.block_until_ready(compiled(*args)))
         elapsed += time.perf_counter() - t0
         keep = ep < episodes
-        task_of.append(np.asarray(task_ids)[keep])
-        succ_of.append(np.asarray(out["success"])[keep])
-        len_of.append(np.asarray(out["length"])[keep])
+        per_episode = {
+            "episode": ep[keep].astype(np.int32),
+            "task_id": np.asarray(task_ids)[keep],
+            "seed": (seed + ep[keep]).astype(np.int64),
+            "success": np.asarray(out["success"])[keep],
+            "length": np.asarray(out["length"])[keep],
+            "tcp_path": np.swapaxes(out["tcp"], 0, 1)[keep],  # (n, T + 1, 3)
+        }
+        if demos:  # (T, N, ...) per step -> (n, T, ...)
+            for k, v in out.items():
+                if k in ("proprio", "action") or k.startswith("image_"):
+                    per_episode[k] = np.swapaxes(v, 0, 1)[keep]
+        for k, v in per_episode.items():
+            parts.setdefault(k, []).append(v)
         if record and frames is None:
             frames = np.asarray(out["frames"])
-        if demos:  # only the episodes asked for: (T, n, ...) per step, (n,) per episode
-            steps = {k: np.asarray(out[k])[:, keep] for k in ("proprio", "action", "active")}
-            demo_rounds.append(
-                steps | {"task_id": np.asarray(task_ids)[keep], "success": np.asarray(out["success"])[keep]}
-            )
-        bar.set_postfix(success=f"{np.concatenate(succ_of).mean():.3f}")
-    tasks_done, success, lengths = map(np.concatenate, (task_of, succ_of, len_of))
-    per_task = {}
-    for t in range(env.num_tasks):
-        mask = tasks_done == t
-        if mask.any():
-            per_task[str(t)] = {
-                "instruction": env.instructions[t],
-                "episodes": int(mask.sum()),
-                "success_rate": float(success[mask].mean()),
-                "mean_length": float(lengths[mask].mean()),
-            }
-    result = {
-        "suite": env.config.suite,
-        "policy": policy,
-        "num_envs": num_envs,
-        "episodes": int(len(success)),
-        "success_rate": float(success.mean()),
-        "per_task": per_task,
-        "steps_per_second": rounds * num_envs * num_steps / elapsed,
-        "episode_steps": num_steps,
-        "device": str(jax.devices()[0].platform),
-    }
-    if frames is not None:
-        result["_frames"] = frames
+        bar.set_postfix(success=f"{np.concatenate(parts['success']).mean():.3f}")
+    cat = {k: np.concatenate(v) for k, v in parts.items()}
+    length = cat["length"].astype(np.int32)
+    steps = np.arange(num_steps + 1)
+    demo_struct = None
     if demos:
-        result["_demos"] = demo_rounds
-    return result
+        demo_struct = Demos(
+            images={cam: cat[f"image_{cam}"] for cam in cameras},
+            proprio=cat["proprio"].astype(np.float32),
+            action=cat["action"],
+            valid=steps[None, :num_steps] < length[:, None],
+            task_id=cat["task_id"],
+            success=cat["success"].astype(bool),
+            length=length,
+            instruction=tuple(env.instructions[int(t)] for t in cat["task_id"]),
+        )
+    return RolloutResult(
+        episode=cat["episode"],
+        task_id=cat["task_id"],
+        seed=cat["seed"],
+        success=cat["success"].astype(bool),
+        length=length,
+        tcp_path=cat["tcp_path"].astype(np.float32),
+        tcp_valid=steps[None] <= length[:, None],
+        frames=frames,
+        demos=demo_struct,
+        suite=env.config.suite,
+        policy=name,
+        num_envs=num_envs,
+        episode_steps=num_steps,
+        steps_per_second=rounds * num_envs * num_steps / elapsed,
+        device=str(jax.devices()[0].platform),
+        instructions=tuple(env.instructions),
+    )
+
+
+def save_demos(demos: Demos, path: str) -> None:
+    """Write `demos.arrays()` as a compressed .npz (no pickles: instructions are a unicode array)."""
+    np.savez_compressed(path, **demos.arrays())
 
 
 def save_gif(frames: np.ndarray, path: str, fps: int = 10) -> None:

@@ -1,7 +1,7 @@
 """The tabletop scene, written as MJCF by Python: a UR5e-kinematics arm with a parallel-jaw gripper, a table,
 movable objects (two bowls, a mug, two boxes) and receptacles (a plate, a basket, a cabinet with a drawer).
 
-Design choices that keep MJX fast and the grasp honest (DESIGN.md §4):
+Design choices that keep MJX fast and the grasp honest:
 - every collision geom is a primitive and collisions come only from explicit `<pair>`s: finger capsules vs.
   the movable objects' collision boxes, the drawer handle and the table plane; the objects against the table
   plane. The arm links, the plate, the basket walls and the cabinet are visual only (no contact rows), so
@@ -311,7 +311,8 @@ def _arm() -> str:
 
 @dataclasses.dataclass(frozen=True)
 class SceneConfig:
-    """Physics settings. `timestep * n_substeps` is the control period."""
+    """Physics settings. `timestep * n_substeps` is the control period. `friction` is the sliding friction of
+    the finger pads against the objects and the drawer handle (EnvConfig.friction sets it)."""
 
     timestep: float = 0.01
     iterations: int = 4
@@ -355,7 +356,7 @@ def scene_xml(config: SceneConfig = SceneConfig()) -> str:
   </option>
   <visual><global offwidth="640" offheight="480"/></visual>
   <asset>
-    <!-- at least one material: mjx.ray fails inside jit for a model without any (DESIGN.md §4) -->
+    <!-- at least one material: mjx.ray (mujoco-mjx 3.17) fails inside jit for a model without any -->
     <material name="table_material" rgba="{_v(*table_rgb, 1)}"/>
   </asset>
   <worldbody>

@@ -1,0 +1,418 @@
+"""The aligner trainer: loss and head selection against numpy, learning on drawn captions, 8 devices vs 1,
+kill-and-resume, the feature cache, unreadable images, the data sources, the config, and the trained φ in
+`sedino segment`. Tiny random towers (transformers models, saved and converted) at 56×56."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image, ImageDraw
+
+from sedino_jax.cli import main as sedino_main
+
+SIZE = 56  # 4 × 4 patches of 14
+REPO = Path(__file__).resolve().parents[1]
+COLOURS = {"red": (220, 30, 30), "green": (30, 170, 40), "blue": (30, 60, 220), "yellow": (240, 210, 30),
+           "purple": (140, 40, 170), "white": (245, 245, 245)}
+
+
+# --------------------------------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def towers(tmp_path_factory):
+    """Tiny transformers DINOv2-with-registers and CLIP models, saved and converted with `sedino convert`."""
+    import torch
+    from transformers import CLIPConfig, CLIPModel, Dinov2WithRegistersConfig, Dinov2WithRegistersModel
+
+    root = tmp_path_factory.mktemp("train_towers")
+    torch.manual_seed(0)
+    dino = Dinov2WithRegistersModel(Dinov2WithRegistersConfig(
+        hidden_size=32, num_hidden_layers=2, num_attention_heads=4, intermediate_size=64, image_size=SIZE,
+        patch_size=14, num_register_tokens=4)).eval()
+    clip = CLIPModel(CLIPConfig(
+        text_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2),
+        vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
+                           image_size=32, patch_size=16),
+        projection_dim=16)).eval()
+    dino.save_pretrained(root / "hf_dino")
+    clip.save_pretrained(root / "hf_clip")
+    assert sedino_main(["convert", "dinov2", str(root / "hf_dino"), str(root / "dino")]) == 0
+    assert sedino_main(["convert", "clip", str(root / "hf_clip"), str(root / "clip")]) == 0
+    return root
+
+
+def draw_set(folder: Path, n: int, seed: int) -> Path:
+    """n images of one coloured square at a random place and size; the caption names its colour."""
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    lines = []
+    for i in range(n):
+        colour = list(COLOURS)[rng.integers(len(COLOURS))]
+        image = Image.new("RGB", (64, 64), (128, 128, 128))
+        r = int(rng.integers(12, 22))
+        cx, cy = (int(v) for v in rng.integers(r, 64 - r, 2))
+        ImageDraw.Draw(image).rectangle([cx - r, cy - r, cx + r, cy + r], fill=COLOURS[colour])
+        image.save(folder / f"{i:04d}.png")
+        lines.append(json.dumps({"image": f"{i:04d}.png", "text": f"a {colour} square"}))
+    (folder / "pairs.jsonl").write_text("\n".join(lines) + "\n")
+    return folder / "pairs.jsonl"
+
+
+@pytest.fixture(scope="module")
+def shapes(tmp_path_factory, towers):
+    """Train/val JSONL sets and a feature cache already holding their features."""
+    from train.config import AlignerTrainConfig
+    from train.data import parse_source
+    from train.run import _features
+
+    root = tmp_path_factory.mktemp("train_shapes")
+    train, val = draw_set(root / "train", 240, 0), draw_set(root / "val", 72, 1)
+    config = AlignerTrainConfig(dinov2=str(towers / "dino"), clip=str(towers / "clip"), image_size=SIZE,
+                                cache_dir=str(root / "cache"), extract_batch=32, shard_size=64, workers=2)
+    for spec in (f"jsonl:{train}", f"jsonl:{val}"):
+        _features(parse_source(spec), config, None, False)
+    return {"train": train, "val": val, "cache": root / "cache", "root": root}
+
+
+def _config(towers, shapes, out, **changes):
+    from train.config import AlignerTrainConfig
+
+    base = dict(data=f"jsonl:{shapes['train']}", val_data=f"jsonl:{shapes['val']}",
+                dinov2=str(towers / "dino"), clip=str(towers / "clip"), out=str(out), image_size=SIZE,
+                cache_dir=str(shapes["cache"]),
+                batch_size=24, lr=3e-3, steps=40, log_every=10, eval_every=20, save_every=20, workers=2,
+                shard_size=64, extract_batch=32)
+    return AlignerTrainConfig(**{**base, **changes})
+
+
+def _metric_losses(out: Path) -> list[tuple[int, float]]:
+    return [(r["step"], r["loss"]) for r in map(json.loads, (out / "metrics.jsonl").read_text().splitlines())]
+
+
+# ------------------------------------------------------------------------------ against numpy by hand
+def _numpy_phi(params, text, act):
+    x = text @ params["dense_0"]["kernel"] + params["dense_0"]["bias"]
+    k = 1
+    while f"dense_{k}" in params:
+        if act == "gelu":
+            x = 0.5 * x * (1 + np.vectorize(math.erf)(x / math.sqrt(2)))
+        else:
+            x = np.tanh(x)
+        x = x @ params[f"dense_{k}"]["kernel"] + params[f"dense_{k}"]["bias"]
+        k += 1
+    return x
+
+
+@pytest.mark.parametrize("act", ["gelu", "tanh"])
+def test_loss_and_head_selection_match_numpy(act):
+    import jax.numpy as jnp
+
+    from sedino_jax.encoder.aligner import Aligner
+    from train.aligner import batch_loss, select_heads
+    from train.config import AlignerTrainConfig
+
+    rng = np.random.default_rng(0)
+    batch, heads, dim, text_dim = 5, 3, 6, 4
+    e = rng.standard_normal((batch, heads, dim)).astype(np.float32)
+    t = rng.standard_normal((batch, text_dim)).astype(np.float32)
+    phi = Aligner.random(text_dim, dim, act=act, seed=1)
+    params = {k: {n: np.asarray(v, np.float64) for n, v in layer.items()} for k, layer in phi.params.items()}
+    config = AlignerTrainConfig(temperature=0.07)
+    loss, head = batch_loss({"phi": phi.params}, jnp.asarray(e), jnp.asarray(t), config, phi.config)
+
+    tau = _numpy_phi(params, t.astype(np.float64), act)  # (B, D)
+    tau /= np.linalg.norm(tau, axis=1, keepdims=True)
+    en = e / np.linalg.norm(e, axis=2, keepdims=True)
+    expected_head = [int(np.argmax([en[b, h] @ tau[b] for h in range(heads)])) for b in range(batch)]
+    z = np.array([[en[b, expected_head[b]] @ tau[c] for c in range(batch)] for b in range(batch)]) / 0.07
+    ce = lambda m: np.mean([np.log(np.exp(m[i]).sum()) - m[i, i] for i in range(batch)])  # noqa: E731
+    np.testing.assert_array_equal(np.asarray(head), expected_head)
+    np.testing.assert_array_equal(np.asarray(select_heads(jnp.asarray(e), jnp.asarray(tau, jnp.float32))),
+                                  expected_head)
+    assert abs(float(loss) - 0.5 * (ce(z) + ce(z.T))) < 1e-5
+    assert len(set(expected_head)) > 1  # the batch really exercises per-pair selection
+
+
+def test_recall_counts_identical_captions_as_hits():
+    from train.aligner import recall_at_k
+
+    # 3 images; captions: image 0 "a", image 1 "b" and "a", image 2 "c"
+    pair_image = np.array([0, 1, 1, 2])
+    captions = ["a", "b", "a", "c"]
+    scores = np.array([[0.1, 0.9, 0.8, 0.0],   # image 0: top caption "b" (miss), then image 1's "a" (hit)
+                       [0.9, 0.1, 0.0, 0.2],   # image 1: top caption 0 is "a", which image 1 also has: hit
+                       [0.5, 0.4, 0.3, 0.2]])  # image 2: "c" ranked last: miss at 1, hit at 5
+    recall = recall_at_k(scores, pair_image, captions, ks=(1, 2, 5))
+    assert recall[1]["image_to_text"] == pytest.approx(1 / 3)
+    assert recall[2]["image_to_text"] == pytest.approx(2 / 3)
+    assert recall[5]["image_to_text"] == 1.0
+    # text->image, per caption: 0 "a" -> image 1 (has "a"): hit; 1 "b" -> image 0: miss; 2 "a" -> image 0:
+    # hit; 3 "c" -> image 1: miss
+    assert recall[1]["text_to_image"] == pytest.approx(2 / 4)
+
+
+def test_schedule_and_optimizer():
+    from train.aligner import make_schedule
+    from train.config import AlignerTrainConfig
+
+    cosine = make_schedule(AlignerTrainConfig(lr=1e-3, schedule="cosine", warmup_steps=10), 110)
+    assert float(cosine(0)) == 0.0 and float(cosine(10)) == pytest.approx(1e-3)
+    assert float(cosine(60)) == pytest.approx(0.5e-3, rel=1e-4) and float(cosine(110)) == pytest.approx(0.0)
+    constant = make_schedule(AlignerTrainConfig(lr=1e-4, warmup_steps=4), 100)
+    assert float(constant(2)) == pytest.approx(0.5e-4) and float(constant(50)) == pytest.approx(1e-4)
+
+
+# ---------------------------------------------------------------------------------------- end to end
+def test_learns_drawn_captions_and_segment_uses_phi(towers, shapes, tmp_path, capsys):
+    from train.run import train_aligner
+
+    out = tmp_path / "run"
+    report = train_aligner(_config(towers, shapes, out, steps=300, eval_every=300, save_every=300,
+                                   log_every=50), progress=False)
+    chance = 1 / len(COLOURS)
+    assert report["steps"] == 300 and report["images_skipped"] == 0
+    assert report["recall@1"]["image_to_text"] > 3 * chance, report
+    assert report["recall@1"]["text_to_image"] > 3 * chance, report
+    losses = [loss for _, loss in _metric_losses(out)]
+    assert losses[-1] < losses[0] - 0.3
+    for name in ("curves.png", "report.json", "aligner/config.json", "aligner_best/config.json"):
+        assert (out / name).exists(), name
+    assert list((out / "tensorboard").glob("events.out.tfevents.*"))
+    # the final φ is an aligner checkpoint that `sedino segment` takes
+    image = tmp_path / "square.png"
+    Image.open(shapes["val"].parent / "0000.png").save(image)
+    capsys.readouterr()
+    rc = sedino_main(["segment", str(image), "--classes", ",".join(f"{c} square" for c in COLOURS),
+                      "--out", str(tmp_path / "seg"), "--size", str(SIZE), "--dinov2", str(towers / "dino"),
+                      "--clip", str(towers / "clip"), "--aligner", report["checkpoint"]])
+    assert rc == 0 and "RANDOM" not in capsys.readouterr().err
+    assert (tmp_path / "seg" / "square_labels.png").is_file()
+
+
+_RUN = """
+import json, sys
+from train.config import AlignerTrainConfig
+from train.run import train_aligner
+config = AlignerTrainConfig(**json.loads(sys.argv[1]))
+report = train_aligner(config, resume=sys.argv[2] == "resume", progress=False)
+print("REPORT", json.dumps(report))
+"""
+
+
+def _subprocess(config, mode="fresh", devices=1, kill_after_save=None):
+    import dataclasses
+
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    if kill_after_save is not None:
+        env["SEDINO_TRAIN_KILL_AFTER_SAVE"] = str(kill_after_save)
+    return subprocess.Popen([sys.executable, "-c", _RUN, json.dumps(dataclasses.asdict(config)), mode],
+                            env=env, cwd=str(REPO), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait(proc):
+    stdout, stderr = proc.communicate(timeout=300)
+    return proc.returncode, stdout, stderr
+
+
+def test_eight_devices_give_the_losses_of_one(towers, shapes, tmp_path):
+    one = _config(towers, shapes, tmp_path / "one", steps=20, log_every=1, batch_size=32, eval_every=20)
+    eight = _config(towers, shapes, tmp_path / "eight", steps=20, log_every=1, batch_size=32, eval_every=20)
+    procs = [_subprocess(one, devices=1), _subprocess(eight, devices=8)]
+    for proc in procs:
+        rc, _, stderr = _wait(proc)
+        assert rc == 0, stderr[-3000:]
+    a, b = _metric_losses(tmp_path / "one"), _metric_losses(tmp_path / "eight")
+    assert [s for s, _ in a] == [s for s, _ in b] == list(range(1, 21))
+    np.testing.assert_allclose([x for _, x in a], [x for _, x in b], rtol=0, atol=1e-6)
+
+
+def test_killed_during_a_save_resumes_with_the_same_losses(towers, shapes, tmp_path):
+    full = _config(towers, shapes, tmp_path / "full", steps=40, log_every=1, save_every=10)
+    killed = _config(towers, shapes, tmp_path / "killed", steps=40, log_every=1, save_every=10)
+    procs = [_subprocess(full), _subprocess(killed, kill_after_save=30)]
+    (rc_full, _, err_full), (rc_killed, _, _) = _wait(procs[0]), _wait(procs[1])
+    assert rc_full == 0, err_full[-3000:]
+    assert rc_killed == -signal.SIGKILL
+    checkpoints = tmp_path / "killed" / "checkpoints"
+    complete = sorted(int(p.name) for p in checkpoints.iterdir() if p.name.isdigit())
+    assert complete == [10, 20]  # step 30's save was under way: not a checkpoint
+    assert [p.name for p in checkpoints.iterdir() if p.name.startswith("30")]  # its temporary directory
+    rc, stdout, stderr = _wait(_subprocess(killed, mode="resume"))
+    assert rc == 0, stderr[-3000:]
+    assert "resumed from" in stdout and "step 20 of 40" in stdout
+    assert _metric_losses(tmp_path / "killed") == _metric_losses(tmp_path / "full")  # step for step, exactly
+    full_report = json.loads((tmp_path / "full" / "report.json").read_text())
+    resumed_report = json.loads((tmp_path / "killed" / "report.json").read_text())
+    assert resumed_report["val_loss"] == full_report["val_loss"]
+
+
+# ------------------------------------------------------------------------------------------ the cache
+def test_cache_reused_and_resumed_at_the_first_missing_shard(towers, shapes, monkeypatch):
+    from train.config import AlignerTrainConfig
+    from train.data import parse_source
+    from train.run import _features
+
+    config = AlignerTrainConfig(dinov2=str(towers / "dino"), clip=str(towers / "clip"), image_size=SIZE,
+                                cache_dir=str(shapes["cache"]), extract_batch=32, shard_size=64, workers=2)
+    data = parse_source(f"jsonl:{shapes['train']}")
+    first = _features(data, config, None, False)
+    assert first.reused and first.heads.shape == (240, 4, 32) and first.text.shape == (len(COLOURS), 16)
+    shards = sorted(first.directory.glob("images-*.npz"))
+    assert len(shards) == 4  # 240 images in shards of 64
+    times = {p.name: p.stat().st_mtime_ns for p in shards}
+    shards[2].unlink()
+    loaded = []
+    import train.data as data_module
+
+    original = data_module.image_batches
+
+    def spy(load, indices, **kwargs):
+        loaded.extend(indices)
+        return original(load, indices, **kwargs)
+
+    monkeypatch.setattr("train.features.image_batches", spy)
+    again = _features(data, config, None, False)
+    assert not again.reused and loaded == list(range(128, 192))  # only the missing shard's images
+    for p in sorted(again.directory.glob("images-*.npz")):
+        assert p.name == shards[2].name or p.stat().st_mtime_ns == times[p.name]
+    np.testing.assert_array_equal(again.heads, first.heads)
+    # the numbers are the towers' own: head embeddings = softmax(CLS logits) @ patch tokens
+    import sedino_jax
+    from sedino_jax.towers.preprocessing import preprocess
+
+    dino = sedino_jax.load_dinov2(str(towers / "dino"))
+    image = np.asarray(Image.open(shapes["train"].parent / "0005.png").convert("RGB"))
+    out = dino(preprocess(image, shortest_edge=SIZE, crop_size=SIZE))
+    logits = np.asarray(out.attn_logits)[0, :, 0, 5:].astype(np.float64)  # (H, P): CLS row, patches only
+    attention = np.exp(logits - logits.max(-1, keepdims=True))
+    attention /= attention.sum(-1, keepdims=True)
+    expected = attention @ np.asarray(out.patch_tokens, np.float64)[0].reshape(-1, 32)
+    np.testing.assert_allclose(first.heads[5].astype(np.float64), expected, rtol=2e-2, atol=2e-3)  # float16
+
+
+def test_unreadable_images_are_skipped_counted_and_named(towers, shapes, tmp_path, capsys):
+    from train.run import train_aligner
+
+    folder = tmp_path / "broken"
+    jsonl = draw_set(folder, 30, 5)
+    (folder / "0003.png").write_bytes(b"not a png")
+    (folder / "0007.png").write_bytes((folder / "0008.png").read_bytes()[:60])  # truncated
+    (folder / "0011.png").unlink()
+    report = train_aligner(_config(towers, shapes, tmp_path / "run", data=f"jsonl:{jsonl}", val_data=None,
+                                   val_fraction=0.2, batch_size=8, steps=5, eval_every=5, save_every=5),
+                           progress=False)
+    assert report["images_skipped"] == 3 and report["steps"] == 5
+    names = (tmp_path / "run" / "skipped.txt").read_text().split()
+    assert sorted(Path(n).name for n in names) == ["0003.png", "0007.png", "0011.png"]
+    out = capsys.readouterr().out
+    assert "skipped 3 unreadable image(s)" in out and "0011.png" in out
+
+
+# ------------------------------------------------------------------------------------------- sources
+def test_coco_source_layouts_and_jsonl(tmp_path):
+    from train.data import parse_source
+
+    for layout in ("flat", "images"):
+        root = tmp_path / layout
+        folder = root / "val2014" if layout == "flat" else root / "images" / "val2014"
+        folder.mkdir(parents=True)
+        (root / "annotations").mkdir()
+        for name in ("a.jpg", "b.jpg"):
+            Image.new("RGB", (40, 30), (200, 10, 10)).save(folder / name)
+        captions = {"images": [{"id": 7, "file_name": "a.jpg"}, {"id": 9, "file_name": "b.jpg"}],
+                    "annotations": [{"image_id": 9, "caption": "a dog "}, {"image_id": 7, "caption": "a cat"},
+                                    {"image_id": 9, "caption": "a brown dog"}]}
+        (root / "annotations" / "captions_val2014.json").write_text(json.dumps(captions))
+        data = parse_source(f"coco:{root}:val2014")
+        assert [Path(n).name for n in data.image_names] == ["a.jpg", "b.jpg"]
+        assert data.captions == ["a dog", "a cat", "a brown dog"]  # one pair per caption
+        assert data.pair_image.tolist() == [1, 0, 1]
+        assert data.load(0).shape == (30, 40, 3)
+    jsonl = tmp_path / "pairs.jsonl"
+    jsonl.write_text('{"image": "flat/val2014/a.jpg", "text": "a cat"}\n\n'
+                     '{"image": "flat/val2014/a.jpg", "text": "a red cat"}\n')
+    data = parse_source(f"jsonl:{jsonl}")
+    assert data.num_images == 1 and data.captions == ["a cat", "a red cat"]
+
+
+@pytest.mark.slow
+def test_sim_source_captions_objects_from_the_segmentation():
+    from sedino_jax.sim import scene
+    from train.config import AlignerTrainConfig
+    from train.data import parse_source, sim_captions
+
+    config = AlignerTrainConfig(sim_worlds=2, sim_image_size=64, sim_min_pixels=20, seed=0)
+    data = parse_source("sim:goal", config)
+    rgb, seg, names = sim_captions("goal", 2, 64, 0)
+    assert data.num_images >= 4 and len(data.captions) == data.num_images
+    assert "a black bowl" in data.captions and "a wooden cabinet with a drawer" in data.captions
+    for name, caption in zip(data.image_names, data.captions, strict=True):
+        world, obj = int(name.split(":")[2].removeprefix("world")), name.split(":")[3]
+        assert names[world][obj] == caption
+        mask = seg[world] == scene.OBJECT_NAMES.index(obj)
+        assert mask.sum() >= 20
+    crop = data.load(0)
+    assert crop.ndim == 3 and crop.shape[2] == 3 and crop.shape[0] <= 64
+
+
+# --------------------------------------------------------------------------------------- config, CLI
+def test_config_file_set_and_flags(tmp_path):
+    from sedino_jax.cli import build_parser
+    from train.cli import build_config
+    from train.config import get_config
+
+    assert get_config().batch_size == 128 and get_config().temperature == 0.07 and get_config().lr == 1e-4
+    file = tmp_path / "cfg.py"
+    file.write_text("def get_config():\n    return {'lr': 5e-4, 'schedule': 'cosine', 'steps': 50}\n")
+    args = build_parser().parse_args([
+        "train", "aligner", "--data", "sim", "--dinov2", "d", "--clip", "c", "--out", "o",
+        "--config", str(file),
+        "--set", "learn_temperature=True", "--set", "warmup_steps=5", "--set", "val_data=none",
+        "--set", "steps=70", "--lr", "2e-4"])
+    config = build_config(args)
+    assert (config.lr, config.schedule, config.steps, config.warmup_steps) == (2e-4, "cosine", 70, 5)
+    assert config.learn_temperature is True and config.val_data is None
+
+
+def test_learned_temperature_moves(towers, shapes, tmp_path):
+    from train.run import train_aligner
+
+    out = tmp_path / "run"
+    config = _config(towers, shapes, out, steps=20, learn_temperature=True, lr=1e-2, log_every=20,
+                     optimizer="adamw", schedule="cosine", warmup_steps=5, grad_clip=1.0)
+    train_aligner(config, progress=False)
+    line = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
+    assert line["temperature"] != pytest.approx(0.07, abs=1e-4)
+
+
+@pytest.mark.parametrize("argv,match", [
+    (["--data", "nonsense:x"], "bad data source"),
+    (["--data", "jsonl:{tmp}/missing.jsonl"], "no such file"),
+    (["--data", "coco:{tmp}"], "no annotations/captions_train2014.json"),
+    (["--dinov2", "{clip}"], "expected a 'dinov2' one"),
+    (["--clip", "{tmp}/none"], "no such checkpoint"),
+    (["--set", "nope=1"], "unknown key"),
+    (["--set", "batch_size=many"], "not a valid int"),
+    (["--batch-size", "1"], "at least 2"),
+])
+def test_cli_errors_are_one_line(argv, match, towers, shapes, tmp_path, capsys):
+    base = {"--data": f"jsonl:{shapes['train']}", "--dinov2": str(towers / "dino"),
+            "--clip": str(towers / "clip"), "--out": str(tmp_path / "out")}
+    argv = [a.format(tmp=tmp_path, clip=towers / "clip") for a in argv]
+    for flag in list(base):
+        if flag in argv:
+            base.pop(flag)
+    full = ["train", "aligner", *[x for kv in base.items() for x in kv], *argv,
+            "--set", f"cache_dir={shapes['cache']}", "--image-size", str(SIZE)]
+    capsys.readouterr()
+    assert sedino_main(full) == 2
+    err = capsys.readouterr().err
+    assert match in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err

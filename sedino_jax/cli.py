@@ -18,6 +18,7 @@ SUBCOMMAND_MODULES = [
     "sedino_jax.sim.cli",  # env
     "sedino_jax.encoder.cli",  # tags, encode, segment
     "sedino_jax.demo",  # demo
+    "eval.cli",  # eval seg
     "train.cli",  # train aligner
 ]
 

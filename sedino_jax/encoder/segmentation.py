@@ -104,6 +104,25 @@ def background_clean(mask: jax.Array, patches: jax.Array, logits: jax.Array, tex
     return (mask + lambda_bg * attn.reshape(num_classes, h, w)) / (1 + lambda_bg)
 
 
+def class_cosines(patches: jax.Array, text: jax.Array, synonym_mask: jax.Array) -> jax.Array:
+    """max_s cos(v_p, τ_c,s): patches (h, w, D), text (C, S, D) unit, synonym mask (C, S) -> (C, h, w)."""
+    cos = jnp.einsum("hwd,csd->cshw", l2_normalize(patches.astype(jnp.float32)), text)
+    return jnp.where(synonym_mask[:, :, None, None], cos, -jnp.inf).max(axis=1)
+
+
+def class_masks(cos: jax.Array, patches: jax.Array, logits: jax.Array, text: jax.Array,
+                synonym_mask: jax.Array, *, activation: str = "sigmoid", temperature: float = 0.01,
+                bg_clean: bool = False, lambda_bg: float = 0.2) -> jax.Array:
+    """One window's per-class scores (C, h, w) -> masks in activation space (sigmoid, or softmax over
+    classes of cos / temperature), then optional background cleaning (text (C, S, D) unit, its synonyms
+    averaged; logits (H, P) raw CLS->patch attention)."""
+    mask = jax.nn.sigmoid(cos) if activation == "sigmoid" else jax.nn.softmax(cos / temperature, axis=0)
+    if bg_clean:
+        mean_text = l2_normalize((text * synonym_mask[..., None]).sum(1))
+        mask = background_clean(mask, patches, logits, mean_text, lambda_bg)
+    return mask
+
+
 # ---------------------------------------------------------------------------------------------- config
 @dataclasses.dataclass(frozen=True)
 class SegmentationConfig:
@@ -182,17 +201,9 @@ class Segmenter:
             logits = cls_patch_logits(out.attn_logits, registers)[0]  # (H, P)
             text = apply_aligner(aligner_params, class_text, aligner_config)  # (C, Syn, D)
             text = l2_normalize(text)
-            unit = l2_normalize(patches)
-            cos = jnp.einsum("hwd,csd->cshw", unit, text)
-            cos = jnp.where(synonym_mask[:, :, None, None], cos, -jnp.inf).max(axis=1)  # (C, h, w)
-            if cfg.activation == "sigmoid":
-                mask = jax.nn.sigmoid(cos)
-            else:
-                mask = jax.nn.softmax(cos / cfg.temperature, axis=0)
-            if cfg.bg_clean:
-                mean_text = (text * synonym_mask[..., None]).sum(1)
-                mean_text = l2_normalize(mean_text)
-                mask = background_clean(mask, patches, logits, mean_text, cfg.lambda_bg)
+            cos = class_cosines(patches, text, synonym_mask)  # (C, h, w)
+            mask = class_masks(cos, patches, logits, text, synonym_mask, activation=cfg.activation,
+                               temperature=cfg.temperature, bg_clean=cfg.bg_clean, lambda_bg=cfg.lambda_bg)
             return resize_bilinear(mask, window.shape[1:3])
 
         self._window_scores = jax.jit(window_scores)

@@ -1,0 +1,125 @@
+"""`sedino eval seg`: mIoU of open-vocabulary segmentation methods on a benchmark, mmseg's protocol."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from eval.datasets import DATASETS
+
+METHOD_CHOICES = ("sedino", "dino-aligner", "maskclip", "all")
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "seg", help="segmentation mIoU on a benchmark (VOC, Context, COCO-Stuff, Cityscapes, ADE20K, sim)",
+        description="Evaluate open-vocabulary segmentation with mmseg's IoU metric.")
+    p.add_argument("--dataset", required=True, choices=DATASETS)
+    p.add_argument("--root", metavar="PATH", help="the dataset's folder (not needed for sim)")
+    p.add_argument("--dinov2", metavar="CKPT", help="DINOv2 checkpoint (not needed for --method maskclip)")
+    p.add_argument("--clip", required=True, metavar="CKPT", help="CLIP checkpoint")
+    p.add_argument("--aligner", metavar="CKPT", help="aligner φ; without it a RANDOM one (warned)")
+    p.add_argument("--act", choices=("gelu", "tanh"), default="gelu", help="activation of the random φ")
+    p.add_argument("--method", choices=METHOD_CHOICES, default="sedino")
+    p.add_argument("--preset", choices=("default", "throughput"), default="default",
+                   help="compute preset: default (float32) or throughput (bf16 DINOv2 and CLIP)")
+    p.add_argument("--size", type=int, default=448, help="short side (with --slide) or square side")
+    p.add_argument("--slide", action="store_true", help="sliding windows over the short-side-resized image")
+    p.add_argument("--crop", type=int, help="window side (default --size)")
+    p.add_argument("--stride", type=int, help="window stride (default crop / 2)")
+    p.add_argument("--pamr", action="store_true", help="PAMR refinement (10 iterations)")
+    p.add_argument("--bg-clean", action="store_true", help="Talk2DINO background cleaning (DINOv2 methods)")
+    p.add_argument("--background", type=float, default=0.55,
+                   help="constant background score for datasets with a background class (default 0.55)")
+    p.add_argument("--activation", choices=("sigmoid", "softmax"), default="sigmoid")
+    p.add_argument("--templates", default="talk2dino", help="prompt templates: talk2dino, imagenet, simple")
+    p.add_argument("--resize", choices=("bilinear", "bicubic"), default="bilinear",
+                   help="image resampling (mmseg's protocol: bilinear)")
+    p.add_argument("--threshold", type=float, default=0.0, help="sedino: minimum head-selection margin")
+    p.add_argument("--batch", type=int, default=8, help="images per device per step")
+    p.add_argument("--limit", type=int, metavar="N", help="evaluate the first N images only")
+    p.add_argument("--save-predictions", metavar="DIR", help="one palette PNG of labels per image id")
+    p.add_argument("--panels", metavar="DIR", help="image | ground truth | prediction PNGs")
+    p.add_argument("--num-panels", type=int, default=8, help="how many panels (default 8)")
+    p.add_argument("--json", metavar="OUT", help="metrics as JSON (percent)")
+    p.add_argument("--markdown", metavar="OUT", help="the printed table as a Markdown file")
+    p.add_argument("--sim-count", type=int, default=64, help="sim: number of renders")
+    p.add_argument("--sim-seed", type=int, default=1_000_000, help="sim: first seed (held out)")
+    p.add_argument("--sim-suite", default="object", choices=("spatial", "object", "goal", "long"))
+    p.add_argument("--sim-size", type=int, default=224, help="sim: render side (<= 224)")
+    p.set_defaults(func=run)
+
+
+def _loaded(args: argparse.Namespace, methods: list[str]):
+    import warnings
+
+    import jax.numpy as jnp
+
+    from sedino_jax.encoder.aligner import random_aligner_for
+    from sedino_jax.errors import SedinoError
+    from sedino_jax.loading import load_aligner, load_clip, load_dinov2
+
+    dtype = jnp.bfloat16 if args.preset == "throughput" else None
+    need_dino = any(m != "maskclip" for m in methods)
+    if need_dino and not args.dinov2:
+        raise SedinoError(f"--method {args.method} needs --dinov2 CKPT")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        clip = load_clip(args.clip, dtype=dtype)
+        dinov2 = load_dinov2(args.dinov2, preset=args.preset) if need_dino else None
+        aligner = None
+        if need_dino:
+            aligner = (load_aligner(args.aligner) if args.aligner else
+                       random_aligner_for(clip.config.projection_dim, dinov2.config.hidden_size, args.act))
+    for warning in caught:
+        print(f"warning: {warning.message}", file=sys.stderr)
+    return dinov2, clip, aligner
+
+
+def run(args: argparse.Namespace) -> int:
+    import os
+
+    from eval.datasets import get_dataset
+    from eval.metrics import markdown_table, write_json
+    from eval.segmentation import METHODS, EvalConfig, build_method, check_writable, evaluate, scored_classes
+    from sedino_jax.errors import SedinoError
+
+    if args.limit is not None and args.limit < 1:
+        raise SedinoError(f"--limit must be at least 1, got {args.limit}")
+    for path in (args.json, args.markdown):
+        check_writable(path, False)
+    for path in (args.save_predictions, args.panels):
+        check_writable(path, True)
+    methods = list(METHODS) if args.method == "all" else [args.method]
+    cfg = EvalConfig(size=args.size, slide=args.slide, crop=args.crop, stride=args.stride, pamr=args.pamr,
+                     bg_clean=args.bg_clean, background=args.background, activation=args.activation,
+                     templates=args.templates, resize_method=args.resize, threshold=args.threshold,
+                     batch=args.batch)
+    dataset = get_dataset(args.dataset, args.root, size=args.sim_size, count=args.sim_count,
+                          seed=args.sim_seed, suite=args.sim_suite)
+    dinov2, clip, aligner = _loaded(args, methods)
+    results, payloads = [], []
+    for name in methods:
+        sub = lambda d, name=name: d and (os.path.join(d, name) if len(methods) > 1 else d)  # noqa: E731
+        method = build_method(name, scored_classes(dataset, cfg), cfg, dinov2=dinov2, clip=clip,
+                              aligner=aligner)
+        out = evaluate(dataset, method, cfg, limit=args.limit, save_predictions=sub(args.save_predictions),
+                       panels=sub(args.panels), num_panels=args.num_panels)
+        results.append((name, out.metrics))
+        payloads.append(out.metrics.to_json(
+            dataset.name, name, images_per_second=round(out.images_per_second, 3),
+            seconds=round(out.seconds, 3), devices=out.devices,
+            protocol=dict(size=cfg.size, slide=cfg.slide, crop=cfg.window, stride=cfg.step, pamr=cfg.pamr,
+                          bg_clean=cfg.bg_clean, templates=str(cfg.templates), resize=cfg.resize_method,
+                          background=cfg.background if dataset.has_background else None)))
+        print(f"{dataset.name} {name}: mIoU {payloads[-1]['mIoU']} aAcc {payloads[-1]['aAcc']} "
+              f"mAcc {payloads[-1]['mAcc']} ({out.metrics.images} images, {out.images_per_second:.1f} img/s)",
+              file=sys.stderr)
+    table = markdown_table(results, dataset.name)
+    print(table)
+    if args.markdown:
+        with open(args.markdown, "w", encoding="utf-8") as f:
+            f.write(table)
+    if args.json:
+        write_json(args.json, payloads[0] if len(payloads) == 1 else payloads)
+    return 0

@@ -191,10 +191,16 @@ def extract_features(
     bf16: bool = False, cache_dir: str | os.PathLike | None = None, cache_dtype: str = "float16",
     extract_batch: int = 64, text_batch: int = 256, shard_size: int = 4096, workers: int = 8,
     mesh: jax.sharding.Mesh | None = None, progress: bool = True, towers: tuple | None = None,
+    timings: dict | None = None,
 ) -> Features:
     """Features of every image and caption of `data`, from the cache where present (see module doc).
 
-    `towers` = (dinov2_model, clip_model) skips loading them (benchmarks, tests)."""
+    `towers` = (dinov2_model, clip_model) skips loading them (benchmarks, tests). `timings`, a dict, gets
+    perf_counter stamps: "images_start", "first_batch" (its results on the host: compilation included),
+    "images_end", "text_start", "text_end", and "first_batch_images"."""
+    import time
+
+    timings = {} if timings is None else timings
     from tqdm import tqdm
 
     key, fields = cache_key(data, dinov2=dinov2, clip=clip, image_size=image_size, preset=preset, bf16=bf16,
@@ -253,7 +259,10 @@ def extract_features(
                                  cls=np.stack([r[1] for r in rows]), mean=np.stack([r[2] for r in rows]),
                                  ok=np.asarray([r[3] for r in rows], bool))
             bar.update(count)
+            if "first_batch" not in timings:
+                timings["first_batch"], timings["first_batch_images"] = time.perf_counter(), count
 
+        timings["images_start"] = time.perf_counter()
         position = 0
         for item in image_batches(data.load, indices, size=image_size, batch_size=batch, workers=workers):
             images, ok = item["image"], np.asarray(item["ok"], bool)
@@ -268,7 +277,9 @@ def extract_features(
         if pending is not None:
             finish(pending)
         bar.close()
+        timings["images_end"] = time.perf_counter()
     if not text_path.is_file():
+        timings["text_start"] = time.perf_counter()
         batch = -(-text_batch // devices) * devices
         fn = text_feature_fn(clip_model, mesh, out_dtype)
         replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
@@ -283,6 +294,7 @@ def extract_features(
                 ids = np.concatenate([ids, np.repeat(ids[:1], batch - count, axis=0)])
             rows.append(np.asarray(fn(params, jax.device_put(ids, batch_sharding)))[:count])
         _save_atomic(text_path, features=np.concatenate(rows))
+        timings["text_end"] = time.perf_counter()
     _write_json_atomic(index_path, {**index, "complete": True})
     return load_features(directory, data, reused=reused)
 

@@ -22,6 +22,7 @@ import argparse
 import json
 import math
 import time
+import weakref
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -170,25 +171,82 @@ def evaluate_policy(
 
 # ------------------------------------------------------------------------------------------------ host loop
 HostPolicy = Callable[[dict, list], Any]
+_HOST_FNS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # env -> (vreset, vstep), compiled once
+
+
+def _host_fns(env) -> tuple[Callable, Callable]:
+    import jax
+
+    if env not in _HOST_FNS:
+
+        def reset_one(rng, task_id):
+            k_reset, _, _ = jax.random.split(rng, 3)  # the rollout's split: reset, policy init, policy steps
+            return env.reset(k_reset, task_id)
+
+        _HOST_FNS[env] = (jax.jit(jax.vmap(reset_one)), jax.jit(jax.vmap(env.step)))
+    return _HOST_FNS[env]
+
+
+class ModelClient:
+    """A host-side policy made from a `PolicyModel` (a stand-in for a remote VLA client): numpy obs of N
+    worlds and their instructions -> (N, 5) actions, keeping each world's ensemble state between calls.
+    `reset(n)` starts n fresh worlds (`evaluate_host` calls it before each round)."""
+
+    def __init__(self, model: Any):
+        import jax
+
+        self.model = model
+        self.policy = model.policy()
+        self.params = model.rollout_params
+        self._act = jax.jit(jax.vmap(self.policy.act, in_axes=(None, 0, 0, 0, 0)))
+        self._rows: dict[str, np.ndarray] = {}
+        self.state = None
+
+    def reset(self, n: int) -> None:
+        import jax
+
+        keys = jax.random.split(jax.random.PRNGKey(0), n)
+        spec = {"proprio": None, "rgb": None} if self.model.config.encoder != "none" else {"proprio": None}
+        self.state = jax.vmap(lambda k: self.policy.init(k, spec))(keys)
+
+    def __call__(self, obs: dict, instructions: list[str]) -> np.ndarray:
+        import jax
+        import jax.numpy as jnp
+
+        missing = [t for t in dict.fromkeys(instructions) if t not in self._rows]
+        if missing:
+            self._rows.update(zip(missing, self.model.instruction_table(missing), strict=True))
+        rows = jnp.asarray(np.stack([self._rows[t] for t in instructions]))
+        n = rows.shape[0]
+        if self.state is None:
+            self.reset(n)
+        keys = jax.random.split(jax.random.PRNGKey(1), n)
+        obs = {k: jnp.asarray(v) for k, v in obs.items() if k in ("proprio", "rgb")}
+        actions, self.state = self._act(self.params, self.state, obs, rows, keys)
+        return np.asarray(actions)
 
 
 def evaluate_host(
     policy_fn: HostPolicy,
     suite: str = "spatial",
     *,
+    env: Any = None,
     episodes: int = 10,
+    episode_ids: Sequence[int] | None = None,
     num_envs: int = 64,
     seed: int = DEFAULT_SEED,
     max_steps: int | None = None,
     env_kwargs: dict | None = None,
-    reset_fn: Callable[[int], None] | None = None,
     progress: bool = True,
     name: str = "host",
 ) -> dict:
     """The same evaluation with a host-side policy: `policy_fn(obs, instructions) -> actions (N, 5)`, where
-    obs holds numpy arrays (N, ...) ("proprio", and "rgb" with a camera in `env_kwargs`) and instructions
-    the N worlds' instruction strings. `reset_fn(n)` (optional) is called before each round of n worlds.
-    Episodes, seeds, step budgets and metrics are those of `evaluate_policy`."""
+    obs holds numpy arrays (N, ...) ("proprio", and "rgb"/"depth"/"segmentation" with a camera in
+    `env_kwargs`) and instructions the N worlds' instruction strings; `policy_fn.reset(n)`, if it exists, is
+    called before each round of n worlds. Episodes, seeds, step budgets and metrics are those of
+    `evaluate_policy` (episode e: task e % num_tasks, PRNGKey(seed + e)). `env` replaces the suite's env (its
+    compiled reset/step are reused across calls); `episode_ids` picks the episodes e to run instead of
+    0 .. episodes * num_tasks - 1."""
     import jax
     import jax.numpy as jnp
     from tqdm import tqdm
@@ -200,46 +258,47 @@ def evaluate_host(
         raise SedinoError(f"--episodes must be >= 1 (episodes per task), got {episodes}")
     records, paths = [], {}
     steps, seconds = 0, 0.0
-    for s in suites_of(suite):
-        env = TabletopEnv(EnvConfig(suite=s, **(env_kwargs or {})))
-        total = episodes * env.num_tasks
-        num_envs_s, total = rollout.check_counts(num_envs, total, seed)
-        worlds, rounds, note = rollout.plan_rounds(num_envs_s, total, jax.default_backend())
+    envs = (
+        [env]
+        if env is not None
+        else [TabletopEnv(EnvConfig(suite=s, **(env_kwargs or {}))) for s in suites_of(suite)]
+    )
+    for env_s in envs:
+        s = env_s.config.suite
+        ids = np.arange(episodes * env_s.num_tasks) if episode_ids is None else np.asarray(episode_ids)
+        worlds, _ = rollout.check_counts(num_envs, len(ids), seed + int(ids.max()) - len(ids) + 1)
+        worlds, rounds, note = rollout.plan_rounds(worlds, len(ids), jax.default_backend())
         if note:
             print(note)
-        limits_np = np.asarray(env.tables.max_steps)
+        limits = np.asarray(env_s.tables.max_steps)
         if max_steps is not None:
-            limits_np = np.minimum(limits_np, max_steps)
-        num_steps = int(limits_np.max())
-
-        def reset_one(rng, task_id, env=env):
-            k_reset, _, _ = jax.random.split(rng, 3)  # the rollout's split: reset, policy init, policy steps
-            return env.reset(k_reset, task_id)
-
-        vreset = jax.jit(jax.vmap(reset_one))
-        vstep = jax.jit(jax.vmap(env.step))
+            limits = np.minimum(limits, max_steps)
+        num_steps = int(limits.max())
+        vreset, vstep = _host_fns(env_s)
         parts: dict[str, list] = {k: [] for k in ("task_id", "seed", "success", "length", "tcp")}
         for r in tqdm(range(rounds), desc=f"{s}/{name} (host)", unit="round", disable=not progress):
-            ep = np.arange(r * worlds, (r + 1) * worlds)
-            task_ids = (ep % env.num_tasks).astype(np.int32)
-            rngs = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seed + ep, jnp.int32))
-            states = vreset(rngs, jnp.asarray(task_ids))
-            instructions = [env.instructions[t] for t in task_ids]
-            if reset_fn is not None:
-                reset_fn(worlds)
-            limit = limits_np[task_ids]
-            finished = np.zeros(worlds, bool)
-            success = np.zeros(worlds, bool)
+            ep = ids[r * worlds : (r + 1) * worlds]
+            n = len(ep)
+            ep = np.concatenate([ep, np.repeat(ep[-1:], worlds - n)])  # the last round: pad with copies
+            task_ids = (ep % env_s.num_tasks).astype(np.int32)
+            states = vreset(
+                jax.vmap(jax.random.PRNGKey)(jnp.asarray(seed + ep, jnp.int32)), jnp.asarray(task_ids)
+            )
+            instructions = [env_s.instructions[t] for t in task_ids]
+            if hasattr(policy_fn, "reset"):
+                policy_fn.reset(worlds)
+            limit = limits[task_ids]
+            finished, success = np.zeros(worlds, bool), np.zeros(worlds, bool)
             length = np.zeros(worlds, np.int32)
             tcp = [np.asarray(states.obs["proprio"][:, :3])]
             t0 = time.perf_counter()
             for t in range(num_steps):
                 obs = {k: np.asarray(v) for k, v in states.obs.items()}
                 actions = np.asarray(policy_fn(obs, instructions), np.float32)
-                if actions.shape != (worlds, env.action_size):
+                if actions.shape != (worlds, env_s.action_size):
                     raise SedinoError(
                         f"the host policy returned actions of shape {actions.shape}; expected "
-                        f"({worlds}, {env.action_size})"
+                        f"({worlds}, {env_s.action_size})"
                     )
                 states = vstep(states, jnp.asarray(actions))
                 ok = np.asarray(states.info["success"])
@@ -249,12 +308,11 @@ def evaluate_host(
                 tcp.append(np.asarray(states.obs["proprio"][:, :3]))
             seconds += time.perf_counter() - t0
             steps += worlds * num_steps
-            keep = ep < total
-            parts["task_id"].append(task_ids[keep])
-            parts["seed"].append((seed + ep)[keep])
-            parts["success"].append(success[keep])
-            parts["length"].append(length[keep])
-            parts["tcp"].append(np.stack(tcp, 1)[keep])  # (n, T + 1, 3)
+            parts["task_id"].append(task_ids[:n])
+            parts["seed"].append((seed + ep)[:n])
+            parts["success"].append(success[:n])
+            parts["length"].append(length[:n])
+            parts["tcp"].append(np.stack(tcp, 1)[:n])  # (n, T + 1, 3)
         cat = {k: np.concatenate(v) for k, v in parts.items()}
         records += metrics.episode_records(
             s,
@@ -263,8 +321,8 @@ def evaluate_host(
             cat["success"],
             cat["length"],
             cat["tcp"],
-            env.instructions,
-            env.config.ctrl_dt,
+            env_s.instructions,
+            env_s.config.ctrl_dt,
         )
         paths[s] = mean_paths(cat["task_id"], cat["tcp"], cat["length"])
     return _finish(

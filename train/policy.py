@@ -105,10 +105,17 @@ def extract_features(
 
 
 def train_policy(
-    config: PolicyTrainConfig, *, resume: bool = False, towers: Any = None, progress: bool = True
+    config: PolicyTrainConfig,
+    *,
+    resume: bool = False,
+    towers: Any = None,
+    progress: bool = True,
+    stop_after: int | None = None,
 ) -> dict:
     """Train (or resume) and write OUT/policy; returns the run's report (see `sedino train policy --json`).
-    `towers`: ready `policies.features.Towers` (else loaded from config.dinov2/clip/aligner)."""
+    `towers`: ready `policies.features.Towers` (else loaded from config.dinov2/clip/aligner). `stop_after`
+    ends the run after that many steps in all (checkpointed; the schedule is still that of config.steps), as
+    an interrupted run would, for a later `resume`."""
     import jax
     import jax.numpy as jnp
     import optax
@@ -251,8 +258,11 @@ def train_policy(
         initial=start,
         total=config.steps,
     )
+    end = config.steps if stop_after is None else min(config.steps, max(start, int(stop_after)))
     with log_path.open("a") as log:
         for s in bar:
+            if s >= end:
+                break
             rows = ds.batch_indices(s, config.batch_size, config.seed)
             batch = {
                 "tokens": tokens[rows].astype(np.float32),
@@ -265,11 +275,11 @@ def train_policy(
             loss = float(loss)
             losses.append(loss)
             log.write(json.dumps({"step": s, "loss": loss}) + "\n")
-            if (s + 1) % config.save_every == 0 or s + 1 == config.steps:
+            if (s + 1) % config.save_every == 0 or s + 1 == end:
                 manager.save(
                     s + 1,
                     args=ocp.args.StandardSave({"params": params, "opt_state": opt_state}),
-                    force=s + 1 == config.steps,
+                    force=s + 1 == end,
                 )
             if s % 10 == 0:
                 bar.set_postfix(loss=f"{loss:.4f}")
@@ -281,13 +291,13 @@ def train_policy(
     all_losses = [r["loss"] for r in map(json.loads, log_path.read_text().splitlines())]
     return {
         "encoder": config.encoder,
-        "steps": config.steps,
+        "steps": end,
         "start_step": start,
         "losses": losses,
         "final_loss": all_losses[-1] if all_losses else None,
         "first_loss": all_losses[0] if all_losses else None,
         "seconds": seconds,
-        "steps_per_second": (config.steps - start) / seconds if seconds else 0.0,
+        "steps_per_second": (end - start) / seconds if seconds else 0.0,
         "demo_steps": len(ds),
         "episodes": len(ds.episodes),
         "instructions": len(ds.instructions),

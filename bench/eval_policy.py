@@ -1,0 +1,230 @@
+"""Closed-loop policy evaluation throughput: env steps/s of a SeDINO-B/14 policy at 224x224 in N parallel
+worlds (render + on-device preprocessing + encoder + policy head + physics in one jitted scan), each part
+timed alone, and the projected wall time of a full LIBERO-sized evaluation.
+
+    PYTHONUNBUFFERED=1 PYTHONPATH=. python3 bench/eval_policy.py --json /tmp/eval_policy.json   # GPU
+    PYTHONPATH=. python3 bench/eval_policy.py --smoke                                           # CPU check
+
+Random weights (timing does not depend on them): DINOv2-B/14 with 4 registers, CLIP B/16, a 512->768 φ, the
+policy head; towers in bf16 (--dtype float32 for fp32). Parts, each at the same N worlds:
+  full      `rollout.evaluate` with the policy, env camera agentview at --size (`sedino eval policy`)
+  physics   the same rollout with random actions and no camera (MJX step + IK + success check)
+  render    jit(vmap(render)) of the agentview camera at --size alone, from reset states
+  encoder   preprocessing + SeDINO ṽ + pooling + head on N frames alone (`PolicyModel.apply`)
+Projection: 4 suites x 10 tasks x 50 episodes with LIBERO's episode limits (spatial 220, object 280, goal 300,
+long 520 steps); every world runs its suite's limit (the scan does), in rounds of N worlds;
+projected seconds = sum over suites of rounds x limit x N / (full env steps/s), plus the compile measured
+here once per suite.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+import numpy as np
+
+LIBERO_LIMITS = {"spatial": 220, "object": 280, "goal": 300, "long": 520}
+TASKS, EPISODES = 10, 50
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--smoke", action="store_true", help="tiny towers, 2 worlds, 3 steps, 28x28 (CPU)")
+    parser.add_argument("--num-envs", type=int, default=500, help="worlds per round (default 500: a suite)")
+    parser.add_argument("--steps", type=int, default=40, help="steps of each timed episode")
+    parser.add_argument("--size", type=int, default=224, help="rendered and encoder image side")
+    parser.add_argument("--dtype", choices=("bfloat16", "float32"), default="bfloat16")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--json", help="write the results here")
+    args = parser.parse_args(argv)
+
+    import jax
+    import jax.numpy as jnp
+
+    from sedino_jax.encoder.aligner import Aligner
+    from sedino_jax.policies.features import Towers
+    from sedino_jax.policies.model import PolicyConfig, PolicyModel, init_head_params
+    from sedino_jax.sim import render, rollout
+    from sedino_jax.sim.env import EnvConfig, TabletopEnv
+    from sedino_jax.towers.clip import ClipConfig, ClipModel, ClipTextConfig, ClipVisionConfig, init_params
+    from sedino_jax.towers.dinov2 import Dinov2Config, Dinov2Model
+
+    t_start = time.time()
+    stamp = lambda: f"[{time.time() - t_start:6.0f} s]"  # noqa: E731
+    device = jax.devices()[0]
+    dtype = jnp.bfloat16 if args.dtype == "bfloat16" else jnp.float32
+    if args.smoke:
+        dino_config = Dinov2Config(
+            hidden_size=32,
+            num_layers=2,
+            num_heads=4,
+            mlp_dim=64,
+            num_register_tokens=4,
+            pos_grid=4,
+            origin="hf-registers",
+            interpolate_antialias=True,
+        )
+        clip_config = ClipConfig(
+            text=ClipTextConfig(width=32, mlp_dim=64, depth=1, num_heads=2),
+            vision=ClipVisionConfig(image_size=32, patch_size=16, width=32, mlp_dim=64, depth=1, num_heads=2),
+            projection_dim=16,
+        )
+        args.num_envs, args.steps, args.size, args.repeats = 2, 3, 28, 1
+        name = "tiny SeDINO (smoke)"
+    else:
+        dino_config = Dinov2Config.from_variant("B/14", registers=4)
+        clip_config = ClipConfig.from_variant("B/16")
+        name = "SeDINO-B/14 (DINOv2-B/14-reg + CLIP B/16)"
+    n, size = args.num_envs, args.size
+    print(
+        f"device: {device.device_kind} ({device.platform}); {name} at {size}x{size}, {n} worlds, "
+        f"{args.steps} steps, {args.dtype}"
+    )
+
+    dinov2 = Dinov2Model.random(dino_config, seed=0, dtype=dtype)
+    clip = ClipModel(config=clip_config, params=init_params(clip_config, 1), dtype=dtype)
+    aligner = Aligner.random(clip_config.projection_dim, dino_config.hidden_size, seed=2)
+    towers = Towers("sedino", clip=clip, dinov2=dinov2, aligner=aligner, tower_size=size, grid=4)
+    config = PolicyConfig(
+        encoder="sedino", image_size=size, tower_size=size, grid=4, dim=towers.dim, text_dim=towers.text_dim
+    )
+    model = PolicyModel(config, init_head_params(config, 0), towers)
+    results: dict = {
+        "device": device.device_kind,
+        "platform": device.platform,
+        "encoder": name,
+        "size": size,
+        "num_envs": n,
+        "steps": args.steps,
+        "dtype": args.dtype,
+        "smoke": args.smoke,
+    }
+
+    def timed_rollout(env, policy, params, features) -> tuple[float, float]:
+        """(env steps/s median over repeats, compile s) of rollout.evaluate on one round of n worlds."""
+        t0 = time.perf_counter()
+        first = rollout.evaluate(
+            env,
+            policy,
+            params,
+            instruction_features=features,
+            num_envs=n,
+            episodes=n,
+            max_steps=args.steps,
+            progress=False,
+        )
+        total = time.perf_counter() - t0
+        sps = [first.steps_per_second]
+        for _ in range(args.repeats - 1):
+            sps.append(
+                rollout.evaluate(
+                    env,
+                    policy,
+                    params,
+                    instruction_features=features,
+                    num_envs=n,
+                    episodes=n,
+                    max_steps=args.steps,
+                    progress=False,
+                ).steps_per_second
+            )
+        run_s = n * args.steps / first.steps_per_second
+        return float(np.median(sps)), total - run_s
+
+    # full: everything in one scan
+    env = TabletopEnv(EnvConfig(suite="spatial", camera="agentview", image_size=(size, size)))
+    table = model.instruction_table(env.instructions)
+    full_sps, compile_s = timed_rollout(env, model.policy(), model.rollout_params, table)
+    print(f"{stamp()} full: {full_sps:,.0f} env steps/s (compile + first run overhead {compile_s:.1f} s)")
+
+    # physics alone: random actions, no camera
+    phys_env = TabletopEnv(EnvConfig(suite="spatial"))
+    phys_sps, _ = timed_rollout(phys_env, "random", None, None)
+    print(f"{stamp()} physics alone: {phys_sps:,.0f} env steps/s")
+
+    # renderer alone
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n), jnp.arange(n) % 10)
+    cam = env.mj_model.camera("agentview").id
+    draw = jax.jit(
+        jax.vmap(lambda d, c: render.render(env, d, cam, (size, size), c, env.config.ray_caster)["rgb"])
+    )
+    frames = jax.block_until_ready(draw(states.data, states.info["geom_rgb"]))
+    render_s = _median(
+        lambda: jax.block_until_ready(draw(states.data, states.info["geom_rgb"])), args.repeats
+    )
+    print(f"{stamp()} render alone: {n / render_s:,.0f} frames/s")
+
+    # encoder + head alone
+    rows = jnp.asarray(table[np.arange(n) % 10])
+    proprio = states.obs["proprio"]
+    apply = jax.jit(model.apply)
+    params = model.rollout_params
+    jax.block_until_ready(apply(params, frames, proprio, rows))
+    enc_s = _median(lambda: jax.block_until_ready(apply(params, frames, proprio, rows)), args.repeats)
+    print(f"{stamp()} encoder + head alone: {n / enc_s:,.0f} frames/s")
+
+    step_full = n / full_sps
+    step_phys = n / phys_sps
+    results["steps_per_second"] = full_sps
+    results["breakdown"] = {
+        "ms_per_step": {
+            "full": 1e3 * step_full,
+            "physics": 1e3 * step_phys,
+            "render": 1e3 * render_s,
+            "encoder_and_head": 1e3 * enc_s,
+        },
+        "steps_per_second_alone": {
+            "physics": phys_sps,
+            "render": n / render_s,
+            "encoder_and_head": n / enc_s,
+        },
+        "share_of_parts": {
+            k: v / (step_phys + render_s + enc_s)
+            for k, v in (("physics", step_phys), ("render", render_s), ("encoder_and_head", enc_s))
+        },
+    }
+    bound = max(results["breakdown"]["share_of_parts"], key=results["breakdown"]["share_of_parts"].get)
+    results["bound_by"] = bound
+    rounds = math.ceil(TASKS * EPISODES / n)
+    suite_s = {s: rounds * limit * n / full_sps for s, limit in LIBERO_LIMITS.items()}
+    results["projection"] = {
+        "suites": 4,
+        "tasks_per_suite": TASKS,
+        "episodes_per_task": EPISODES,
+        "episode_limits": LIBERO_LIMITS,
+        "worlds_per_round": n,
+        "rounds_per_suite": rounds,
+        "env_steps": int(sum(rounds * n * limit for limit in LIBERO_LIMITS.values())),
+        "seconds_per_suite": suite_s,
+        "run_seconds": sum(suite_s.values()),
+        "compile_seconds_each": compile_s,
+        "total_seconds": sum(suite_s.values()) + 4 * compile_s,
+    }
+    p = results["projection"]
+    print(
+        f"{stamp()} projected full evaluation ({p['env_steps']:,} env steps): "
+        f"{p['run_seconds'] / 60:.1f} min "
+        f"running + {4 * compile_s / 60:.1f} min compiling = {p['total_seconds'] / 60:.1f} min; "
+        f"bound by {bound} ({100 * results['breakdown']['share_of_parts'][bound]:.0f}% of the parts' time)"
+    )
+    print(json.dumps(results, indent=2))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+    return 0
+
+
+def _median(fn, repeats: int) -> float:
+    samples = []
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        fn()
+        samples.append(time.perf_counter() - t0)
+    return float(np.median(samples))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -19,6 +19,7 @@ SUBCOMMAND_MODULES = [
     "sedino_jax.encoder.cli",  # tags, encode, segment
     "sedino_jax.demo",  # demo
     "eval.cli",  # eval seg
+    "sedino_jax.policies.cli",  # collect
     "train.cli",  # train aligner
 ]
 

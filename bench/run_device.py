@@ -8,12 +8,13 @@ the next. Its output goes to OUT/<stage>.log, the script's own JSON (when it wri
 OUT/<stage>.json, and OUT/run.json collects, per stage, the command, exit code, seconds and that JSON, with
 the card and the library versions, which is what a row of bench/RESULTS.md needs.
 
-The GPU machine has no MuJoCo and no network. Stages that simulate install the cp312 wheels carried in
-`wheels/` first (fetch them once where pip works):
+The GPU machine has no MuJoCo, no grain and no network. Stages that need them install the cp312 wheels
+carried in `wheels/` first (fetch them once where pip works):
 
     pip download --only-binary=:all: --python-version 3.12 --platform manylinux_2_28_x86_64 \
       --no-deps -d wheels mujoco==4.0.1 mujoco-core==4.0.1 mujoco-studio==4.0.1 \
-      mujoco-studio-wasm==4.0.1 mujoco-mjx==3.17.0 glfw pyopengl trimesh 'websockets>=13'
+      mujoco-studio-wasm==4.0.1 mujoco-mjx==3.17.0 glfw pyopengl trimesh 'websockets>=13' \
+      grain array-record cloudpickle portpicker etils absl-py tensorboardX
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import threading
 import time
 from pathlib import Path
 
-SITE = "/tmp/site"  # where the carried MuJoCo wheels are installed
+SITE = "/tmp/site"  # where the carried wheels are installed
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,7 +37,7 @@ class Stage:
     script: str
     args: tuple[str, ...] = ()
     limit_s: int = 120
-    needs_mujoco: bool = False
+    needs_wheels: bool = False
     writes_json: bool = True  # the script takes --json PATH
 
 
@@ -54,11 +55,11 @@ STAGES = {
         "bench/env.py",
         ("--worlds", "1024,4096", "--variants", "64x64 RGB,state only", "--steps", "10", "--repeats", "3"),
         200,
-        needs_mujoco=True,
+        needs_wheels=True,
     ),
-    "train_aligner": Stage("bench/train_aligner.py", (), 200),
+    "train_aligner": Stage("bench/train_aligner.py", (), 200, needs_wheels=True),
     "eval_seg": Stage("bench/eval_seg.py", (), 200),
-    "eval_policy": Stage("bench/eval_policy.py", (), 300, needs_mujoco=True),
+    "eval_policy": Stage("bench/eval_policy.py", (), 300, needs_wheels=True),
 }
 
 
@@ -91,10 +92,10 @@ def _device_info() -> dict:
     return info
 
 
-def _install_mujoco() -> str:
+def _install_wheels() -> str:
     wheels = sorted(Path("wheels").glob("*.whl"))
     if not wheels:
-        return "no wheels/ carried: stages that need MuJoCo will fail"
+        return "no wheels/ carried: stages that need MuJoCo or grain will fail"
     done = subprocess.run(
         [
             sys.executable,
@@ -115,13 +116,13 @@ def _install_mujoco() -> str:
     return (done.stdout + done.stderr)[-500:] or "installed"
 
 
-def run_stage(name: str, stage: Stage, out: Path, extra: list[str], mujoco_ready: bool) -> dict:
+def run_stage(name: str, stage: Stage, out: Path, extra: list[str], wheels_ready: bool) -> dict:
     json_path = out / f"{name}.json"
     command = [sys.executable, stage.script, *stage.args, *extra]
     if stage.writes_json:
         command += ["--json", str(json_path)]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    env["PYTHONPATH"] = os.pathsep.join(["."] + ([SITE] if stage.needs_mujoco and mujoco_ready else []))
+    env["PYTHONPATH"] = os.pathsep.join(["."] + ([SITE] if stage.needs_wheels and wheels_ready else []))
     print(f"== {time.strftime('%H:%M:%S')} {name}: {' '.join(command)}", flush=True)
     start = time.perf_counter()
     with open(out / f"{name}.log", "w") as log:
@@ -182,15 +183,15 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     report = {"device": _device_info(), "stages": {}}
     print(json.dumps(report["device"]), flush=True)
-    mujoco_ready = False
-    if any(STAGES[n].needs_mujoco for n in names):
-        print(_install_mujoco(), flush=True)
-        mujoco_ready = True
+    wheels_ready = False
+    if any(STAGES[n].needs_wheels for n in names):
+        print(_install_wheels(), flush=True)
+        wheels_ready = True
     for name in names:
         stage = STAGES[name]
         if name in limits:
             stage = dataclasses.replace(stage, limit_s=int(limits[name]))
-        report["stages"][name] = run_stage(name, stage, out, extras.get(name, []), mujoco_ready)
+        report["stages"][name] = run_stage(name, stage, out, extras.get(name, []), wheels_ready)
         (out / "run.json").write_text(json.dumps(report, indent=2) + "\n")  # after every stage: nothing lost
     print(f"== done; results in {out / 'run.json'}")
     return 0

@@ -13,6 +13,7 @@ import importlib
 
 EVAL_SUBCOMMANDS: list[tuple[str, str]] = [
     ("seg", "eval.seg_cli"),  # open-vocabulary segmentation mIoU
+    ("policy", "eval.policy"),  # closed-loop policy success and smoothness
 ]
 
 

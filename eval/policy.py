@@ -492,7 +492,8 @@ def write_outputs(
 
 
 # ------------------------------------------------------------------------------------------------ CLI
-def register_eval(evaluators: argparse._SubParsersAction) -> None:
+def add_parser(evaluators: argparse._SubParsersAction) -> None:
+    """Adds `sedino eval policy` (registered in eval/cli.py)."""
     p = evaluators.add_parser(
         "policy",
         help="closed-loop success, episode length and smoothness of a policy in parallel worlds",

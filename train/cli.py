@@ -13,7 +13,7 @@ import json
 from pathlib import Path
 
 # modules exposing `register_train(train_subparsers)`, in the order `sedino train --help` lists them
-TRAIN_MODULES = ["train.cli"]
+TRAIN_MODULES = ["train.cli", "train.policy"]
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

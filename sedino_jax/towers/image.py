@@ -233,10 +233,10 @@ def _apply_fixed_point(x: jax.Array, matrix: np.ndarray, axis: str) -> jax.Array
 
     PIL sums pixel * coefficient in int32 (coefficients in units of 2**-22), adds 2**21 and shifts: the
     coefficients are cut into pieces of `bits` bits so that every product and partial sum of the float32
-    matmuls is an integer below 2**24 (exact), then recombined in int32.
+    matmuls is an integer of at most 2**24 (exact), then recombined in int32.
     """
     taps = int((matrix != 0).sum(axis=1).max())
-    bits = min(8, int(math.floor(math.log2((1 << 24) / (255 * max(taps, 1))))))
+    bits = int(math.floor(math.log2((1 << 24) / (255 * max(taps, 1)))))  # 2 pieces up to 16 taps
     if bits < 1:
         raise ImageError(f"a downscale with {taps} taps per pixel is too large for the exact uint8 path")
     pieces, shift, rest = [], 0, matrix.astype(np.int64)
@@ -343,9 +343,11 @@ def normalize(images: Any, mean: Sequence[float] = IMAGENET_MEAN, std: Sequence[
               ) -> Any:
     """uint8 images -> /255, or float images in [0, 1] as they are -> (x - mean) / std in float32.
 
-    The one normaliser: numpy in -> numpy out (the host path, equal to transformers' rescale + normalise:
-    x / 255 in float32 is what its float64 `x * (1/255)` rounds to for every uint8 value); jax arrays and
-    tracers -> jnp. Channels last; `mean`/`std` have one value per channel.
+    The one normaliser: numpy in -> numpy out (the host path), jax arrays and tracers -> jnp. Channels last;
+    `mean`/`std` have one value per channel (or one for all). uint8 values are looked up in a (256, C)
+    table computed in numpy, so host and device give transformers' rescale + normalise bit for bit
+    (float32 x / 255 is what its float64 `x * (1/255)` rounds to for every uint8 value; XLA's division
+    is not correctly rounded, a gather is exact).
     """
     xp = np if isinstance(images, np.ndarray) else jnp
     shape = getattr(images, "shape", None)
@@ -358,12 +360,13 @@ def normalize(images: Any, mean: Sequence[float] = IMAGENET_MEAN, std: Sequence[
     if not (std32 > 0).all():
         raise ImageError(f"std must be positive, got {tuple(std)}")
     if xp.dtype(images.dtype) == xp.uint8:
-        scaled = images.astype(xp.float32) / xp.float32(255.0)
-    elif xp.issubdtype(images.dtype, xp.floating):
-        scaled = images.astype(xp.float32)
-    else:
+        channels = shape[-1]
+        levels = np.arange(256, dtype=np.float32)[:, None] / np.float32(255.0)  # (256, 1)
+        table = (levels - np.broadcast_to(mean32, (channels,))) / np.broadcast_to(std32, (channels,))
+        return xp.asarray(table)[images, xp.arange(channels)]  # (..., C) float32
+    if not xp.issubdtype(images.dtype, xp.floating):
         raise ImageError(f"normalize takes uint8 (0..255) or float (0..1) images, got dtype {images.dtype}")
-    return (scaled - mean32) / std32
+    return (images.astype(xp.float32) - mean32) / std32
 
 
 def preprocess(

@@ -237,10 +237,13 @@ def region_crop(rgb: np.ndarray, mask: np.ndarray, margin: float = 0.25) -> np.n
     return rgb[top:bottom, left:right]
 
 
-def sim_source(suite: str, *, worlds: int, size: int, min_pixels: int, seed: int) -> CaptionSet:
+def sim_source(suite: str, *, worlds: int, size: int, min_pixels: int, seed: int,
+               renders: tuple | None = None) -> CaptionSet:
+    """Region crops of the objects covering at least `min_pixels` pixels; `renders` = `sim_captions`'s
+    output, when already rendered."""
     from sedino_jax.sim import scene
 
-    rgb, seg, names = sim_captions(suite, worlds, size, seed)
+    rgb, seg, names = renders if renders is not None else sim_captions(suite, worlds, size, seed)
     crops, image_names, captions = [], [], []
     for w in range(worlds):
         for obj, caption in names[w].items():

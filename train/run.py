@@ -251,6 +251,11 @@ def train_aligner(config: AlignerTrainConfig, *, resume: bool = False, progress:
     window: list[float] = []
     last_line: dict[str, Any] = {}
     last_val: dict[str, Any] = {}
+    if step and metrics_path.is_file():  # resumed: the report covers the lines already written
+        for row in map(json.loads, metrics_path.read_text().splitlines()):
+            last_line = {**last_line, **row}
+            if "val_loss" in row:
+                last_val = {k: v for k, v in row.items() if k.startswith(("val", "recall"))}
     kill_at = int(os.environ.get(_KILL_AFTER_SAVE_ENV, "-1"))
     bar = tqdm(total=total, initial=step, unit="step", desc="train φ", disable=not progress,
                dynamic_ncols=True)

@@ -343,24 +343,42 @@ def test_coco_source_layouts_and_jsonl(tmp_path):
     assert data.num_images == 1 and data.captions == ["a cat", "a red cat"]
 
 
-@pytest.mark.slow
-def test_sim_source_captions_objects_from_the_segmentation():
+@pytest.mark.slow  # compiling the env's reset and renderer takes a minute or more on a 2-core CPU
+def test_sim_source_captions_objects_from_the_segmentation(monkeypatch):
     from sedino_jax.sim import scene
+    from sedino_jax.sim.tasks import suite_tasks
     from train.config import AlignerTrainConfig
-    from train.data import parse_source, sim_captions
+    from train.data import parse_source, region_crop, sim_captions
 
+    renders = sim_captions("goal", 2, 64, 0)  # rendered once, shared with parse_source below
+    rgb, seg, names = renders
+    assert rgb.shape == (2, 64, 64, 3) and seg.shape == (2, 64, 64)
+    calls = []
+    monkeypatch.setattr("train.data.sim_captions", lambda *a: calls.append(a) or renders)
     config = AlignerTrainConfig(sim_worlds=2, sim_image_size=64, sim_min_pixels=20, seed=0)
     data = parse_source("sim:goal", config)
-    rgb, seg, names = sim_captions("goal", 2, 64, 0)
-    assert data.num_images >= 4 and len(data.captions) == data.num_images
-    assert "a black bowl" in data.captions and "a wooden cabinet with a drawer" in data.captions
-    for name, caption in zip(data.image_names, data.captions, strict=True):
+    assert calls == [("goal", 2, 64, 0)]
+    tasks = suite_tasks("goal")
+    movable = {f"a {tasks[0].colours[s]} {scene.MOVABLE[s][0]}" for s in scene.MOVABLE}
+    assert movable & set(data.captions) and "a wooden cabinet with a drawer" in data.captions
+    for k, (name, caption) in enumerate(zip(data.image_names, data.captions, strict=True)):
         world, obj = int(name.split(":")[2].removeprefix("world")), name.split(":")[3]
         assert names[world][obj] == caption
         mask = seg[world] == scene.OBJECT_NAMES.index(obj)
-        assert mask.sum() >= 20
-    crop = data.load(0)
-    assert crop.ndim == 3 and crop.shape[2] == 3 and crop.shape[0] <= 64
+        assert mask.sum() >= 20  # in view, by the renderer's own segmentation
+        np.testing.assert_array_equal(data.load(k), region_crop(rgb[world], mask))
+
+
+def test_region_crop_is_the_widened_square_box():
+    from train.data import region_crop
+
+    rgb = np.arange(64 * 64 * 3).reshape(64, 64, 3)
+    mask = np.zeros((64, 64), bool)
+    mask[10:20, 20:30] = True  # a 10 × 10 box centred at (15, 25): half side 10 × 0.75 = 7.5
+    np.testing.assert_array_equal(region_crop(rgb, mask), rgb[7:23, 17:33])
+    mask[:] = False
+    mask[0:4, 60:64] = True  # at the corner: clipped to the image
+    np.testing.assert_array_equal(region_crop(rgb, mask), rgb[0:5, 59:64])
 
 
 # --------------------------------------------------------------------------------------- config, CLI

@@ -141,7 +141,7 @@ def test_bfloat16_is_close(small_hf):
     model = load_clip(directory, dtype=jnp.bfloat16)
     features = model.encode_text(TEXTS[:3])
     assert features.dtype == jnp.float32
-    assert _rel(features, _hf_text(hf, model.tokenize(TEXTS[:3]))[0]) < 3e-2
+    assert _rel(features, _hf_text(hf, model.tokenize(TEXTS[:3]))[0]) < 1.5e-2  # measured 7.5e-3 (CPU)
 
 
 def test_verify_prints_errors(small_hf, tmp_path, capsys):

@@ -25,7 +25,10 @@ from weights_conversion.dinov2_reference import FacebookDinoVisionTransformer
 from weights_conversion.state_dict import read_state_dict
 
 TOL_FP32 = 1e-5
-TOL_BF16 = 2e-2
+# bf16 bounds at about twice the error measured on the CPU (ViT-B width, 2 blocks, 2 photos): max relative
+# error 6.8e-3 (attention logits; CLS 3.1e-3) with bf16 matmuls, 8.3e-3 with the bf16 residual stream too
+TOL_BF16 = 1.4e-2
+TOL_BF16_RESIDUAL = 1.7e-2
 
 
 def perturb_(module: torch.nn.Module, seed: int) -> None:
@@ -196,7 +199,8 @@ def test_hf_checkpoint_parity(case, photos, tmp_path_factory):
 
 def test_vit_b_width_parity_bf16_and_hidden_states(photos, tmp_path_factory, tmp_path):
     """A ViT-B/14-width model (768 wide, 12 heads, 2 blocks, registers): float32 at 224 and 448 through a
-    converted checkpoint, bfloat16 compute within 2e-2, hidden states of chosen layers."""
+    converted checkpoint, bfloat16 compute within about twice its measured error, hidden states of chosen
+    layers."""
     directory, reference = save_hf(
         tmp_path_factory,
         "vitb",
@@ -233,14 +237,16 @@ def test_vit_b_width_parity_bf16_and_hidden_states(photos, tmp_path_factory, tmp
     split = load_dinov2(out_dir, split_qkv=True)
     assert_parity(split, expected, images_224, TOL_FP32, "ViT-B width, split q/k/v, folded biases")
     fast = load_dinov2(out_dir, dtype=jnp.bfloat16, split_qkv=True, residual_dtype=jnp.bfloat16)
-    assert_parity(fast, expected, images_224, TOL_BF16, "ViT-B width, bf16 residual, split q/k/v")
+    assert_parity(fast, expected, images_224, TOL_BF16_RESIDUAL, "ViT-B width, bf16 residual, split q/k/v")
     # the opt-in Pallas kernels (bias + residual + LayerNorm; fc1 + GELU), here through Pallas' interpreter
     fused = load_dinov2(out_dir, mlp_impl="pallas", norm_impl="pallas")
     assert_parity(fused, expected, images_224, TOL_FP32, "ViT-B width, Pallas kernels")
     fused = load_dinov2(
         out_dir, dtype=jnp.bfloat16, split_qkv=True, residual_dtype=jnp.bfloat16, norm_impl="pallas"
     )
-    assert_parity(fused, expected, images_224, TOL_BF16, "ViT-B width, bf16 residual, Pallas LayerNorm")
+    assert_parity(
+        fused, expected, images_224, TOL_BF16_RESIDUAL, "ViT-B width, bf16 residual, Pallas LayerNorm"
+    )
     scanned = load_dinov2(out_dir, scan_layers=True)
     assert_parity(scanned, expected, images_224, TOL_FP32, "ViT-B width, scan over blocks")
     with jax.default_matmul_precision("highest"):

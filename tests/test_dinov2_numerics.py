@@ -134,7 +134,6 @@ def test_variants_and_config_round_trip():
         Dinov2Config.from_variant("H/14")
     with pytest.raises(SedinoError, match="unknown DINOv2 config fields"):
         Dinov2Config.from_dict({**b.to_dict(), "bogus": 1})
-    assert jnp.dtype(jnp.bfloat16)  # the package imports without a GPU
 
 
 def test_variant_names_are_decoded_once_for_both_towers():

@@ -254,24 +254,30 @@ def build_method(name: str, synonyms: list[list[str]], cfg: EvalConfig, *, dinov
 def pamr_padded(image: jax.Array, masks: jax.Array, valid: jax.Array, iterations: int = 10,
                 dilations: tuple[int, ...] = PAMR_DILATIONS) -> jax.Array:
     """`segmentation.pamr` of the top-left (h, w) = `valid` part of a padded canvas: image (K, Hc, Wc),
-    masks (C, Hc, Wc). Neighbours are read with indices clamped to the valid part (PAMR's edge
+    masks (C, Hc, Wc). Each pass pads by gathering with indices clamped to the valid part (PAMR's edge
     replication of the unpadded image), so inside it the result equals `pamr` on the cropped arrays."""
     height, width = image.shape[-2:]
+    pad = max(dilations)
+    rows = jnp.clip(jnp.arange(height + 2 * pad) - pad, 0, valid[0] - 1)  # (Hc + 2p,)
+    cols = jnp.clip(jnp.arange(width + 2 * pad) - pad, 0, valid[1] - 1)
+
+    def padded(x):  # (..., Hc, Wc) -> (..., Hc + 2p, Wc + 2p), edges of the valid part replicated
+        return jnp.take(jnp.take(x, rows, axis=-2), cols, axis=-1)
+
+    def shift(x, dy, dx):  # of a padded array: the value at (y + dy, x + dx)
+        return x[..., pad + dy : pad + dy + height, pad + dx : pad + dx + width]
+
     taps = [(dy * d, dx * d) for d in dilations for dy, dx in _NEIGHBOURS]
-    rows = {dy: jnp.clip(jnp.arange(height) + dy, 0, valid[0] - 1) for dy, _ in taps}
-    cols = {dx: jnp.clip(jnp.arange(width) + dx, 0, valid[1] - 1) for _, dx in taps}
-
-    def shift(x, dy, dx):
-        return jnp.take(jnp.take(x, rows[dy], axis=-2), cols[dx], axis=-1)
-
-    image = image.astype(jnp.float32)
-    windows = jnp.stack([image] * len(dilations) + [shift(image, dy, dx) for dy, dx in taps])
+    image = padded(image.astype(jnp.float32))
+    center = shift(image, 0, 0)
+    windows = jnp.stack([center] * len(dilations) + [shift(image, dy, dx) for dy, dx in taps])
     std = jnp.std(windows, axis=0, ddof=1)  # (K, Hc, Wc)
-    diffs = jnp.stack([jnp.abs(image - shift(image, dy, dx)) for dy, dx in taps])  # (8·n, K, Hc, Wc)
+    diffs = jnp.stack([jnp.abs(center - shift(image, dy, dx)) for dy, dx in taps])  # (8·n, K, Hc, Wc)
     affinity = jax.nn.softmax((-diffs / (1e-8 + 0.1 * std)).mean(axis=1), axis=0)  # (8·n, Hc, Wc)
 
     def step(m, _):
-        return sum(affinity[k] * shift(m, dy, dx) for k, (dy, dx) in enumerate(taps)), None
+        p = padded(m)
+        return sum(affinity[k] * shift(p, dy, dx) for k, (dy, dx) in enumerate(taps)), None
 
     refined, _ = jax.lax.scan(step, masks.astype(jnp.float32), None, length=iterations)
     return refined

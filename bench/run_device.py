@@ -23,6 +23,7 @@ import argparse
 import dataclasses
 import json
 import os
+import shlex
 import subprocess
 import sys
 import threading
@@ -163,7 +164,7 @@ def main() -> int:
         action="append",
         default=[],
         metavar="STAGE=ARGS",
-        help="extra arguments for a stage's script, e.g. --arg 'env=--worlds 4096'",
+        help="extra arguments for a stage's script, e.g. --arg 'env=--worlds 4096 --variants \"64x64 RGB\"'",
     )
     args = parser.parse_args()
     if args.list or not args.stages:
@@ -178,7 +179,7 @@ def main() -> int:
     extras = {}
     for item in args.arg:
         stage_name, _, rest = item.partition("=")
-        extras[stage_name] = rest.split()
+        extras[stage_name] = shlex.split(rest)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     report = {"device": _device_info(), "stages": {}}

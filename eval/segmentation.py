@@ -431,6 +431,8 @@ class EvalResult:
     seconds: float  # wall time of the loop, compile included
     images_per_second: float  # over the steps after the first (compile excluded)
     devices: int
+    first_seconds: float = 0.0  # from the start until the first step's results (compilation included)
+    first_images: int = 0  # images in that first step
 
 
 def check_writable(path: str | os.PathLike | None, is_dir: bool) -> None:
@@ -478,7 +480,7 @@ def evaluate(dataset: SegDataset, method: Method, cfg: EvalConfig, *, limit: int
     total = Areas.zeros(dataset.num_classes)
     bar = tqdm(total=n, unit="img", desc=f"{dataset.name} {method.name}", disable=not progress)
     start = time.perf_counter()
-    state = {"panels": 0, "first_done": None, "after_first": 0}
+    state = {"panels": 0, "first_done": None, "after_first": 0, "first_images": 0}
     pool = ThreadPoolExecutor(max(2, min(8, (os.cpu_count() or 2))))
 
     def finish(pending):
@@ -487,6 +489,7 @@ def evaluate(dataset: SegDataset, method: Method, cfg: EvalConfig, *, limit: int
         state["panels"] = finished[0]
         if state["first_done"] is None:
             state["first_done"] = time.perf_counter()  # the first results: compilation is behind us
+            state["first_images"] = finished[1]
         else:
             state["after_first"] += finished[1]
 
@@ -517,7 +520,8 @@ def evaluate(dataset: SegDataset, method: Method, cfg: EvalConfig, *, limit: int
     seconds = end - start
     timed = end - state["first_done"] if state["first_done"] else 0.0
     rate = state["after_first"] / timed if state["after_first"] and timed > 0 else n / seconds
-    return EvalResult(compute_metrics(total, names, n), total, seconds, rate, len(devices))
+    return EvalResult(compute_metrics(total, names, n), total, seconds, rate, len(devices),
+                      (state["first_done"] or end) - start, state["first_images"])
 
 
 def _prefetch(steps, dataset, pool, bucket, cfg, batch, windows, matrices, num_devices):

@@ -1,0 +1,212 @@
+"""Mutation practice: plant one-line bugs on a copy of the repository, one at a time, and report which the
+tests catch ("killed") and which they do not ("SURVIVED").
+
+    python bench/mutants.py                  # every mutant, each against its own test files
+    python bench/mutants.py --only pamr      # mutants whose name contains "pamr"
+    python bench/mutants.py --json out.json  # also write the results as JSON
+    python bench/mutants.py --list           # the mutants, without running anything
+
+Each mutant is (name, file, old, new, description, test files). `old` must occur exactly once in `file`
+(otherwise the mutant is reported "stale": the code moved on and the list needs updating). The copy holds
+the working tree without .git, .venv and caches; the tests run with this interpreter, `PYTHONPATH` = the
+copy (checked: `import sedino_jax` must resolve there), `JAX_PLATFORMS=cpu`, `pytest -x -q` on the
+mutant's test files only. Mutants run one after another (the suite is CPU-heavy).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+IGNORE = shutil.ignore_patterns(".git", ".venv", "__pycache__", ".pytest_cache", ".ruff_cache", "*.egg-info",
+                                "demo_out", "logs", "*.npz", "*.gif")
+
+
+@dataclasses.dataclass(frozen=True)
+class Mutant:
+    name: str
+    file: str
+    old: str
+    new: str
+    description: str
+    tests: tuple[str, ...]
+
+
+SEG = ("tests/test_segment.py", "tests/test_segment_reference.py")
+SUCCESS = ("tests/test_success_boundaries.py",)
+MUTANTS = [
+    # ------------------------------------------------------------------ the issue's examples
+    Mutant("pamr-dilation-16", "sedino_jax/encoder/segmentation.py",
+           "PAMR_DILATIONS = (1, 2, 4, 8, 12, 24)", "PAMR_DILATIONS = (1, 2, 4, 8, 12, 16)",
+           "PAMR's largest dilation 24 -> 16", SEG),
+    Mutant("synonym-mean", "sedino_jax/encoder/segmentation.py",
+           "return jnp.where(synonym_mask[:, :, None, None], cos, -jnp.inf).max(axis=1)",
+           "return (cos * synonym_mask[:, :, None, None]).sum(1) / synonym_mask.sum(1)[:, None, None]",
+           "the max over synonyms -> their mean", SEG),
+    Mutant("slide-undivided", "sedino_jax/encoder/segmentation.py",
+           "masks = jnp.asarray(total / count)", "masks = jnp.asarray(total)",
+           "slide windows summed, not averaged", SEG),
+    Mutant("rest-height-4cm", "sedino_jax/sim/tasks.py",
+           "REST_TOLERANCE = 0.012", "REST_TOLERANCE = 0.04", "rest height tolerance 1.2 -> 4 cm", SUCCESS),
+    Mutant("rest-speed-5m", "sedino_jax/sim/tasks.py",
+           "REST_SPEED = 0.05", "REST_SPEED = 5.0", "rest speed 5 cm/s -> 5 m/s", SUCCESS),
+    Mutant("drawer-open-14cm", "sedino_jax/sim/tasks.py",
+           "DRAWER_OPEN, DRAWER_CLOSED = 0.12, 0.015", "DRAWER_OPEN, DRAWER_CLOSED = 0.14, 0.015",
+           "drawer open 12 -> 14 cm", SUCCESS),
+    Mutant("layernorm-no-upcast", "sedino_jax/towers/dinov2.py",
+           "    x = x.astype(jnp.float32)\n    mean = x.mean(-1, keepdims=True)",
+           "    mean = x.mean(-1, keepdims=True)",
+           "DINOv2 LayerNorm without its float32 upcast", ("tests/test_bf16.py",)),
+    Mutant("bf16-softmax", "sedino_jax/towers/dinov2.py",
+           'logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32)',
+           'logits = jnp.einsum("bqhd,bkhd->bhqk", q, k)',
+           "the last block's logits and softmax in the compute dtype (bf16)", ("tests/test_bf16.py",)),
+    # ------------------------------------------------------------------ more of the same kind
+    Mutant("drawer-closed-3cm", "sedino_jax/sim/tasks.py",
+           "DRAWER_OPEN, DRAWER_CLOSED = 0.12, 0.015", "DRAWER_OPEN, DRAWER_CLOSED = 0.12, 0.03",
+           "drawer closed 1.5 -> 3 cm", SUCCESS),
+    Mutant("inside-any-axis", "sedino_jax/sim/tasks.py",
+           "inside = jnp.all(jnp.abs(pos[:, :2] - centres) <= half, axis=-1)",
+           "inside = jnp.any(jnp.abs(pos[:, :2] - centres) <= half, axis=-1)",
+           "inside the rectangle along either axis instead of both", SUCCESS),
+    Mutant("basket-margin-sign", "sedino_jax/sim/tasks.py",
+           "BASKET_REGION = (scene.BASKET_HALF[0] - 0.015, scene.BASKET_HALF[1] - 0.015)",
+           "BASKET_REGION = (scene.BASKET_HALF[0] + 0.015, scene.BASKET_HALF[1] - 0.015)",
+           "the basket rectangle 1.5 cm too deep along x", SUCCESS),
+    Mutant("done-never", "sedino_jax/sim/env.py",
+           "            done=success.astype(jnp.float32),", "            done=jnp.zeros(()),",
+           "env.step never reports done", SUCCESS),
+    Mutant("ur5e-d5", "sedino_jax/sim/scene.py",
+           "0.1625, 0.425, 0.3922, 0.1333, 0.0997, 0.0996", "0.1625, 0.425, 0.3922, 0.1333, 0.0897, 0.0996",
+           "the UR5e's d5 1 cm short", ("tests/test_external_references.py",)),
+    Mutant("fb-offset-zero", "sedino_jax/towers/dinov2.py",
+           '"facebookresearch": (False, 0.1),', '"facebookresearch": (False, 0.0),',
+           "facebookresearch's +0.1 interpolation offset dropped", ("tests/test_external_references.py",)),
+    Mutant("bg-clean-minmax", "sedino_jax/encoder/segmentation.py",
+           "attn = (attn - lo) / jnp.maximum(hi, hi - lo)", "attn = (attn - lo) / (hi - lo)",
+           "background cleaning's min-max scaling by hi - lo instead of max(hi, hi - lo)", SEG),
+    Mutant("pamr-std-biased", "sedino_jax/encoder/segmentation.py",
+           "std = jnp.std(windows, axis=0, ddof=1)", "std = jnp.std(windows, axis=0)",
+           "PAMR's local std biased (ddof 0)", SEG),
+    Mutant("softmax-temperature", "sedino_jax/encoder/segmentation.py",
+           "temperature: float = 0.01  # softmax(cos / temperature)",
+           "temperature: float = 0.02  # softmax(cos / temperature)",
+           "segmentation softmax temperature 0.01 -> 0.02", SEG),
+    Mutant("heads-weights-no-P", "sedino_jax/encoder/heads.py",
+           "weights = jnp.where(confident, num_patches * attention, jnp.ones_like(attention))",
+           "weights = jnp.where(confident, attention, jnp.ones_like(attention))",
+           "selected-head weights without the mean-one factor P",
+           ("tests/test_heads.py", "tests/test_encoder.py")),
+    Mutant("heads-margin", "sedino_jax/encoder/heads.py",
+           "margin = top2[0] - top2[1]", "margin = top2[0] - top2[1] * 0.5",
+           "head margin against half the runner-up", ("tests/test_heads.py", "tests/test_encoder.py")),
+    Mutant("heads-softmax-axis", "sedino_jax/encoder/heads.py",
+           "attention = jax.nn.softmax(logits.astype(jnp.float32), axis=-1)  # (H, P)",
+           "attention = jax.nn.softmax(logits.astype(jnp.float32), axis=0)  # (H, P)",
+           "head attention normalised over heads instead of patches",
+           ("tests/test_heads.py", "tests/test_readme_claims.py")),
+    Mutant("aligner-gelu-tanh-approx", "sedino_jax/encoder/aligner.py",
+           '"gelu": lambda x: jax.nn.gelu(x, approximate=False),',
+           '"gelu": lambda x: jax.nn.gelu(x, approximate=True),',
+           "the aligner's GELU approximated by tanh", ("tests/test_aligner.py",)),
+    Mutant("aligner-no-activation", "sedino_jax/encoder/aligner.py",
+           'x = nn.Dense(self.vision_dim, name=f"dense_{i + 1}")(activation(x))',
+           'x = nn.Dense(self.vision_dim, name=f"dense_{i + 1}")(x)',
+           "the aligner's hidden activation dropped", ("tests/test_aligner.py",)),
+    Mutant("tags-subject-pronoun-clause", "sedino_jax/encoder/tags.py",
+           "if cls in (CONJ, PUNCT, AUX) or (cls == PRON and word in SUBJECT_PRONOUNS):",
+           "if cls in (CONJ, PUNCT) or (cls == PRON and word in SUBJECT_PRONOUNS):",
+           "no new clause after an auxiliary ('can you pick ...')", ("tests/test_tags.py",)),
+    Mutant("metrics-mean-not-nanmean", "eval/metrics.py",
+           'nanmean = lambda x: float(np.nanmean(x)) if np.isfinite(x).any() else float("nan")',
+           'nanmean = lambda x: float(np.mean(np.nan_to_num(x))) if np.isfinite(x).any() else float("nan")',
+           "mIoU counts absent classes as 0 instead of skipping them", ("tests/test_eval_seg.py",)),
+]
+
+
+def copy_tree(destination: Path) -> Path:
+    target = destination / "repo"
+    shutil.copytree(ROOT, target, ignore=IGNORE, symlinks=True)
+    return target
+
+
+def environment(copy: Path) -> dict[str, str]:
+    env = dict(os.environ, PYTHONPATH=str(copy), JAX_PLATFORMS="cpu", PYTHONDONTWRITEBYTECODE="1")
+    return env
+
+
+def check_isolation(copy: Path) -> None:
+    """The copy's package must be the one imported (not the editable install of the original)."""
+    out = subprocess.run([sys.executable, "-c", "import sedino_jax, weights_conversion; "
+                          "print(sedino_jax.__file__); print(weights_conversion.__file__)"],
+                         cwd=copy, env=environment(copy), capture_output=True, text=True, check=True)
+    for line in out.stdout.split():
+        if not Path(line).resolve().is_relative_to(copy.resolve()):
+            raise SystemExit(f"mutants: the copy is not what gets imported ({line}); fix PYTHONPATH")
+
+
+def run_mutant(mutant: Mutant, copy: Path, timeout: int) -> dict:
+    path = copy / mutant.file
+    original = path.read_text()
+    if original.count(mutant.old) != 1:
+        return {"status": "stale", "seconds": 0.0, "detail": f"'old' occurs {original.count(mutant.old)}x"}
+    path.write_text(original.replace(mutant.old, mutant.new))
+    start = time.time()
+    try:
+        proc = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider",
+                               *mutant.tests], cwd=copy, env=environment(copy), capture_output=True,
+                              text=True, timeout=timeout)
+        status = "SURVIVED" if proc.returncode == 0 else "killed"
+        if proc.returncode not in (0, 1):  # collection error, crash: still a detected change, say so
+            status = "killed (error)"
+        tail = [line for line in proc.stdout.splitlines() if line.startswith(("FAILED", "ERROR"))]
+        detail = (tail[0] if tail else proc.stdout.strip().splitlines()[-1] if proc.stdout.strip() else "")
+    except subprocess.TimeoutExpired:
+        status, detail = "timeout", f"over {timeout} s"
+    finally:
+        path.write_text(original)
+    return {"status": status, "seconds": round(time.time() - start, 1), "detail": detail[:300]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--only", default="", help="run the mutants whose name contains this")
+    parser.add_argument("--json", help="write the results here as JSON")
+    parser.add_argument("--list", action="store_true", help="list the mutants and exit")
+    parser.add_argument("--timeout", type=int, default=1200, help="seconds per mutant")
+    args = parser.parse_args(argv)
+    chosen = [m for m in MUTANTS if args.only in m.name]
+    if args.list:
+        for m in chosen:
+            print(f"{m.name:30s} {m.file:40s} {m.description}")
+        return 0
+    from tqdm import tqdm
+
+    results = {}
+    with tempfile.TemporaryDirectory(prefix="sedino-mutants-") as tmp:
+        copy = copy_tree(Path(tmp))
+        check_isolation(copy)
+        for mutant in (bar := tqdm(chosen, unit="mutant")):
+            bar.set_description(mutant.name)
+            results[mutant.name] = {**run_mutant(mutant, copy, args.timeout), "file": mutant.file,
+                                    "description": mutant.description, "tests": list(mutant.tests)}
+            r = results[mutant.name]
+            tqdm.write(f"{r['status']:15s} {mutant.name:30s} {r['seconds']:7.1f} s  {r['detail']}")
+    survivors = [n for n, r in results.items() if r["status"] not in ("killed", "killed (error)")]
+    print(json.dumps({"mutants": len(results), "not killed": survivors}))
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
+    return 1 if survivors else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -13,3 +13,15 @@ class ConversionError(SedinoError):
 
 class ImageError(SedinoError):
     """An image that cannot be decoded, or whose size or channel count is not what the model takes."""
+
+
+class CheckpointError(SedinoError):
+    """A checkpoint that cannot be written where asked, or that is missing, truncated, corrupt or edited."""
+
+
+class OutputError(SedinoError):
+    """An output path (--out, --json, --video ...) that cannot be written: read-only, a directory, full."""
+
+
+class UnverifiedCheckpointWarning(UserWarning):
+    """A checkpoint of the older format (no manifest) was loaded without verifying its contents."""

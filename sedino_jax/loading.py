@@ -31,6 +31,7 @@ def load_dinov2(
     preset: str | Dinov2Compute = "default",
     dtype: Any = None,
     num_heads: int | None = None,
+    verify: bool = True,
     **compute_options: Any,
 ) -> Dinov2Model:
     """A DINOv2 from a converted checkpoint directory, or from anything `sedino convert dinov2` takes (a
@@ -41,12 +42,13 @@ def load_dinov2(
     `attention_impl`, `residual_dtype`, `split_qkv`, `mlp_impl`, `norm_impl`) overriding its fields.
     `num_heads` is for facebookresearch files of non-standard width, as `sedino convert --num-heads`.
     A Dinov2Model passes through with a new compute if one is asked for (its params are reused).
+    `verify=False` skips a checkpoint's manifest hashes and finiteness check.
     """
     compute = Dinov2Compute.preset(preset, dtype=dtype, **compute_options)
     if isinstance(src, Dinov2Model):
         return src if compute == src.compute else Dinov2Model(src.config, src.params, preset=compute)
     if is_checkpoint(src):
-        return Dinov2Model.from_checkpoint(src, preset=compute)
+        return Dinov2Model.from_checkpoint(src, preset=compute, verify=verify)
     from weights_conversion.dinov2 import convert
 
     params, config = convert(src, num_heads=num_heads)
@@ -54,11 +56,12 @@ def load_dinov2(
 
 
 def load_clip(src: Source | ClipModel, *, dtype: Any = None, hidden_act: str | None = None,
-              max_batch: int = 256) -> ClipModel:
+              max_batch: int = 256, verify: bool = True) -> ClipModel:
     """A CLIP from a converted checkpoint directory, or from anything `sedino convert clip` takes (a Hugging
     Face CLIPModel directory, an OpenAI `.pt`, an open_clip state dict, a Hub id), converted in memory.
     `dtype`: compute dtype (default float32); `hidden_act="gelu"` for open_clip's GELU files, as
-    `sedino convert --hidden-act`. A ClipModel passes through (rebuilt if `dtype` differs)."""
+    `sedino convert --hidden-act`. A ClipModel passes through (rebuilt if `dtype` differs).
+    `verify=False` skips a checkpoint's manifest hashes and finiteness check."""
     import jax.numpy as jnp
 
     if isinstance(src, ClipModel):
@@ -67,21 +70,22 @@ def load_clip(src: Source | ClipModel, *, dtype: Any = None, hidden_act: str | N
         return ClipModel(src.config, src.params, dtype=dtype, max_batch=src.max_batch)
     options = dict(dtype=jnp.float32 if dtype is None else dtype, max_batch=max_batch)
     if is_checkpoint(src):
-        return ClipModel.from_checkpoint(src, **options)
+        return ClipModel.from_checkpoint(src, verify=verify, **options)
     from weights_conversion.clip import convert
 
     params, config = convert(src, hidden_act=hidden_act)
     return ClipModel(config, params, **options)
 
 
-def load_aligner(src: Source | Aligner, *, act: str = "tanh") -> Aligner:
+def load_aligner(src: Source | Aligner, *, act: str = "tanh", verify: bool = True) -> Aligner:
     """An aligner φ from a checkpoint (`Aligner.save`, `sedino convert aligner`), or from a Talk2DINO
     projection file converted in memory; `act` is that file's activation (Talk2DINO: tanh), as
-    `sedino convert aligner --act`. A checkpoint names its own activation."""
+    `sedino convert aligner --act`. A checkpoint names its own activation; `verify=False` skips its
+    manifest hashes and finiteness check."""
     if isinstance(src, Aligner):
         return src
     if is_checkpoint(src):
-        return Aligner.from_checkpoint(src)
+        return Aligner.from_checkpoint(src, verify=verify)
     from weights_conversion.aligner import convert
 
     params, config = convert(src, act=act)
@@ -96,15 +100,17 @@ def load_encoder(
     dtype: Any = None,
     preset: str | Dinov2Compute = "default",
     act: str = "gelu",
+    verify: bool = True,
     **kwargs: Any,
 ) -> SedinoEncoder:
     """`SedinoEncoder.load` for raw sources too: each tower from a checkpoint or anything `sedino convert`
     takes, DINOv2 with `preset` (and `dtype` over it), CLIP in `dtype` (float32 by default). Without
-    `aligner`, a random φ with activation `act`, with a warning. `kwargs` go to `SedinoEncoder`."""
-    dinov2_model = load_dinov2(dinov2, preset=preset, dtype=dtype)
-    clip_model = load_clip(clip, dtype=dtype)
+    `aligner`, a random φ with activation `act`, with a warning. `verify` as `load_dinov2`'s, for every
+    checkpoint. `kwargs` go to `SedinoEncoder`."""
+    dinov2_model = load_dinov2(dinov2, preset=preset, dtype=dtype, verify=verify)
+    clip_model = load_clip(clip, dtype=dtype, verify=verify)
     if aligner is None:
         phi = random_aligner_for(clip_model.config.projection_dim, dinov2_model.config.hidden_size, act)
     else:
-        phi = load_aligner(aligner)
+        phi = load_aligner(aligner, verify=verify)
     return SedinoEncoder(dinov2_model, clip_model, phi, **kwargs)

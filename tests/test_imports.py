@@ -2,7 +2,7 @@
 to a higher one.
 
 Layers, low to high (a module may import its own layer and any lower one):
-    base        sedino_jax.errors, sedino_jax.checkpoint
+    base        sedino_jax.errors, sedino_jax.io, sedino_jax.checkpoint
     towers      sedino_jax.towers.*
     encoder     sedino_jax.encoder.*
     conversion  weights_conversion.* (reads PyTorch weights into the towers' and the aligner's configs)
@@ -65,7 +65,7 @@ def _imports(name: str, path: Path, modules: dict[str, Path]) -> set[str]:
 def layer(name: str) -> str:
     if name.rpartition(".")[2] == "cli" or name == "sedino_jax.demo":
         return "commands"
-    if name in ("sedino_jax.errors", "sedino_jax.checkpoint"):
+    if name in ("sedino_jax.errors", "sedino_jax.io", "sedino_jax.checkpoint"):
         return "base"
     if name in ("sedino_jax", "sedino_jax.loading"):
         return "loading"

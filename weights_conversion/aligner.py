@@ -38,6 +38,10 @@ def convert_state_dict(state: StateDict, act: str = "tanh") -> tuple[dict, Align
             "not a Talk2DINO projection: no 'linear_layer.weight' among "
             f"{sorted(state)[:8]}{' ...' if len(state) > 8 else ''}"
         )
+    if state["linear_layer.weight"].ndim != 2 or 0 in state["linear_layer.weight"].shape:
+        shape = tuple(state["linear_layer.weight"].shape)
+        raise ConversionError(f"Talk2DINO 'linear_layer.weight' has shape {shape}; expected a 2-D "
+                              "(vision_dim, text_dim) Linear weight")
     vision_dim, text_dim = state["linear_layer.weight"].shape
     hidden = sorted({int(m.group(1)) for k in state if (m := re.match(r"hidden_layers\.(\d+)\.", k))})
     hidden_layers = len(hidden)
@@ -87,9 +91,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def convert_cli(args: argparse.Namespace) -> int:
-    from sedino_jax.checkpoint import save_checkpoint
+    from sedino_jax.checkpoint import check_checkpoint_target, save_checkpoint
     from sedino_jax.encoder.aligner import Aligner
 
+    check_checkpoint_target(args.out, overwrite=args.overwrite)  # refuse before reading anything
     state = read_state_dict(args.src)
     params, config = convert_state_dict(state, act=args.act)
     if args.verify:

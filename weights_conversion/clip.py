@@ -19,7 +19,6 @@ HWIO; LayerNorm weight -> scale.
 from __future__ import annotations
 
 import argparse
-import json
 import re
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -27,7 +26,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from sedino_jax.errors import ConversionError
-from weights_conversion.state_dict import StateDict, check_state_dict, read_state_dict, strip_prefix
+from weights_conversion.state_dict import (
+    StateDict,
+    check_state_dict,
+    read_json_file,
+    read_state_dict,
+    strip_prefix,
+)
 
 if TYPE_CHECKING:  # the towers import flax; `sedino --help` registers this module and must stay fast
     from sedino_jax.towers.clip import ClipConfig
@@ -282,7 +287,7 @@ def load_source(source, *, hidden_act: str | None = None) -> tuple[StateDict, Cl
     """(state dict in Hugging Face names, config, kind) for any supported source."""
     path, kind = _resolve_source(source)
     if kind == "hf":
-        hf = json.loads((path / "config.json").read_text())
+        hf = read_json_file(path / "config.json")
         if hf.get("model_type") != "clip":
             raise ConversionError(
                 f"{path}/config.json has model_type {hf.get('model_type')!r}, expected 'clip' "
@@ -292,7 +297,11 @@ def load_source(source, *, hidden_act: str | None = None) -> tuple[StateDict, Cl
 
         from sedino_jax.towers.clip import ClipConfig
 
-        config = ClipConfig.from_hf(CLIPConfig.from_pretrained(path))
+        try:
+            config = ClipConfig.from_hf(CLIPConfig.from_pretrained(path))
+        except (TypeError, ValueError, KeyError, AttributeError, ZeroDivisionError, OSError) as error:
+            raise ConversionError(f"{path}/config.json is not a valid CLIPConfig ({type(error).__name__}: "
+                                  f"{str(error).splitlines()[0] if str(error) else ''})") from None
         if hidden_act is not None:
             raise ConversionError(
                 "--hidden-act applies to OpenAI/open_clip files; a CLIPModel config names it"
@@ -378,8 +387,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def convert_cli(args: argparse.Namespace) -> int:
-    from sedino_jax.checkpoint import save_checkpoint
+    from sedino_jax.checkpoint import check_checkpoint_target, save_checkpoint
 
+    check_checkpoint_target(args.out, overwrite=args.overwrite)  # refuse before the (slow) conversion
     state, config, kind = load_source(args.src, hidden_act=getattr(args, "hidden_act", None))
     what = "a Hugging Face CLIPModel" if kind == "hf" else "an OpenAI-layout CLIP"
     params = hf_to_params(state, config, what=what)

@@ -15,7 +15,6 @@ The position-embedding interpolation rule of the source goes into the config (se
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 from pathlib import Path
@@ -24,7 +23,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from sedino_jax.errors import ConversionError, SedinoError
-from weights_conversion.state_dict import StateDict, check_state_dict, read_state_dict, strip_prefix
+from weights_conversion.state_dict import (
+    StateDict,
+    check_state_dict,
+    read_json_file,
+    read_state_dict,
+    strip_prefix,
+)
 
 if TYPE_CHECKING:
     from sedino_jax.towers.dinov2 import Dinov2Config
@@ -87,13 +92,25 @@ def load_source(source: str | os.PathLike) -> tuple[str, StateDict, dict | None,
             f"{path} holds Hugging Face-style weights but no config.json beside them "
             "(expected a save_pretrained directory)"
         )
-    return "hf", state, json.loads(config_file.read_text()), path
+    return "hf", state, read_json_file(config_file), path
 
 
 # ---------------------------------------------------------------------------------------------- Hugging Face
 
 
 def config_from_hf(hf: dict) -> Dinov2Config:
+    """The Dinov2Config of a Hugging Face config.json; a field of the wrong type or range is a
+    ConversionError naming it."""
+    try:
+        return _config_from_hf(hf)
+    except SedinoError as error:
+        raise ConversionError(f"config.json: {error}") from None
+    except (TypeError, ValueError, ZeroDivisionError, OverflowError) as error:
+        raise ConversionError(f"config.json holds a value of the wrong type or range ({error}); expected a "
+                              "Hugging Face Dinov2Config") from None
+
+
+def _config_from_hf(hf: dict) -> Dinov2Config:
     from sedino_jax.towers.dinov2 import INTERPOLATION_RULES, Dinov2Config, swiglu_hidden_dim  # jax: lazily
 
     model_type = hf.get("model_type")
@@ -256,27 +273,53 @@ def _unchunk(state: StateDict) -> StateDict:
     return {_CHUNKED_BLOCK.sub(r"blocks.\1.", k): v for k, v in state.items()}
 
 
+def check_num_heads(num_heads: int, width: int) -> None:
+    """--num-heads must be a positive divisor of the width."""
+    if not isinstance(num_heads, int) or num_heads <= 0 or width % num_heads:
+        raise ConversionError(f"--num-heads {num_heads} does not fit width {width}: expected a positive "
+                              f"divisor of {width} (e.g. {max(1, width // 64)})")
+
+
 def config_from_facebookresearch(state: StateDict, *, num_heads: int | None = None) -> Dinov2Config:
     """Infer the variant from tensor shapes (width, depth, patch, grid, FFN kind, registers)."""
     from sedino_jax.towers.dinov2 import INTERPOLATION_RULES, Dinov2Config
 
-    for key in ("cls_token", "pos_embed", "patch_embed.proj.weight"):
+    expected_ndim = {"cls_token": 3, "pos_embed": 3, "patch_embed.proj.weight": 4}
+    for key, ndim in expected_ndim.items():
         if key not in state:
             raise ConversionError(f"not a facebookresearch DINOv2 state dict: {key!r} is missing")
+        if state[key].ndim != ndim:
+            raise ConversionError(
+                f"facebookresearch DINOv2 {key!r} has shape {tuple(state[key].shape)}; expected {ndim} "
+                "dimensions (cls_token (1, 1, D), pos_embed (1, 1 + grid², D), patch_embed.proj.weight "
+                "(D, C, p, p))"
+            )
     d = int(state["cls_token"].shape[-1])
     depth = 1 + max(int(m.group(1)) for k in state if (m := re.match(r"blocks\.(\d+)\.", k)))
-    _, channels, patch, _ = state["patch_embed.proj.weight"].shape
-    grid = int(round((state["pos_embed"].shape[1] - 1) ** 0.5))
+    _, channels, patch, patch_w = state["patch_embed.proj.weight"].shape
+    if patch != patch_w or not d:
+        raise ConversionError(f"facebookresearch DINOv2 patch_embed.proj.weight has shape "
+                              f"{tuple(state['patch_embed.proj.weight'].shape)}; expected square patches "
+                              "(D, C, p, p)")
+    tokens = state["pos_embed"].shape[1] - 1
+    grid = int(round(max(tokens, 0) ** 0.5))
+    if grid < 1 or grid * grid != tokens:
+        raise ConversionError(f"facebookresearch DINOv2 pos_embed has shape "
+                              f"{tuple(state['pos_embed'].shape)}; expected (1, 1 + grid², D), a square grid")
     swiglu = "blocks.0.mlp.w12.weight" in state
     mlp_key = "blocks.0.mlp.w12.weight" if swiglu else "blocks.0.mlp.fc1.weight"
-    if mlp_key not in state:
-        raise ConversionError(f"not a facebookresearch DINOv2 state dict: {mlp_key!r} is missing")
+    if mlp_key not in state or state[mlp_key].ndim != 2:
+        raise ConversionError(f"not a facebookresearch DINOv2 state dict: {mlp_key!r} is missing or not 2-D")
     mlp_dim = int(state[mlp_key].shape[0]) // (2 if swiglu else 1)
+    if "register_tokens" in state and state["register_tokens"].ndim != 3:
+        raise ConversionError(f"facebookresearch DINOv2 register_tokens has shape "
+                              f"{tuple(state['register_tokens'].shape)}; expected (1, registers, D)")
     registers = int(state["register_tokens"].shape[1]) if "register_tokens" in state else 0
     if num_heads is None:
         if d % 64:
             raise ConversionError(f"width {d} is not a released DINOv2 size (head_dim 64): pass --num-heads")
         num_heads = d // 64
+    check_num_heads(num_heads, d)
     origin = "facebookresearch-registers" if registers else "facebookresearch"
     antialias, offset = INTERPOLATION_RULES[origin]
     return Dinov2Config(
@@ -378,6 +421,8 @@ def convert_state(
             optional=["mask_token"],
         )
         return params_from_facebookresearch(state, config), config
+    if num_heads is not None and (not isinstance(num_heads, int) or num_heads <= 0):
+        raise ConversionError(f"--num-heads {num_heads}: expected a positive number of heads")
     config = config_from_hf(hf_config)
     if num_heads is not None and num_heads != config.num_heads:
         raise ConversionError(f"--num-heads {num_heads} contradicts config.json ({config.num_heads} heads)")
@@ -552,11 +597,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def convert_cli(args: argparse.Namespace) -> int:
-    from sedino_jax.checkpoint import save_checkpoint
+    from sedino_jax.checkpoint import check_checkpoint_target, save_checkpoint
 
     out = Path(args.out)
-    if out.exists() and not args.overwrite:  # refuse before the (slow) conversion
-        raise SedinoError(f"{out} already exists; pass --overwrite to replace it")
+    check_checkpoint_target(out, overwrite=args.overwrite)  # refuse before the (slow) conversion
+    if args.num_heads is not None and args.num_heads <= 0:
+        raise ConversionError(f"--num-heads {args.num_heads}: expected a positive number of heads")
     params, config = convert(args.src, num_heads=args.num_heads)
     print(f"converted {args.src}: DINOv2 {_describe(config)}, origin {config.origin}")
     if args.verify:

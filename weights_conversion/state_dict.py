@@ -52,24 +52,53 @@ def _as_float32(array: np.ndarray) -> np.ndarray:
 
 
 def read_safetensors(path: str | os.PathLike) -> StateDict:
-    """Parse a .safetensors file: an 8-byte little-endian header length, a JSON header, raw tensor bytes."""
+    """Parse a .safetensors file: an 8-byte little-endian header length, a JSON header, raw tensor bytes.
+    Anything malformed (truncated, a header that is not an object of tensor entries, offsets outside the
+    file, a size that does not match the shape) is a one-line ConversionError."""
     path = Path(path)
-    data = path.read_bytes()
     try:
-        (header_len,) = struct.unpack("<Q", data[:8])
+        data = path.read_bytes()
+    except OSError as error:
+        raise ConversionError(f"cannot read {path}: {error.strerror or error}") from None
+
+    def bad(why: str) -> ConversionError:
+        return ConversionError(f"{path} is not a valid .safetensors file: {why}")
+
+    if len(data) < 8:
+        raise bad(f"{len(data)} bytes, shorter than the 8-byte header length (truncated?)")
+    (header_len,) = struct.unpack("<Q", data[:8])
+    if header_len > len(data) - 8:
+        raise bad(f"the header claims {header_len} bytes but the file has {len(data) - 8} after it "
+                  "(truncated?)")
+    try:
         header = json.loads(data[8 : 8 + header_len])
-    except (struct.error, ValueError) as error:
-        raise ConversionError(f"{path} is not a valid .safetensors file ({error})") from None
+    except ValueError as error:
+        raise bad(f"its header is not JSON ({error})") from None
+    if not isinstance(header, dict):
+        raise bad(f"its header is a JSON {type(header).__name__}, expected an object of tensor entries")
     body = memoryview(data)[8 + header_len :]
     state: StateDict = {}
     for name, info in header.items():
         if name == "__metadata__":
             continue
-        if info["dtype"] not in _SAFETENSORS_DTYPES:
-            raise ConversionError(f"{path}: tensor {name!r} has unsupported dtype {info['dtype']}")
-        start, end = info["data_offsets"]
-        array = np.frombuffer(body[start:end], dtype=_numpy_dtype(info["dtype"]))
-        state[name] = _as_float32(array.reshape(info["shape"]))
+        if not isinstance(info, dict) or not {"dtype", "shape", "data_offsets"} <= set(info):
+            raise bad(f"tensor {name!r} lacks dtype, shape or data_offsets")
+        dtype, shape, offsets = info["dtype"], info["shape"], info["data_offsets"]
+        if not isinstance(dtype, str) or dtype not in _SAFETENSORS_DTYPES:
+            raise ConversionError(f"{path}: tensor {name!r} has unsupported dtype {dtype!r}; expected one of "
+                                  f"{', '.join(_SAFETENSORS_DTYPES)}")
+        ints = lambda v: isinstance(v, list) and all(isinstance(x, int) and not isinstance(x, bool)  # noqa: E731
+                                                     and x >= 0 for x in v)
+        if not ints(shape) or not ints(offsets) or len(offsets) != 2:
+            raise bad(f"tensor {name!r} has shape {shape!r} and data_offsets {offsets!r}; expected lists of "
+                      "non-negative integers (two offsets)")
+        start, end = offsets
+        numpy_dtype = np.dtype(_numpy_dtype(dtype))
+        if not start <= end <= len(body) or end - start != int(np.prod(shape)) * numpy_dtype.itemsize:
+            raise bad(f"tensor {name!r} ({dtype} {tuple(shape)}) has data_offsets [{start}, {end}] that do "
+                      f"not fit its size or the {len(body)} bytes of data (truncated?)")
+        array = np.frombuffer(body[start:end], dtype=numpy_dtype)
+        state[name] = _as_float32(array.reshape(shape))
     return state
 
 
@@ -95,23 +124,43 @@ def read_torch_file(path: str | os.PathLike) -> StateDict:
     """Read a pickled PyTorch checkpoint or a TorchScript archive into numpy arrays."""
     torch = _import_torch()
     path = Path(path)
-    if zipfile.is_zipfile(path):
-        with zipfile.ZipFile(path) as archive:
-            is_torchscript = any(n.endswith("/constants.pkl") or n.startswith("code/") or "/code/" in n
-                                 for n in archive.namelist())
-        if is_torchscript:
-            module = torch.jit.load(str(path), map_location="cpu")
-            return {k: _torch_to_numpy(v) for k, v in module.state_dict().items()}
+    try:
+        if zipfile.is_zipfile(path):
+            with zipfile.ZipFile(path) as archive:
+                is_torchscript = any(n.endswith("/constants.pkl") or n.startswith("code/") or "/code/" in n
+                                     for n in archive.namelist())
+            if is_torchscript:
+                module = torch.jit.load(str(path), map_location="cpu")
+                return {k: _torch_to_numpy(v) for k, v in module.state_dict().items()}
+    except Exception as error:  # a damaged archive: zipfile and TorchScript raise many types
+        first = (str(error).strip().splitlines() or [type(error).__name__])[0][:200]
+        raise ConversionError(f"cannot read {path} as a TorchScript archive: {first}") from None
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many types for a bad file
-        raise ConversionError(f"cannot read {path} as a PyTorch checkpoint: {error}") from None
+        first = (str(error).strip().splitlines() or [type(error).__name__])[0][:200]
+        raise ConversionError(f"cannot read {path} as a PyTorch checkpoint: {first}") from None
     for wrapper in ("state_dict", "model", "module"):
         if isinstance(obj, Mapping) and isinstance(obj.get(wrapper), Mapping):
             obj = obj[wrapper]
     if not isinstance(obj, Mapping):
         raise ConversionError(f"{path} holds a {type(obj).__name__}, expected a state dict of tensors")
     return {k: _torch_to_numpy(v) for k, v in obj.items() if isinstance(v, torch.Tensor)}
+
+
+def read_json_file(path: str | os.PathLike, what: str = "config.json") -> dict:
+    """A JSON object from `path`; unreadable, not JSON or not an object is a one-line ConversionError."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as error:
+        raise ConversionError(f"cannot read {path}: {error.strerror or error}") from None
+    except ValueError as error:  # JSONDecodeError, UnicodeDecodeError
+        raise ConversionError(f"{path} is corrupt: not valid JSON ({error}); expected the {what} of the "
+                              "model") from None
+    if not isinstance(data, dict):
+        raise ConversionError(f"{path} holds a JSON {type(data).__name__}; expected an object ({what})")
+    return data
 
 
 def read_file(path: str | os.PathLike) -> StateDict:
@@ -129,7 +178,12 @@ def read_hf_directory(directory: str | os.PathLike) -> StateDict:
             return read_file(directory / name)
         index = directory / f"{name}.index.json"
         if index.is_file():
-            shards = sorted(set(json.loads(index.read_text())["weight_map"].values()))
+            try:
+                shards = sorted(set(json.loads(index.read_text())["weight_map"].values()))
+            except (ValueError, KeyError, TypeError, AttributeError) as error:
+                raise ConversionError(
+                    f"{index} is corrupt ({type(error).__name__}: {error}); expected JSON with a 'weight_map'"
+                ) from None
             state: StateDict = {}
             for shard in shards:
                 state.update(read_file(directory / shard))

@@ -137,10 +137,11 @@ class Aligner:
         return cls(config, init_aligner_params(config, seed))
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike) -> Aligner:
-        """Read a checkpoint written by `Aligner.save` or `sedino convert aligner`. Talk2DINO's PyTorch
-        weights go through `sedino_jax.load_aligner`."""
-        params, config = read_model_checkpoint(path, AlignerConfig)
+    def from_checkpoint(cls, path: str | os.PathLike, *, verify: bool = True) -> Aligner:
+        """Read a checkpoint written by `Aligner.save` or `sedino convert aligner` (`verify=False` skips the
+        manifest hashes and finiteness check). Talk2DINO's PyTorch weights go through
+        `sedino_jax.load_aligner`."""
+        params, config = read_model_checkpoint(path, AlignerConfig, verify=verify)
         return cls(config, jax.tree.map(jnp.asarray, params))
 
 

@@ -92,7 +92,7 @@ class ClipConfig(ModelConfig):
                 raise SedinoError(
                     f"unsupported CLIP hidden_act {tower.hidden_act!r}; expected one of {_ACTIVATIONS}"
                 )
-            if tower.width % tower.num_heads:
+            if tower.num_heads <= 0 or tower.width % tower.num_heads:
                 raise SedinoError(f"CLIP width {tower.width} is not divisible by {tower.num_heads} heads")
         if self.vision.image_size % self.vision.patch_size:
             raise SedinoError(
@@ -401,10 +401,12 @@ class ClipModel:
         return self.config.projection_dim
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, **kwargs: Any) -> ClipModel:
-        """From a converted checkpoint directory (`sedino convert clip`); kwargs as the constructor's.
+    def from_checkpoint(cls, path: str | os.PathLike, *, verify: bool = True, **kwargs: Any) -> ClipModel:
+        """From a converted checkpoint directory (`sedino convert clip`); kwargs as the constructor's;
+        `verify=False` skips the manifest hashes and finiteness check (`checkpoint.load_checkpoint`).
         Raw sources (Hugging Face, OpenAI, open_clip, Hub ids) go through `sedino_jax.load_clip`."""
-        params, config = read_model_checkpoint(path, ClipConfig)
+        params, config = read_model_checkpoint(path, ClipConfig, verify=verify,
+                                               param_shapes=lambda c: jax.eval_shape(lambda: init_params(c)))
         return cls(config, params, **kwargs)
 
     def tokenize(self, texts: Sequence[str]) -> np.ndarray:

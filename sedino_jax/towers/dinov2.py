@@ -77,7 +77,7 @@ class Dinov2Config(ModelConfig):
     def __post_init__(self):
         if self.ffn not in ("mlp", "swiglu"):
             raise SedinoError(f"Dinov2Config.ffn must be 'mlp' or 'swiglu', got {self.ffn!r}")
-        if self.hidden_size % self.num_heads:
+        if self.num_heads <= 0 or self.hidden_size % self.num_heads:
             raise SedinoError(
                 f"hidden_size {self.hidden_size} is not divisible by num_heads {self.num_heads}"
             )
@@ -481,6 +481,13 @@ def cast_matmul_weights(params: Any, dtype: Any) -> Any:
     return jax.tree_util.tree_map_with_path(cast, params)
 
 
+def _param_shapes(config: Dinov2Config) -> Any:
+    """The params pytree of `config` as shapes only (traced, nothing computed)."""
+    size = 2 * config.patch_size
+    dummy = jax.ShapeDtypeStruct((1, size, size, config.num_channels), jnp.float32)
+    return jax.eval_shape(Dinov2(config).init, jax.random.key(0), dummy)["params"]
+
+
 class Dinov2Model:
     """A DINOv2 tower with its config and params: `model(images, hidden_layers=())` -> Dinov2Output.
 
@@ -538,8 +545,9 @@ class Dinov2Model:
         return cls(config, params["params"], **kwargs)
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, **kwargs: Any) -> Dinov2Model:
-        """From a converted checkpoint directory (`sedino convert dinov2`); kwargs as the constructor's.
+    def from_checkpoint(cls, path: str | os.PathLike, *, verify: bool = True, **kwargs: Any) -> Dinov2Model:
+        """From a converted checkpoint directory (`sedino convert dinov2`); kwargs as the constructor's;
+        `verify=False` skips the manifest hashes and finiteness check (`checkpoint.load_checkpoint`).
         Raw sources (Hugging Face, facebookresearch, Hub ids) go through `sedino_jax.load_dinov2`."""
-        params, config = read_model_checkpoint(path, Dinov2Config)
+        params, config = read_model_checkpoint(path, Dinov2Config, verify=verify, param_shapes=_param_shapes)
         return cls(config, params, **kwargs)

@@ -53,10 +53,16 @@ def check_writable(path: str | os.PathLike, what: str, *, directory: bool = Fals
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, what: str = "output") -> Path:
     """Write `data` to `path` through a temporary sibling renamed into place: `path` holds either its old
-    content or the new one, never a partial file (a full disk leaves the old file). Makes parent folders."""
+    content or the new one, never a partial file (a full disk leaves the old file). Makes parent folders.
+    A device or pipe (/dev/null) is written directly."""
     path = Path(os.path.abspath(os.fspath(path)))
     tmp = None
     try:
+        if path.exists() and not path.is_file() and not path.is_dir():
+            # a device or pipe (/dev/null, /dev/stdout): write into it; renaming over it would replace it
+            with open(path, "wb") as file:
+                file.write(data)
+            return path
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name[:80]}.tmp-{os.getpid()}-", dir=path.parent)
         with os.fdopen(fd, "wb") as file:

@@ -84,6 +84,26 @@ def _register_encode_segment(subparsers: argparse._SubParsersAction) -> None:
     seg.set_defaults(func=_segment)
 
 
+def _patch_size(args: argparse.Namespace) -> int:
+    """The DINOv2 patch of --dinov2 when it is a checkpoint (read from its config.json), else 14."""
+    from sedino_jax.checkpoint import is_checkpoint, load_config
+
+    if is_checkpoint(args.dinov2):
+        patch = load_config(args.dinov2).get("patch_size", 14)
+        if isinstance(patch, int) and not isinstance(patch, bool) and patch > 0:
+            return patch
+    return 14
+
+
+def _check_common(args: argparse.Namespace, patch: int) -> None:
+    """Sizes and thresholds, before any image is decoded or tower loaded."""
+    from sedino_jax.errors import SedinoError
+
+    if args.size <= 0 or args.size % patch:
+        raise SedinoError(f"--size {args.size}: expected a positive multiple of the patch size {patch} "
+                          f"(e.g. {32 * patch})")
+
+
 def _load_encoder(args: argparse.Namespace, **kwargs):
     import warnings
 
@@ -101,6 +121,7 @@ def _load_encoder(args: argparse.Namespace, **kwargs):
 
 
 def _encode(args: argparse.Namespace) -> int:
+    import math
     from pathlib import Path
 
     import numpy as np
@@ -108,13 +129,21 @@ def _encode(args: argparse.Namespace) -> int:
 
     from sedino_jax.encoder.segmentation import heatmap_overlay, load_image
     from sedino_jax.encoder.tags import extract_tags
+    from sedino_jax.errors import SedinoError
+    from sedino_jax.io import check_writable, safe_filename
 
-    image = load_image(args.image)
+    patch = _patch_size(args)
+    _check_common(args, patch)
+    if not math.isfinite(args.threshold):
+        raise SedinoError(f"--threshold {args.threshold}: expected a finite head margin (e.g. 0.0)")
+    if args.max_tags <= 0:
+        raise SedinoError(f"--max-tags {args.max_tags}: expected a positive number of tags")
+    out_dir = check_writable(args.out or f"{Path(args.image).stem}_sedino", "--out", directory=True)
+    image = load_image(args.image, min_side=patch)
     extract_tags(args.instruction)  # a bad instruction fails before the towers load
     encoder = _load_encoder(args, image_size=args.size, threshold=args.threshold, mode=args.mode,
                             max_tags=args.max_tags)
     out = encoder(image[None], [args.instruction])
-    out_dir = Path(args.out or f"{Path(args.image).stem}_sedino")
     out_dir.mkdir(parents=True, exist_ok=True)
     crop = _center_crop_square(image)
     print(f"instruction: {args.instruction}")
@@ -124,7 +153,7 @@ def _encode(args: argparse.Namespace) -> int:
         head, margin = int(out.head[0, j]), float(out.margin[0, j])
         print(f"tag {j}: {tag!r}  head {head}  margin {margin:.4f} ({status})")
         print("  head similarities: " + " ".join(f"{s:+.3f}" for s in sims))
-        stem = f"tag{j}_" + "".join(c if c.isalnum() else "_" for c in tag)
+        stem = safe_filename(f"tag{j}_" + "".join(c if c.isalnum() else "_" for c in tag), max_bytes=100)
         similarity = heatmap_overlay(crop, out.dense_similarity[0, j])
         Image.fromarray(similarity).save(out_dir / f"{stem}_similarity.png")
         Image.fromarray(heatmap_overlay(crop, out.weights[0, j])).save(out_dir / f"{stem}_head.png")
@@ -143,36 +172,52 @@ def _center_crop_square(image):
 
 
 def _segment(args: argparse.Namespace) -> int:
+    import math
     from pathlib import Path
 
+    import numpy as np
     from PIL import Image
 
-    from sedino_jax.encoder.segmentation import Segmenter, label_image, load_image, overlay
+    from sedino_jax.encoder.segmentation import (
+        Segmenter,
+        check_background_name,
+        label_image,
+        load_image,
+        overlay,
+    )
     from sedino_jax.errors import SedinoError
+    from sedino_jax.io import check_writable, safe_filename
     from sedino_jax.towers.prompts import load_class_names, parse_class_names
 
-    image = load_image(args.image)
+    patch = _patch_size(args)
+    _check_common(args, patch)
+    if args.stride is not None and args.stride <= 0:
+        raise SedinoError(f"--stride {args.stride}: expected a positive number of pixels")
+    if not math.isfinite(args.background):
+        raise SedinoError(f"--background {args.background}: expected a finite threshold (negative: none)")
+    out_dir = check_writable(args.out, "--out", directory=True)
     try:
         classes = load_class_names(args.classes_file) if args.classes_file else args.classes
     except OSError as error:
         reason = error.strerror or error
         raise SedinoError(f"cannot read --classes-file {args.classes_file}: {reason}") from None
     classes = parse_class_names(classes)  # a bad class list fails before the towers load
-    encoder = _load_encoder(args)
     background = None if args.background < 0 else args.background
+    check_background_name(classes, background)
+    image = load_image(args.image, min_side=patch)
+    encoder = _load_encoder(args)
     segmenter = Segmenter(encoder, size=args.size, slide=args.slide, stride=args.stride,
                           activation=args.activation, background=background,
                           bg_clean=args.bg_clean, pamr=args.pamr, templates=args.templates)
     result = segmenter(image, classes)
-    out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    stem = Path(args.image).stem
+    stem = safe_filename(Path(args.image).stem, max_bytes=100)
     label_image(result.labels).save(out_dir / f"{stem}_labels.png")
     Image.fromarray(overlay(image, result.labels)).save(out_dir / f"{stem}_overlay.png")
-    counts = {name: int((result.labels == i).sum()) for i, name in enumerate(result.class_names)}
+    counts = np.bincount(result.labels.ravel(), minlength=len(result.class_names))  # by label, not name
     total = result.labels.size
     print("label  class  pixels")
     for i, name in enumerate(result.class_names):
-        print(f"{i:5d}  {name}  {counts[name]} ({100 * counts[name] / total:.1f}%)")
+        print(f"{i:5d}  {name}  {int(counts[i])} ({100 * counts[i] / total:.1f}%)")
     print(f"wrote {out_dir / (stem + '_labels.png')} and {out_dir / (stem + '_overlay.png')}")
     return 0

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -153,15 +155,89 @@ class SegmentationResult:
     class_names: list[str] = flax.struct.field(pytree_node=False)  # label value -> name ("background" first)
 
 
-def load_image(path: str) -> np.ndarray:
-    """Decode an image file to uint8 RGB (H, W, 3); ImageError when it is not an image."""
+def check_background_name(synonyms: Sequence[Sequence[str]], background: float | None) -> None:
+    """A class may be called "background" only when no background channel is added (label 0 is that
+    channel's, and two classes of one name would make counts by name wrong)."""
+    if background is None:
+        return
+    for i, names in enumerate(synonyms):
+        if any(name.strip().lower() == "background" for name in names):
+            raise SedinoError(
+                f"class {i} is named 'background', but a background channel (threshold {background}) is "
+                "added as label 0 under that name; rename the class, or add no background channel "
+                "(background=None; sedino segment --background -1)"
+            )
+
+
+def to_rgb8(image: Image.Image, *, name: str = "the image") -> tuple[np.ndarray, str | None]:
+    """A decoded PIL image -> (uint8 RGB (H, W, 3), a note saying what was converted, or None).
+
+    16-bit images (PNG "I;16", "I" holding 0..65535) are scaled by 255/65535 (value / 257, rounded), not
+    clipped; 32-bit float images in [0, 1] are scaled by 255; palette images go through their palette;
+    grayscale is repeated over the three channels; an alpha channel is dropped (as the reference
+    processors do: the colours under transparent pixels are kept); CMYK, YCbCr, LAB, HSV are converted by
+    PIL. Only the first frame of an animation is read."""
+    mode, note = image.mode, None
+    sixteen = any(";16" in str(getattr(tile, "args", "")) for tile in (getattr(image, "tile", None) or []))
+    if mode == "RGB":
+        # Pillow decodes 16-bit RGB(A) PNGs to their high bytes (value // 256: within 1 of value / 257)
+        return np.asarray(image, np.uint8), (f"{name} is a 16-bit RGB image: read as 8 bits" if sixteen
+                                             else None)
+    if mode.startswith("I") or mode == "F":  # 16/32-bit integer or float, single channel
+        values = np.asarray(image)  # (H, W) uint16 / int32 / float32
+        if mode == "F":
+            finite = values[np.isfinite(values)]
+            top = float(finite.max()) if finite.size else 0.0
+            scale = 255.0 if top <= 1.0 else (255.0 / 65535.0 if top > 255.0 else 1.0)
+            gray = np.clip(np.nan_to_num(values.astype(np.float64)) * scale, 0, 255)
+            gray = np.round(gray).astype(np.uint8)
+            note = f"{name} is a 32-bit float grayscale image: scaled to 8 bits and repeated over RGB"
+        else:
+            values = values.astype(np.int64)
+            eight_bit = mode == "I" and values.size and values.max() <= 255 and values.min() >= 0
+            gray = (np.clip(values, 0, 255) if eight_bit else (np.clip(values, 0, 65535) + 128) // 257)
+            gray = gray.astype(np.uint8)
+            note = (f"{name} is a 16-bit grayscale image: scaled to 8 bits (value / 257) and repeated "
+                    "over RGB" if not eight_bit else f"{name} is a grayscale image: repeated over RGB")
+        return np.repeat(gray[..., None], 3, axis=-1), note
+    if mode == "P":
+        has_alpha = "transparency" in image.info or getattr(image.palette, "mode", "") == "RGBA"
+        rgb = image.convert("RGBA" if has_alpha else "RGB")
+        note = f"{name} is a palette image: colours read through its palette" + (
+            ", transparency dropped" if has_alpha else "")
+        return np.asarray(rgb.convert("RGB"), np.uint8), note
+    if mode in ("L", "1", "LA", "La"):
+        note = f"{name} is a grayscale image: repeated over RGB" + (", alpha dropped" if "A" in mode or
+                                                                   "a" in mode else "")
+    elif mode in ("RGBA", "RGBa", "RGBX"):
+        note = None if mode == "RGBX" else f"{name} has an alpha channel: dropped (colours kept)"
+        note = f"{note} (16-bit, read as 8 bits)" if note and sixteen else note
+    else:
+        note = f"{name} is a {mode} image: converted to RGB"
+    return np.asarray(image.convert("RGB"), np.uint8), note
+
+
+def load_image(path: str | os.PathLike, *, min_side: int = 1) -> np.ndarray:
+    """Decode an image file to uint8 RGB (H, W, 3); ImageError when it is not an image or a side is below
+    `min_side` (e.g. the patch size: such an image holds less than one patch). Conversions (16-bit,
+    palette, grayscale, alpha; see `to_rgb8`) are reported with a warning."""
     try:
         with Image.open(path) as image:
-            return np.asarray(image.convert("RGB"))
+            image.seek(0)
+            rgb, note = to_rgb8(image, name=str(path))
     except FileNotFoundError:
         raise ImageError(f"{path}: no such file") from None
-    except (OSError, ValueError, Image.DecompressionBombError) as error:
+    except IsADirectoryError:
+        raise ImageError(f"{path} is a directory; expected an image file") from None
+    except (OSError, ValueError, TypeError, SyntaxError, EOFError, Image.DecompressionBombError) as error:
         raise ImageError(f"cannot decode {path} as an image ({error.__class__.__name__}: {error})") from None
+    height, width = rgb.shape[:2]
+    if min(height, width) < max(1, min_side):
+        raise ImageError(f"{path} is {width}x{height} pixels; expected at least {min_side} on each side "
+                         f"(one patch of the model)")
+    if note:
+        warnings.warn(note, stacklevel=2)
+    return rgb
 
 
 def _prepare(image: jax.Array, size: tuple[int, int]) -> jax.Array:
@@ -220,6 +296,7 @@ class Segmenter:
         if image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] != 3:
             raise ImageError(f"expected a uint8 RGB image (H, W, 3), got {image.dtype} {image.shape}")
         cfg, enc = self.config, self.encoder
+        check_background_name(parse_class_names(classes), cfg.background)
         synonyms, text = self.class_text(classes)
         class_text, synonym_mask = jnp.asarray(text.embeddings), jnp.asarray(text.mask)
         height, width = image.shape[:2]

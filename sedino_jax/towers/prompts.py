@@ -195,8 +195,16 @@ def parse_class_names(
 
 def load_class_names(path: str | os.PathLike) -> list[list[str]]:
     """A class-name file (`parse_class_names`' syntax, usually one class per line) -> synonyms per class."""
-    with open(path, encoding="utf-8") as f:
-        return parse_class_names(f.read())
+    with open(path, "rb") as f:
+        data = f.read()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as error:
+        raise SedinoError(f"{path} is not a UTF-8 text file (byte {error.start}); expected class names, "
+                          "one class per line") from None
+    if "\x00" in text:
+        raise SedinoError(f"{path} holds NUL bytes (a binary file?); expected class names, one per line")
+    return parse_class_names(text)
 
 
 def _check_templates(templates: Sequence[str]) -> list[str]:

@@ -1,0 +1,765 @@
+"""Bad input and accidents: every case is one line `sedino CMD: error: ...` with exit status 2 and nothing
+at OUT changed; --overwrite replaces checkpoints only; verified checkpoints; images read right; a writer
+killed mid-write loses nothing; random bytes and shapes raise only SedinoError."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import struct
+import subprocess
+import sys
+import textwrap
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from sedino_jax.checkpoint import (
+    MANIFEST_FILE,
+    load_checkpoint,
+    read_model_checkpoint,
+    save_checkpoint,
+)
+from sedino_jax.cli import main as sedino_main
+from sedino_jax.errors import (
+    CheckpointError,
+    ConversionError,
+    ImageError,
+    SedinoError,
+    UnverifiedCheckpointWarning,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# ------------------------------------------------------------------------------------------ helpers
+def snapshot(path: Path) -> dict:
+    """Every entry under `path` (and `path` itself) with its kind, size and mtime: equal means untouched."""
+    path = Path(path)
+    if not path.exists():
+        return {}
+    entries = [path, *sorted(path.rglob("*"))] if path.is_dir() else [path]
+    out = {}
+    for p in entries:
+        st = p.lstat()
+        out[str(p.relative_to(path.parent))] = (p.is_dir(), st.st_size, st.st_mtime_ns)
+    return out
+
+
+def write_safetensors(path: Path, tensors: dict[str, np.ndarray]) -> None:
+    """A .safetensors file written by hand (the format: u64 header length, JSON header, raw bytes)."""
+    header, blobs, offset = {}, [], 0
+    for name, array in tensors.items():
+        data = np.ascontiguousarray(array, np.float32).tobytes()
+        header[name] = {"dtype": "F32", "shape": list(array.shape),
+                        "data_offsets": [offset, offset + len(data)]}
+        blobs.append(data)
+        offset += len(data)
+    raw = json.dumps(header).encode()
+    path.write_bytes(struct.pack("<Q", len(raw)) + raw + b"".join(blobs))
+
+
+def raw_safetensors(path: Path, header, body: bytes = b"") -> None:
+    raw = json.dumps(header).encode()
+    path.write_bytes(struct.pack("<Q", len(raw)) + raw + body)
+
+
+def tiny_fb_state(width: int = 32) -> dict[str, np.ndarray]:
+    """A facebookresearch DINOv2 state dict of random tensors with the shapes of a tiny variant."""
+    from sedino_jax.towers.dinov2 import Dinov2Config
+    from weights_conversion.dinov2 import _facebookresearch_expected
+
+    config = Dinov2Config(hidden_size=width, num_layers=1, num_heads=2, mlp_dim=2 * width, pos_grid=2)
+    rng = np.random.default_rng(0)
+    return {k: rng.standard_normal(s).astype(np.float32) * 0.1
+            for k, s in _facebookresearch_expected(config).items()}
+
+
+def talk2dino_state(text_dim: int = 8, vision_dim: int = 16) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(1)
+    return {"linear_layer.weight": rng.standard_normal((vision_dim, text_dim)).astype(np.float32),
+            "linear_layer.bias": rng.standard_normal(vision_dim).astype(np.float32),
+            "hidden_layers.0.weight": rng.standard_normal((vision_dim, vision_dim)).astype(np.float32),
+            "hidden_layers.0.bias": rng.standard_normal(vision_dim).astype(np.float32)}
+
+
+def run_cli(argv: list[str], capsys) -> tuple[int, str, str]:
+    rc = sedino_main([str(a) for a in argv])
+    captured = capsys.readouterr()
+    return rc, captured.out, captured.err
+
+
+def assert_one_line_error(rc: int, err: str, command: str, match: str) -> None:
+    assert rc == 2, err
+    assert "Traceback" not in err
+    lines = [line for line in err.strip().splitlines() if not line.startswith(f"sedino {command}: warning")]
+    assert lines and lines[0].startswith(f"sedino {command}: error: "), err
+    assert len(lines) == 1, err
+    assert match.lower() in lines[0].lower(), err
+
+
+@pytest.fixture(scope="module")
+def towers(tmp_path_factory):
+    """Tiny DINOv2 and CLIP checkpoints (random weights) and an aligner that fits them."""
+    from sedino_jax.encoder.aligner import Aligner
+    from sedino_jax.towers.clip import ClipConfig, ClipTextConfig, ClipVisionConfig, init_params
+    from sedino_jax.towers.dinov2 import Dinov2Config, Dinov2Model
+
+    root = tmp_path_factory.mktemp("towers")
+    dino = Dinov2Model.random(Dinov2Config(hidden_size=32, num_layers=2, num_heads=4, mlp_dim=64, pos_grid=4))
+    save_checkpoint(root / "dino", dino.params, dino.config.to_dict())
+    clip_config = ClipConfig(
+        text=ClipTextConfig(vocab_size=49408, width=32, mlp_dim=64, depth=1, num_heads=2),
+        vision=ClipVisionConfig(image_size=32, patch_size=16, width=32, mlp_dim=64, depth=1, num_heads=2),
+        projection_dim=16)
+    save_checkpoint(root / "clip", init_params(clip_config, 1), clip_config.to_dict())
+    Aligner.random(16, 32, act="tanh").save(root / "phi")
+    return root
+
+
+# ------------------------------------------------------------------------------------------ convert
+def _convert_case(name: str, tmp: Path) -> tuple[list[str], Path, str]:
+    """(argv, the path that must not change, expected message) for one bad `sedino convert`."""
+    src = tmp / "t2d.safetensors"
+    write_safetensors(src, talk2dino_state())
+    fb = tmp / "fb.safetensors"
+    write_safetensors(fb, tiny_fb_state())
+    out = tmp / "out"
+    if name == "overwrite-not-a-checkpoint":
+        out.mkdir()
+        (out / "precious.txt").write_text("keep me")
+        return ["convert", "aligner", src, out, "--overwrite"], out, "not a sedino-jax checkpoint"
+    if name == "overwrite-cwd":
+        (tmp / "precious.txt").write_text("keep me")
+        return ["convert", "aligner", src, ".", "--overwrite"], tmp, "not a sedino-jax checkpoint"
+    if name == "overwrite-checkpoint-with-extra-files":
+        save_checkpoint(out, {"w": np.ones(3, np.float32)}, {"family": "aligner"})
+        (out / "notes.txt").write_text("mine")
+        return ["convert", "aligner", src, out, "--overwrite"], out, "not a sedino-jax checkpoint"
+    if name == "exists-without-overwrite":
+        save_checkpoint(out, {"w": np.ones(3, np.float32)}, {"family": "aligner"})
+        return ["convert", "aligner", src, out], out, "already exists"
+    if name == "out-is-a-file":
+        out.write_text("a file")
+        return ["convert", "aligner", src, out, "--overwrite"], out, "is a file"
+    if name == "out-under-a-file":
+        (tmp / "blocker").write_text("a file")
+        return ["convert", "aligner", src, tmp / "blocker" / "x"], tmp / "blocker", "is a file"
+    if name == "truncated-safetensors":
+        src.write_bytes(src.read_bytes()[:100])
+        return ["convert", "aligner", src, out], out, "truncated"
+    if name == "header-a-list":
+        raw_safetensors(src, [1, 2, 3])
+        return ["convert", "aligner", src, out], out, "header is a JSON list"
+    if name == "header-no-dtype":
+        raw_safetensors(src, {"linear_layer.weight": {"shape": [2], "data_offsets": [0, 8]}}, b"\0" * 8)
+        return ["convert", "aligner", src, out], out, "lacks dtype"
+    if name == "offsets-outside-the-file":
+        raw_safetensors(src, {"w": {"dtype": "F32", "shape": [4], "data_offsets": [0, 16]}}, b"\0" * 8)
+        return ["convert", "aligner", src, out], out, "data_offsets"
+    if name == "empty-file":
+        src.write_bytes(b"")
+        return ["convert", "aligner", src, out], out, "shorter than the 8-byte header"
+    if name == "corrupt-dinov2-config":
+        hf = tmp / "hf"
+        hf.mkdir()
+        write_safetensors(hf / "model.safetensors", {"embeddings.cls_token": np.zeros((1, 1, 8))})
+        (hf / "config.json").write_bytes(b"{\"model_type\": \"dinov2\", \x00\xff")
+        return ["convert", "dinov2", hf, out], out, "config.json is corrupt"
+    if name == "dinov2-config-wrong-type":
+        hf = tmp / "hf"
+        hf.mkdir()
+        write_safetensors(hf / "model.safetensors", {"embeddings.cls_token": np.zeros((1, 1, 8))})
+        (hf / "config.json").write_text(json.dumps({"model_type": "dinov2", "hidden_size": "big"}))
+        return ["convert", "dinov2", hf, out], out, "config.json"
+    if name == "corrupt-clip-config":
+        hf = tmp / "hf"
+        hf.mkdir()
+        (hf / "config.json").write_text("[1, 2")
+        return ["convert", "clip", hf, out], out, "config.json is corrupt"
+    if name == "fb-2d-patch-embed":
+        state = tiny_fb_state()
+        state["patch_embed.proj.weight"] = state["patch_embed.proj.weight"].reshape(32, -1)
+        write_safetensors(fb, state)
+        return ["convert", "dinov2", fb, out], out, "expected 4 dimensions"
+    if name == "fb-scalar-cls-token":
+        state = tiny_fb_state()
+        state["cls_token"] = np.float32(1.0).reshape(())
+        write_safetensors(fb, state)
+        return ["convert", "dinov2", fb, out], out, "expected 3 dimensions"
+    if name == "num-heads-0":
+        return ["convert", "dinov2", fb, out, "--num-heads", "0"], out, "--num-heads 0"
+    if name == "num-heads-negative":
+        return ["convert", "dinov2", fb, out, "--num-heads", "-1"], out, "--num-heads -1"
+    if name == "num-heads-not-a-divisor":
+        return ["convert", "dinov2", fb, out, "--num-heads", "5"], out, "positive divisor of 32"
+    raise AssertionError(name)
+
+
+CONVERT_CASES = [
+    "overwrite-not-a-checkpoint", "overwrite-cwd", "overwrite-checkpoint-with-extra-files",
+    "exists-without-overwrite", "out-is-a-file", "out-under-a-file", "truncated-safetensors", "header-a-list",
+    "header-no-dtype", "offsets-outside-the-file", "empty-file", "corrupt-dinov2-config",
+    "dinov2-config-wrong-type", "corrupt-clip-config", "fb-2d-patch-embed", "fb-scalar-cls-token",
+    "num-heads-0", "num-heads-negative", "num-heads-not-a-divisor",
+]
+
+
+@pytest.mark.parametrize("case", CONVERT_CASES)
+def test_convert_bad_input_is_one_line_and_changes_nothing(case, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    argv, guarded, match = _convert_case(case, tmp_path)
+    before, siblings = snapshot(guarded), sorted(os.listdir(tmp_path))
+    rc, _, err = run_cli(argv, capsys)
+    assert_one_line_error(rc, err, "convert", match)
+    assert snapshot(guarded) == before
+    assert sorted(os.listdir(tmp_path)) == siblings  # no temp folder left either
+
+
+def test_convert_good_sources_still_work(tmp_path, capsys):
+    write_safetensors(tmp_path / "fb.safetensors", tiny_fb_state())
+    rc, out, err = run_cli(["convert", "dinov2", tmp_path / "fb.safetensors", tmp_path / "dino",
+                            "--num-heads", "2"], capsys)
+    assert rc == 0, err
+    from sedino_jax.towers.dinov2 import Dinov2Model
+
+    model = Dinov2Model.from_checkpoint(tmp_path / "dino")
+    assert model.config.num_heads == 2 and model.config.hidden_size == 32
+
+
+def test_overwrite_replaces_a_checkpoint_atomically_with_umask_permissions(tmp_path, capsys):
+    write_safetensors(tmp_path / "t2d.safetensors", talk2dino_state())
+    out = tmp_path / "phi"
+    save_checkpoint(out, {"w": np.ones(3, np.float32)}, {"family": "aligner"})
+    # leftovers of killed writers (their pid gone) are removed by the next write to the same OUT
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    for kind in ("tmp", "old"):
+        (tmp_path / f".phi.{kind}-{dead.pid}-abc").mkdir()
+        (tmp_path / f".phi.{kind}-{dead.pid}-abc" / "junk").write_text("x")
+    (tmp_path / ".other.tmp-1-x").mkdir()  # another OUT's: not ours to touch
+    old_umask = os.umask(0o027)
+    try:
+        rc, _, err = run_cli(["convert", "aligner", tmp_path / "t2d.safetensors", out, "--overwrite"], capsys)
+    finally:
+        os.umask(old_umask)
+    assert rc == 0, err
+    assert sorted(os.listdir(tmp_path)) == [".other.tmp-1-x", "phi", "t2d.safetensors"]
+    assert sorted(os.listdir(out)) == ["config.json", MANIFEST_FILE, "params"]
+    assert (out.stat().st_mode & 0o777) == 0o750 and ((out / "params").stat().st_mode & 0o777) == 0o750
+    from sedino_jax.encoder.aligner import Aligner
+
+    phi = Aligner.from_checkpoint(out)
+    expected = talk2dino_state()["linear_layer.weight"].T
+    np.testing.assert_array_equal(np.asarray(phi.params["dense_0"]["kernel"]), expected)
+
+
+def test_a_full_disk_leaves_the_old_checkpoint(tmp_path, capsys, monkeypatch):
+    import errno
+
+    import orbax.checkpoint as ocp
+
+    write_safetensors(tmp_path / "t2d.safetensors", talk2dino_state())
+    out = tmp_path / "phi"
+    save_checkpoint(out, {"w": np.ones(3, np.float32)}, {"family": "aligner"})
+    before = snapshot(out)
+
+    def full(self, *args, **kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(ocp.StandardCheckpointer, "save", full)
+    rc, _, err = run_cli(["convert", "aligner", tmp_path / "t2d.safetensors", out, "--overwrite"], capsys)
+    assert_one_line_error(rc, err, "convert", "No space left on device")
+    assert snapshot(out) == before
+    assert sorted(os.listdir(tmp_path)) == ["phi", "t2d.safetensors"]
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
+def test_a_read_only_parent_is_refused_before_work(tmp_path, capsys):
+    write_safetensors(tmp_path / "t2d.safetensors", talk2dino_state())
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o555)
+    try:
+        rc, _, err = run_cli(["convert", "aligner", tmp_path / "t2d.safetensors", locked / "phi"], capsys)
+        assert_one_line_error(rc, err, "convert", "not writable")
+        assert os.listdir(locked) == []
+    finally:
+        locked.chmod(0o755)
+
+
+# ------------------------------------------------------------------------------------------ loading
+def _damage(kind: str, ckpt: Path) -> str:
+    """Damage a checkpoint; returns the expected message."""
+    files = sorted((p for p in (ckpt / "params").rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    biggest = files[-1]
+    if kind == "flipped-byte":
+        data = bytearray(biggest.read_bytes())
+        data[len(data) // 2] ^= 0x55
+        biggest.write_bytes(bytes(data))
+        return "sha256"
+    if kind == "truncated":
+        biggest.write_bytes(biggest.read_bytes()[: biggest.stat().st_size // 2])
+        return "truncated"
+    if kind == "missing-file":
+        biggest.unlink()
+        return "missing"
+    if kind == "edited-num-heads":
+        config = json.loads((ckpt / "config.json").read_text())
+        config["num_heads"] = 8  # still divides the width 32: only the manifest can tell
+        (ckpt / "config.json").write_text(json.dumps(config))
+        return "num_heads is 8, written as 4"
+    if kind == "heads-do-not-divide":
+        config = json.loads((ckpt / "config.json").read_text())
+        config["num_heads"] = 5
+        (ckpt / "config.json").write_text(json.dumps(config))
+        return "num_heads 5"
+    if kind == "zero-heads":
+        config = json.loads((ckpt / "config.json").read_text())
+        config["num_heads"] = 0
+        (ckpt / "config.json").write_text(json.dumps(config))
+        return "'num_heads' is 0"
+    if kind == "corrupt-config":
+        (ckpt / "config.json").write_bytes(b"\x89PNG garbage")
+        return "config.json is corrupt"
+    if kind == "corrupt-manifest":
+        (ckpt / MANIFEST_FILE).write_text("{")
+        return "manifest.json is corrupt"
+    raise AssertionError(kind)
+
+
+LOAD_CASES = ["flipped-byte", "truncated", "missing-file", "edited-num-heads", "heads-do-not-divide",
+              "zero-heads", "corrupt-config", "corrupt-manifest"]
+
+
+@pytest.mark.parametrize("case", LOAD_CASES)
+def test_a_damaged_checkpoint_is_one_line(case, towers, tmp_path, capsys, photos):
+    import shutil
+
+    shutil.copytree(towers / "dino", tmp_path / "dino")
+    match = _damage(case, tmp_path / "dino")
+    Image.fromarray(photos["chelsea"]).save(tmp_path / "cat.png")
+    out = tmp_path / "enc"
+    rc, _, err = run_cli(["encode", tmp_path / "cat.png", "--instruction", "pick up the cat", "--size", "56",
+                          "--out", out, "--dinov2", tmp_path / "dino", "--clip", towers / "clip",
+                          "--aligner", towers / "phi"], capsys)
+    assert_one_line_error(rc, err, "encode", match)
+    assert not out.exists()
+
+
+def test_library_raises_checkpoint_errors_and_verify_false_opts_out(towers, tmp_path):
+    import shutil
+
+    from sedino_jax.towers.dinov2 import Dinov2Config, Dinov2Model
+
+    shutil.copytree(towers / "dino", tmp_path / "dino")
+    _damage("flipped-byte", tmp_path / "dino")
+    with pytest.raises(CheckpointError, match="sha256"):
+        load_checkpoint(tmp_path / "dino")
+    with pytest.raises(CheckpointError, match="sha256"):
+        Dinov2Model.from_checkpoint(tmp_path / "dino")
+    try:  # without verification the damaged bytes may decode; anything raised is still a SedinoError
+        read_model_checkpoint(tmp_path / "dino", Dinov2Config, verify=False)
+    except SedinoError:
+        pass
+
+
+def test_non_finite_params_are_an_error(tmp_path):
+    from sedino_jax.encoder.aligner import Aligner
+
+    phi = Aligner.random(4, 8)
+    params = {k: {n: np.array(a) for n, a in v.items()} for k, v in phi.params.items()}
+    params["dense_1"]["kernel"][2, 3] = np.nan
+    save_checkpoint(tmp_path / "phi", params, phi.config.to_dict())
+    with pytest.raises(CheckpointError, match="dense_1/kernel holds 1 non-finite"):
+        Aligner.from_checkpoint(tmp_path / "phi")
+    loaded = Aligner.from_checkpoint(tmp_path / "phi", verify=False)
+    assert np.isnan(np.asarray(loaded.params["dense_1"]["kernel"])[2, 3])
+
+
+def test_shapes_that_do_not_fit_the_config_name_the_field(towers, tmp_path):
+    import shutil
+
+    from sedino_jax.towers.dinov2 import Dinov2Model
+
+    shutil.copytree(towers / "dino", tmp_path / "dino")
+    (tmp_path / "dino" / MANIFEST_FILE).unlink()  # an older checkpoint: only the shapes can tell
+    config = json.loads((tmp_path / "dino" / "config.json").read_text())
+    config["num_layers"] = 3
+    (tmp_path / "dino" / "config.json").write_text(json.dumps(config))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UnverifiedCheckpointWarning)
+        with pytest.raises(CheckpointError, match="num_layers"):
+            Dinov2Model.from_checkpoint(tmp_path / "dino")
+
+
+def test_an_older_checkpoint_loads_with_a_warning(towers, tmp_path, capsys, photos):
+    import shutil
+
+    from sedino_jax.encoder.aligner import Aligner
+
+    shutil.copytree(towers / "phi", tmp_path / "phi")
+    (tmp_path / "phi" / MANIFEST_FILE).unlink()
+    with pytest.warns(UnverifiedCheckpointWarning, match="not verified"):
+        phi = Aligner.from_checkpoint(tmp_path / "phi")
+    reference = Aligner.from_checkpoint(towers / "phi")
+    np.testing.assert_array_equal(np.asarray(phi.params["dense_0"]["kernel"]),
+                                  np.asarray(reference.params["dense_0"]["kernel"]))
+
+
+# ------------------------------------------------------------------------------------------ encode, segment
+def _encode_case(name: str, tmp: Path, towers: Path) -> tuple[list[str], Path, str]:
+    image = tmp / "cat.png"
+    weights = ["--dinov2", towers / "dino", "--clip", towers / "clip", "--aligner", towers / "phi"]
+    out = tmp / "o"
+    base = ["encode", image, "--instruction", "pick up the cat", "--out", out]
+    if name == "size-0":
+        return base + ["--size", "0", *weights], out, "--size 0"
+    if name == "size-negative":
+        return base + ["--size", "-56", *weights], out, "--size -56"
+    if name == "size-not-a-multiple":
+        return base + ["--size", "50", *weights], out, "multiple of the patch size 14"
+    if name == "threshold-nan":
+        return base + ["--threshold", "nan", *weights], out, "--threshold nan"
+    if name == "max-tags-0":
+        return base + ["--max-tags", "0", *weights], out, "--max-tags 0"
+    if name == "out-is-a-file":
+        out.write_text("a file")
+        return base + weights, out, "is a file"
+    if name == "image-smaller-than-a-patch":
+        Image.fromarray(np.zeros((10, 40, 3), np.uint8)).save(image)
+        return base + ["--size", "56", *weights], out, "40x10 pixels"
+    if name == "segment-binary-classes-file":
+        (tmp / "classes.bin").write_bytes(bytes(range(256)))
+        return (["segment", image, "--classes-file", tmp / "classes.bin", "--out", out, *weights], out,
+                "not a UTF-8 text file")
+    if name == "segment-nul-classes-file":
+        (tmp / "classes.txt").write_bytes(b"cat\x00dog\n")
+        return (["segment", image, "--classes-file", tmp / "classes.txt", "--out", out, *weights], out,
+                "NUL bytes")
+    if name == "segment-background-class":
+        return (["segment", image, "--classes", "cat,background", "--out", out, *weights], out,
+                "named 'background'")
+    if name == "segment-background-nan":
+        return (["segment", image, "--classes", "cat", "--background", "nan", "--out", out, *weights], out,
+                "--background nan")
+    if name == "segment-stride-0":
+        return (["segment", image, "--classes", "cat", "--slide", "--stride", "0", "--out", out, *weights],
+                out, "--stride 0")
+    if name == "segment-out-under-a-file":
+        (tmp / "blocker").write_text("x")
+        return (["segment", image, "--classes", "cat", "--out", tmp / "blocker" / "o", *weights],
+                tmp / "blocker", "is a file")
+    raise AssertionError(name)
+
+
+ENCODE_CASES = ["size-0", "size-negative", "size-not-a-multiple", "threshold-nan", "max-tags-0",
+                "out-is-a-file", "image-smaller-than-a-patch", "segment-binary-classes-file",
+                "segment-nul-classes-file", "segment-background-class", "segment-background-nan",
+                "segment-stride-0", "segment-out-under-a-file"]
+
+
+@pytest.mark.parametrize("case", ENCODE_CASES)
+def test_encode_segment_bad_input_is_one_line_before_work(case, towers, tmp_path, capsys, photos,
+                                                          monkeypatch):
+    import sedino_jax.loading
+
+    Image.fromarray(photos["chelsea"]).save(tmp_path / "cat.png")
+    argv, guarded, match = _encode_case(case, tmp_path, towers)
+    before = snapshot(guarded)
+
+    def no_towers(*args, **kwargs):
+        raise AssertionError("the towers were loaded before the input was checked")
+
+    monkeypatch.setattr(sedino_jax.loading, "load_encoder", no_towers)
+    rc, _, err = run_cli(argv, capsys)
+    assert_one_line_error(rc, err, argv[0], match)
+    assert snapshot(guarded) == before
+
+
+def test_a_long_tag_gives_short_distinct_file_names(towers, tmp_path, capsys, photos):
+    Image.fromarray(photos["chelsea"]).save(tmp_path / "cat.png")
+    word = "x" * 2000
+    rc, out, err = run_cli(["encode", tmp_path / "cat.png", "--instruction", f"pick up the {word}",
+                            "--size", "56", "--out", tmp_path / "enc", "--dinov2", towers / "dino",
+                            "--clip", towers / "clip", "--aligner", towers / "phi"], capsys)
+    assert rc == 0, err
+    names = sorted(os.listdir(tmp_path / "enc"))
+    assert len(names) == 3 and all(len(n.encode()) <= 255 for n in names)
+    assert any(n.startswith("tag0_xxx") and n.endswith("_similarity.png") for n in names)
+
+
+def test_background_as_a_class_without_a_background_channel(towers, tmp_path, capsys, photos):
+    Image.fromarray(photos["chelsea"]).save(tmp_path / "cat.png")
+    rc, out, err = run_cli(["segment", tmp_path / "cat.png", "--classes", "cat,background", "--background",
+                            "-1", "--size", "56", "--out", tmp_path / "seg", "--dinov2", towers / "dino",
+                            "--clip", towers / "clip", "--aligner", towers / "phi"], capsys)
+    assert rc == 0, err
+    labels = np.asarray(Image.open(tmp_path / "seg" / "cat_labels.png"))
+    rows = [line.split() for line in out.splitlines()[1:3]]
+    assert [r[1] for r in rows] == ["cat", "background"]
+    assert [int(r[2]) for r in rows] == [int((labels == 0).sum()), int((labels == 1).sum())]
+
+
+# ------------------------------------------------------------------------------------------ images
+def _png16(path: Path, array: np.ndarray) -> None:
+    Image.fromarray(array.astype(np.uint16)).save(path)  # mode I;16
+
+
+def test_16_bit_grayscale_is_scaled_not_clipped(tmp_path):
+    from sedino_jax.encoder.segmentation import load_image
+
+    values = np.random.default_rng(0).integers(0, 65536, (30, 40)).astype(np.uint16)
+    _png16(tmp_path / "g16.png", values)
+    with pytest.warns(UserWarning, match="16-bit"):
+        rgb = load_image(tmp_path / "g16.png")
+    expected = np.floor(values / 257.0 + 0.5).astype(np.uint8)  # the nearest 8-bit level
+    assert rgb.shape == (30, 40, 3) and rgb.dtype == np.uint8
+    np.testing.assert_array_equal(rgb, np.repeat(expected[..., None], 3, -1))
+
+
+def test_palette_grayscale_and_rgba_are_converted_with_a_note(tmp_path):
+    from sedino_jax.encoder.segmentation import load_image
+
+    rng = np.random.default_rng(0)
+    palette = rng.integers(0, 256, (256, 3)).astype(np.uint8)
+    index = rng.integers(0, 256, (20, 24)).astype(np.uint8)
+    image = Image.fromarray(index, mode="P")
+    image.putpalette(palette.ravel().tolist())
+    image.save(tmp_path / "p.png")
+    with pytest.warns(UserWarning, match="palette"):
+        np.testing.assert_array_equal(load_image(tmp_path / "p.png"), palette[index])
+    gray = rng.integers(0, 256, (20, 24)).astype(np.uint8)
+    Image.fromarray(gray).save(tmp_path / "l.png")
+    with pytest.warns(UserWarning, match="grayscale"):
+        np.testing.assert_array_equal(load_image(tmp_path / "l.png"), np.repeat(gray[..., None], 3, -1))
+    rgba = rng.integers(0, 256, (20, 24, 4)).astype(np.uint8)
+    Image.fromarray(rgba, mode="RGBA").save(tmp_path / "a.png")
+    with pytest.warns(UserWarning, match="alpha"):
+        np.testing.assert_array_equal(load_image(tmp_path / "a.png"), rgba[..., :3])
+    rgb = rng.integers(0, 256, (20, 24, 3)).astype(np.uint8)
+    Image.fromarray(rgb).save(tmp_path / "rgb.png")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a plain RGB image: no note
+        np.testing.assert_array_equal(load_image(tmp_path / "rgb.png"), rgb)
+
+
+def test_an_image_smaller_than_a_patch_is_refused(tmp_path):
+    from sedino_jax.encoder.segmentation import load_image
+
+    Image.fromarray(np.zeros((13, 100, 3), np.uint8)).save(tmp_path / "thin.png")
+    with pytest.raises(ImageError, match="100x13 pixels; expected at least 14"):
+        load_image(tmp_path / "thin.png", min_side=14)
+    assert load_image(tmp_path / "thin.png").shape == (13, 100, 3)
+
+
+# ------------------------------------------------------------------------------------------ the CLI itself
+def test_unexpected_errors_are_one_line_with_a_hint_and_debug_shows_the_traceback(monkeypatch, capsys):
+    import sedino_jax.encoder.tags as tags
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("boom\nsecond line")
+
+    monkeypatch.setattr(tags, "extract_tags", broken)
+    monkeypatch.delenv("SEDINO_DEBUG", raising=False)
+    rc, _, err = run_cli(["tags", "pick up the cup"], capsys)
+    assert rc == 1 and err.count("\n") == 1 and "SEDINO_DEBUG=1" in err and "RuntimeError: boom" in err
+    monkeypatch.setenv("SEDINO_DEBUG", "1")
+    with pytest.raises(RuntimeError, match="boom"):
+        sedino_main(["tags", "pick up the cup"])
+
+
+def test_os_errors_are_one_line(monkeypatch, capsys):
+    import errno
+
+    import sedino_jax.encoder.tags as tags
+
+    def denied(*args, **kwargs):
+        raise PermissionError(errno.EACCES, "Permission denied", "/some/file")
+
+    monkeypatch.setattr(tags, "extract_tags", denied)
+    monkeypatch.delenv("SEDINO_DEBUG", raising=False)
+    rc, _, err = run_cli(["tags", "x"], capsys)
+    assert rc == 2 and err == "sedino tags: error: Permission denied: /some/file\n"
+
+
+def test_check_writable_and_safe_filename(tmp_path):
+    from sedino_jax.errors import OutputError
+    from sedino_jax.io import atomic_write_text, check_writable, safe_filename
+
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(OutputError, match="is a directory"):
+        check_writable(tmp_path, "--json")
+    with pytest.raises(OutputError, match="is a file"):
+        check_writable(tmp_path / "f" / "x.json", "--json")
+    with pytest.raises(OutputError, match="is a file"):
+        check_writable(tmp_path / "f", "--out", directory=True)
+    assert check_writable(tmp_path / "new" / "deep" / "x.json", "--json") == tmp_path / "new/deep/x.json"
+    assert not (tmp_path / "new").exists()
+    long_a, long_b = "ä" * 1000 + "a", "ä" * 1000 + "b"
+    a, b = safe_filename(long_a, suffix=".png"), safe_filename(long_b, suffix=".png")
+    assert a != b and len(a.encode()) <= 120 and a.endswith(".png") and a.startswith("ää")
+    assert safe_filename("../etc/passwd") == "_._etc_passwd" and safe_filename("cup") == "cup"
+    import stat
+
+    if stat.S_ISCHR(os.stat("/dev/full").st_mode):  # a device is written into, never renamed over
+        with pytest.raises(OutputError, match="No space left"):
+            atomic_write_text("/dev/full", "x" * 10)
+        assert stat.S_ISCHR(os.stat("/dev/full").st_mode)
+    atomic_write_text(tmp_path / "r.json", "{}")
+    assert (tmp_path / "r.json").read_text() == "{}" and sorted(os.listdir(tmp_path)) == ["f", "r.json"]
+
+
+# ------------------------------------------------------------------------------------------ kill mid-write
+KILL_SCRIPT = textwrap.dedent("""
+    import sys
+    import numpy as np
+    from sedino_jax.checkpoint import save_checkpoint
+    params = {f"w{i}": np.full((1024, 1024), float(i), np.float32) for i in range(24)}  # 96 MB
+    while True:
+        save_checkpoint(sys.argv[1], params, {"family": "aligner", "run": "killed"}, overwrite=True)
+""")
+
+
+@pytest.mark.slow
+def test_a_writer_killed_mid_write_loses_nothing(tmp_path):
+    out = tmp_path / "ckpt"
+    save_checkpoint(out, {"w": np.arange(6, dtype=np.float32)}, {"family": "aligner", "run": "old"})
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.Popen([sys.executable, "-c", KILL_SCRIPT, str(out)], env=env, cwd=ROOT)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and not any(p.name.startswith(".ckpt.tmp-") for p in tmp_path.iterdir()):
+            time.sleep(0.005)
+        time.sleep(0.05)  # inside the write of the params
+        assert proc.poll() is None, "the writer ended on its own"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    left = [p.name for p in tmp_path.iterdir() if p.name != "ckpt"]
+    assert left and all(n.startswith((".ckpt.tmp-", ".ckpt.old-")) for n in left)
+    params, config = load_checkpoint(out)  # verified: either the old or a complete new checkpoint
+    assert config["run"] in ("old", "killed")
+    if config["run"] == "old":
+        np.testing.assert_array_equal(params["w"], np.arange(6, dtype=np.float32))
+    save_checkpoint(out, {"w": np.ones(2, np.float32)}, {"family": "aligner", "run": "next"}, overwrite=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]
+    assert load_checkpoint(out)[1]["run"] == "next"
+
+
+# ------------------------------------------------------------------------------------------ properties
+hypothesis = pytest.importorskip("hypothesis")
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+PROPERTY = settings(max_examples=40, deadline=None,
+                    suppress_health_check=[HealthCheck.function_scoped_fixture])
+
+
+@PROPERTY
+@given(data=st.binary(max_size=600))
+def test_random_bytes_as_safetensors_raise_only_conversion_errors(tmp_path, data):
+    from weights_conversion.state_dict import read_safetensors
+
+    path = tmp_path / "x.safetensors"
+    path.write_bytes(data)
+    try:
+        read_safetensors(path)
+    except ConversionError:
+        pass
+
+
+@PROPERTY
+@given(header=st.recursive(st.none() | st.booleans() | st.integers(-5, 50) | st.text(max_size=5),
+                           lambda inner: st.lists(inner, max_size=3) | st.dictionaries(
+                               st.sampled_from(["dtype", "shape", "data_offsets", "w", "__metadata__"]),
+                               inner, max_size=4), max_leaves=12),
+       body=st.binary(max_size=64))
+def test_random_headers_raise_only_conversion_errors(tmp_path, header, body):
+    from weights_conversion.state_dict import read_safetensors
+
+    path = tmp_path / "x.safetensors"
+    raw_safetensors(path, {"w": header} if not isinstance(header, dict) else header, body)
+    try:
+        read_safetensors(path)
+    except ConversionError:
+        pass
+
+
+@PROPERTY
+@given(data=st.binary(max_size=400),
+       prefix=st.sampled_from([b"", b"\x89PNG\r\n\x1a\n", b"GIF89a", b"\xff\xd8"]))
+def test_random_bytes_as_an_image_raise_only_image_errors(tmp_path, data, prefix):
+    from sedino_jax.encoder.segmentation import load_image
+
+    path = tmp_path / "x.png"
+    path.write_bytes(prefix + data)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            image = load_image(path)
+        assert image.dtype == np.uint8 and image.ndim == 3 and image.shape[-1] == 3
+    except ImageError:
+        pass
+
+
+@PROPERTY
+@given(height=st.integers(1, 20), width=st.integers(1, 20),
+       mode=st.sampled_from(["L", "LA", "RGB", "RGBA", "P", "I;16", "I", "F", "1", "CMYK"]),
+       seed=st.integers(0, 3))
+def test_random_shapes_and_modes_decode_to_uint8_rgb(tmp_path, height, width, mode, seed):
+    from sedino_jax.encoder.segmentation import load_image
+
+    image = Image.effect_noise((width, height), 60 + 10 * seed).convert(mode)
+    suffix = ".tiff" if mode in ("F", "CMYK", "I") else ".png"
+    image.save(tmp_path / f"x{suffix}")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            rgb = load_image(tmp_path / f"x{suffix}", min_side=4)
+        assert rgb.shape == (height, width, 3) and rgb.dtype == np.uint8
+    except ImageError:
+        assert min(height, width) < 4
+
+
+@pytest.fixture(scope="module")
+def small_checkpoint(tmp_path_factory):
+    root = tmp_path_factory.mktemp("small")
+    params = {"a": np.arange(12, dtype=np.float32).reshape(3, 4), "b": np.ones(5, np.float32)}
+    save_checkpoint(root / "c", params, {"family": "aligner"})
+    return root / "c"
+
+
+@PROPERTY
+@given(choice=st.integers(0, 10_000), position=st.floats(0, 1), byte=st.integers(1, 255),
+       truncate=st.booleans())
+def test_random_corruptions_of_a_checkpoint_are_caught(tmp_path, small_checkpoint, choice, position, byte,
+                                                       truncate):
+    import shutil
+
+    target = tmp_path / f"c{choice}"
+    shutil.copytree(small_checkpoint, target)
+    files = sorted(p for p in target.rglob("*") if p.is_file())
+    victim = files[choice % len(files)]
+    data = bytearray(victim.read_bytes())
+    at = min(int(position * len(data)), max(len(data) - 1, 0))
+    if truncate or not data:
+        data = data[:at]
+    else:
+        data[at] ^= byte
+    victim.write_bytes(bytes(data))
+    try:
+        params, config = load_checkpoint(target)
+    except SedinoError:
+        pass
+    else:  # only a change that means nothing (JSON whitespace) may load, and then it loads the same thing
+        assert victim.suffix == ".json" and config == {"family": "aligner"}
+        np.testing.assert_array_equal(params["a"], np.arange(12, dtype=np.float32).reshape(3, 4))
+    shutil.rmtree(target)

@@ -59,6 +59,6 @@ def require(value: str | None, family: str, flag: str) -> str:
     path = resolve(value, family)
     if path is None:
         raise SedinoError(f"{flag} CKPT is required: no converted {family} checkpoint at "
-                          f"{checkpoint_path(family)} (install one with sedino convert {family} SRC --install, "
-                          f"or set ${HOME_ENV})")
+                          f"{checkpoint_path(family)} (install one with sedino convert {family} SRC "
+                          f"--install, or set ${HOME_ENV})")
     return path

@@ -20,7 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     for name, (module_name, help_text) in FAMILIES.items():
         sub = families.add_parser(name, help=help_text)
         sub.add_argument("src", metavar="SRC", help="checkpoint file, Hugging Face directory, or Hub id")
-        sub.add_argument("out", metavar="OUT", nargs="?", help="output checkpoint directory (or --install)")
+        sub.add_argument("out", metavar="OUT", nargs="?", help="output checkpoint dir (or --install)")
         sub.add_argument("--install", action="store_true",
                          help="write OUT to $SEDINO_HOME (default ~/.cache/sedino), where the CLIs and the demo "
                               "look for it by default")

@@ -22,8 +22,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         sub.add_argument("src", metavar="SRC", help="checkpoint file, Hugging Face directory, or Hub id")
         sub.add_argument("out", metavar="OUT", nargs="?", help="output checkpoint dir (or --install)")
         sub.add_argument("--install", action="store_true",
-                         help="write OUT to $SEDINO_HOME (default ~/.cache/sedino), where the CLIs and the demo "
-                              "look for it by default")
+                         help="write to $SEDINO_HOME (default ~/.cache/sedino), where the CLIs and the "
+                              "demo look for it by default")
         sub.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
         sub.add_argument("--verify", action="store_true", help="compare with the PyTorch model on a photo")
         module = importlib.import_module(module_name)

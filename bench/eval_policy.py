@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=40, help="steps of each timed episode")
     parser.add_argument("--size", type=int, default=224, help="rendered and encoder image side")
     parser.add_argument("--dtype", choices=("bfloat16", "float32"), default="bfloat16")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5, help="timed calls of the render and encoder parts")
     parser.add_argument("--json", help="write the results here")
     args = parser.parse_args(argv)
 
@@ -104,9 +104,10 @@ def main(argv: list[str] | None = None) -> int:
     }
 
     def timed_rollout(env, policy, params, features) -> tuple[float, float]:
-        """(env steps/s median over repeats, compile s) of rollout.evaluate on one round of n worlds."""
+        """(env steps/s of the compiled scan, compile s) of rollout.evaluate on one round of n worlds (one
+        call: each call compiles its own program, and its steps/s already excludes the compile)."""
         t0 = time.perf_counter()
-        first = rollout.evaluate(
+        res = rollout.evaluate(
             env,
             policy,
             params,
@@ -117,28 +118,13 @@ def main(argv: list[str] | None = None) -> int:
             progress=False,
         )
         total = time.perf_counter() - t0
-        sps = [first.steps_per_second]
-        for _ in range(args.repeats - 1):
-            sps.append(
-                rollout.evaluate(
-                    env,
-                    policy,
-                    params,
-                    instruction_features=features,
-                    num_envs=n,
-                    episodes=n,
-                    max_steps=args.steps,
-                    progress=False,
-                ).steps_per_second
-            )
-        run_s = n * args.steps / first.steps_per_second
-        return float(np.median(sps)), total - run_s
+        return float(res.steps_per_second), total - n * args.steps / res.steps_per_second
 
     # full: everything in one scan
     env = TabletopEnv(EnvConfig(suite="spatial", camera="agentview", image_size=(size, size)))
     table = model.instruction_table(env.instructions)
     full_sps, compile_s = timed_rollout(env, model.policy(), model.rollout_params, table)
-    print(f"{stamp()} full: {full_sps:,.0f} env steps/s (compile + first run overhead {compile_s:.1f} s)")
+    print(f"{stamp()} full: {full_sps:,.0f} env steps/s (compile {compile_s:.1f} s)")
 
     # physics alone: random actions, no camera
     phys_env = TabletopEnv(EnvConfig(suite="spatial"))

@@ -67,7 +67,8 @@ def _device() -> str:
     import jax
 
     d = jax.devices()[0]
-    return f"{d.platform}:{getattr(d, 'device_kind', '')}".rstrip(":")
+    kind = str(getattr(d, "device_kind", "") or "")
+    return d.platform if kind.lower() in ("", d.platform) else f"{d.platform}: {kind}"
 
 
 def _finish(records: list[dict], paths: dict, steps: int, seconds: float, name: str, extra: dict) -> dict:
@@ -419,7 +420,7 @@ def plot_paths(results: dict[str, dict], path: str | Path) -> None:
     suites = [
         s for s in ("spatial", "object", "goal", "long") if any(s in r["suites"] for r in results.values())
     ]
-    fig, axes = plt.subplots(1, len(suites), figsize=(3.4 * len(suites), 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, len(suites), figsize=(max(4.8, 3.4 * len(suites)), 3.8), squeeze=False)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for j, s in enumerate(suites):
         ax = axes[0, j]

@@ -142,7 +142,7 @@ class EnsembleState:
 
 
 class LearnedPolicy:
-    """`sim.policy.Policy` of a PolicyModel: params = {"head": ..., "towers": ...} (`model.rollout_params`),
+    """`sim.policy.Policy` of a PolicyModel: params = `model.rollout_params` (head, normalisation, towers),
     instruction_features = the packed instruction row of the world's task (`model.instruction_table`)."""
 
     privileged = False
@@ -198,22 +198,36 @@ class PolicyModel:
         self._sample = jax.jit(self.apply)
 
     # ------------------------------------------------------------------------------------------ pure
-    def head(self, head_params: Any, tokens: jax.Array, proprio: jax.Array, text: jax.Array) -> jax.Array:
-        """tokens (B, N, D), raw proprio (B, 12), text (B, P) -> (B, H, A)."""
-        proprio = (proprio - self._mean) / self._std
+    def head(
+        self,
+        head_params: Any,
+        tokens: jax.Array,
+        proprio: jax.Array,
+        text: jax.Array,
+        norm: dict | None = None,
+    ) -> jax.Array:
+        """tokens (B, N, D), raw proprio (B, 12), text (B, P) -> (B, H, A). `norm` {"mean", "std"} of the
+        proprioception (default: this model's)."""
+        norm = self.norm if norm is None else norm
+        proprio = (proprio - norm["mean"]) / norm["std"]
         return self.module.apply({"params": head_params}, tokens, proprio, text)
 
     def apply(self, params: dict, frames: jax.Array, proprio: jax.Array, rows: jax.Array) -> jax.Array:
-        """params {"head", "towers"}; frames (B, S, S, 3) uint8; proprio (B, 12); packed instruction rows
-        (B, F) -> action chunks (B, H, A)."""
+        """params {"head", "norm", "towers"} (`rollout_params`); frames (B, S, S, 3) uint8; proprio (B, 12);
+        packed instruction rows (B, F) -> action chunks (B, H, A). Everything a trained policy changes is in
+        params, so one compiled rollout serves every checkpoint of the same shapes."""
         tokens = self.towers.features(params["towers"], frames, rows)  # (B, N, D)
         text, _, _ = self.towers.unpack(rows)
-        return self.head(params["head"], tokens, proprio, text)
+        return self.head(params["head"], tokens, proprio, text, params["norm"])
 
     # ------------------------------------------------------------------------------------------ use
     @property
+    def norm(self) -> dict:
+        return {"mean": self._mean, "std": self._std}
+
+    @property
     def rollout_params(self) -> dict:
-        return {"head": self.params, "towers": self.towers.params}
+        return {"head": self.params, "norm": self.norm, "towers": self.towers.params}
 
     def instruction_table(self, instructions: list[str]) -> np.ndarray:
         return self.towers.instruction_table(instructions)

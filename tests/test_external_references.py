@@ -142,16 +142,18 @@ def _rel(got, expected) -> float:
 def test_interpolation_rules_against_transformers_and_facebookresearch(registers, photos, tmp_path,
                                                                        monkeypatch):
     from sedino_jax import load_dinov2
-    from sedino_jax.towers.dinov2 import Dinov2Model
+    from sedino_jax.towers.dinov2 import INTERPOLATION_RULES, Dinov2Model
     from sedino_jax.towers.preprocessing import preprocess
 
     hf = _hf_model(registers, tmp_path)
     ours = load_dinov2(tmp_path / "hf")  # converted by the package from the saved files
     assert ours.config.num_register_tokens == (4 if registers else 0)
     fb_rule = (True, 0.0) if registers else (False, 0.1)  # facebookresearch's hub models
-    fb_config = dataclasses.replace(ours.config, interpolate_antialias=fb_rule[0],
-                                    interpolate_offset=fb_rule[1],
-                                    origin="facebookresearch-registers" if registers else "facebookresearch")
+    # the package's rule for facebookresearch checkpoints (what its converter puts in their configs)
+    origin = "facebookresearch-registers" if registers else "facebookresearch"
+    antialias, offset = INTERPOLATION_RULES[origin]
+    fb_config = dataclasses.replace(ours.config, interpolate_antialias=antialias, interpolate_offset=offset,
+                                    origin=origin)
     fb_ours = Dinov2Model(config=fb_config, params=ours.params)
     embeddings_class = type(hf.embeddings)
     for grid in GRIDS:

@@ -9,7 +9,7 @@ Layout of a checkpoint directory OUT:
 
 Writing: everything goes to a hidden sibling `.OUT.tmp-<pid>-<random>` first; an existing OUT is replaced
 only with `overwrite=True` and only if it is a checkpoint of this project (a config.json with a "family",
-params/, and nothing else beside them but manifest.json). The old OUT is renamed aside
+params/, and nothing else beside them but manifest.json) or an empty folder. The old OUT is renamed aside
 (`.OUT.old-<pid>-<random>`), the new one renamed into place, then the old one deleted, so a crash leaves
 either the old or the new checkpoint at OUT, never a half-written one. Leftover siblings of killed writers
 (their process gone) are removed by the next write to the same OUT. Folders get the permissions the umask
@@ -238,7 +238,7 @@ def check_checkpoint_target(out: str | os.PathLike, *, overwrite: bool = False) 
             raise CheckpointError(f"{out} is a file, not a checkpoint directory; nothing was written to it")
         if not overwrite:
             raise CheckpointError(f"{out} already exists; pass --overwrite (overwrite=True) to replace it")
-        if checkpoint_family(out) is None:
+        if checkpoint_family(out) is None and any(out.iterdir()):  # an empty folder holds nothing to lose
             raise CheckpointError(
                 f"{out} is not a sedino-jax checkpoint (expected only {CONFIG_FILE} with a \"family\", "
                 f"{PARAMS_DIR}/ and {MANIFEST_FILE} inside it): --overwrite replaces checkpoints only, so "

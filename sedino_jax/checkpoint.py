@@ -256,6 +256,16 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
+def _sha256_all(paths: list[Path]) -> list[str]:
+    """sha256 of many files on threads (hashlib releases the GIL on large buffers)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    if len(paths) < 2:
+        return [_sha256(p) for p in paths]
+    with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1, len(paths))) as pool:
+        return list(pool.map(_sha256, paths))
+
+
 def _param_files(root: Path) -> dict[str, Path]:
     """Files under root/params by their path relative to root ("params/...")."""
     return {p.relative_to(root).as_posix(): p for p in sorted((root / PARAMS_DIR).rglob("*")) if p.is_file()}
@@ -273,7 +283,10 @@ def _array_table(params: Any) -> dict[str, dict]:
 
 
 def _make_manifest(root: Path, params: Any, config: dict) -> dict:
-    files = {name: {"sha256": _sha256(p), "size": p.stat().st_size} for name, p in _param_files(root).items()}
+    paths = _param_files(root)
+    digests = _sha256_all(list(paths.values()))
+    files = {name: {"sha256": digest, "size": p.stat().st_size}
+             for (name, p), digest in zip(paths.items(), digests, strict=True)}
     return {"format": MANIFEST_FORMAT, "config": config, "files": files, "arrays": _array_table(params)}
 
 
@@ -405,7 +418,10 @@ def _verify_files(path: Path, manifest: dict, config: dict) -> None:
                 f"{path} is truncated or corrupt: {name} has {file.stat().st_size} bytes, its manifest says "
                 f"{entry.get('size')}; convert or copy it again"
             )
-        if _sha256(file) != entry.get("sha256"):
+    names = list(manifest["files"])
+    for name, digest in zip(names, _sha256_all([files[n] for n in names]), strict=True):
+        entry = manifest["files"][name]
+        if digest != entry.get("sha256"):
             raise CheckpointError(
                 f"{path} is corrupt: the sha256 of {name} differs from its manifest (the file changed after "
                 "it was written); convert or copy it again"

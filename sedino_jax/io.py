@@ -24,10 +24,22 @@ def _nearest_existing(path: Path) -> Path:
     return path
 
 
+def _probe_directory(directory: Path) -> str | None:
+    """Why nothing can be created in `directory` (None if it can): a real try, since permission bits say
+    nothing about read-only mounts, special file systems or a root user."""
+    try:
+        with tempfile.TemporaryFile(dir=directory, prefix=".sedino-probe-"):
+            pass
+    except OSError as error:
+        return error.strerror or str(error)
+    return None
+
+
 def check_writable(path: str | os.PathLike, what: str, *, directory: bool = False) -> Path:
     """Raise OutputError unless `path` can be written: for a file (`directory=False`) not a directory,
     writable if it exists, else creatable; for a directory, a writable directory or creatable. `what`
-    names it in the message ("--json", "OUT"). Creates nothing; returns the absolute path."""
+    names it in the message ("--json", "OUT"). Tries to create (and removes) a temporary file in the folder,
+    so read-only mounts are caught whatever the permission bits say. Returns the absolute path."""
     path = Path(os.path.abspath(os.fspath(path)))
     if not path.name and not directory:
         raise OutputError(f"{what} {path} is not a file name; expected a path such as out/result.json")
@@ -41,13 +53,27 @@ def check_writable(path: str | os.PathLike, what: str, *, directory: bool = Fals
             raise OutputError(f"{what} {path} is a directory; expected a file path such as {path}/out.json")
         if not os.access(path, os.W_OK) or (directory and not os.access(path, os.X_OK)):
             raise OutputError(f"{what} {path} is not writable (permission denied or a read-only file system)")
+        reason = None
+        if directory:
+            reason = _probe_directory(path)
+        elif path.is_file():  # written in place or replaced through a sibling: both must work
+            try:
+                with open(path, "ab"):
+                    pass
+            except OSError as error:
+                reason = error.strerror or str(error)
+            reason = reason or _probe_directory(path.parent)
+        if reason:
+            raise OutputError(f"{what} {path} is not writable ({reason})")
         return path
     base = _nearest_existing(path.parent)
     if not base.is_dir():
         raise OutputError(f"{what} {path}: {base} is a file, not a directory; expected a directory there")
-    if not os.access(base, os.W_OK | os.X_OK):
-        raise OutputError(f"{what} {path}: cannot create it in {base} (permission denied or a read-only file "
-                          "system); expected a writable directory")
+    reason = None if os.access(base, os.W_OK | os.X_OK) else "permission denied"
+    reason = reason or _probe_directory(base)
+    if reason:
+        raise OutputError(f"{what} {path}: cannot create it in {base} ({reason}); expected a writable "
+                          "directory")
     return path
 
 

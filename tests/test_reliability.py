@@ -600,6 +600,11 @@ def test_check_writable_and_safe_filename(tmp_path):
     with pytest.raises(OutputError, match="is a file"):
         check_writable(tmp_path / "f", "--out", directory=True)
     assert check_writable(tmp_path / "new" / "deep" / "x.json", "--json") == tmp_path / "new/deep/x.json"
+    try:  # sysfs refuses new files even to root: a real read-only place whatever the permission bits
+        open("/sys/sedino-probe.json", "w").close()
+    except OSError:
+        with pytest.raises(OutputError, match="cannot create it in /sys"):
+            check_writable("/sys/sedino-probe.json", "--json")
     assert not (tmp_path / "new").exists()
     long_a, long_b = "ä" * 1000 + "a", "ä" * 1000 + "b"
     a, b = safe_filename(long_a, suffix=".png"), safe_filename(long_b, suffix=".png")

@@ -116,7 +116,7 @@ def _load_encoder(args: argparse.Namespace, **kwargs):
         encoder = load_encoder(args.dinov2, args.clip, args.aligner, act=args.act, preset=args.preset,
                                dtype=jnp.bfloat16 if args.bf16 else None, **kwargs)
     for warning in caught:
-        print(f"warning: {warning.message}", file=sys.stderr)
+        print(f"sedino {args.command}: warning: {warning.message}", file=sys.stderr)
     return encoder
 
 

@@ -217,8 +217,7 @@ def gelu(x: jax.Array) -> jax.Array:
     """Exact GELU in float32 as PyTorch writes it, x/2 · (1 + erf(x/√2)), returned in x's dtype.
 
     jax.nn.gelu's exact form goes through erfc, which XLA splits into two passes over the activations on a
-    GPU (6.8 ms of a 42 ms ViT-B batch of 256 on an H100); this form fuses with the bias add into one pass
-    and is as fast as the tanh approximation.
+    GPU; this form fuses with the bias add into one pass and is as fast as the tanh approximation.
     """
     y = x.astype(jnp.float32)
     return (0.5 * y * (1.0 + jax.lax.erf(y * np.float32(1 / np.sqrt(2))))).astype(x.dtype)

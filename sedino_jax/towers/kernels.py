@@ -1,13 +1,13 @@
 """Pallas (Triton) GPU kernels that fuse a ViT's memory-bound steps into their neighbours.
 
 - `residual_layer_norm(x, branch, γ, norm, bias=b)`: x + γ·(branch + b) and the LayerNorm of the result
-  in one pass over the rows. Through XLA the same step is one or two fusions; alone the kernel is 15-18%
-  faster on an H100 (ViT-B/14 at batch 256), and in the whole model 4-5%. DINOv2's default for 16-bit
-  compute on NVIDIA GPUs at large batches (`norm_implementation`).
+  in one pass over the rows. Through XLA the same step is one or two fusions; the kernel is faster at
+  large batches (bench/RESULTS.md). DINOv2's default for 16-bit compute on NVIDIA GPUs at large batches
+  (`norm_implementation`).
 - `dense_gelu(x, kernel, bias)`: gelu(x @ kernel + bias) with the bias and the exact GELU applied to the
   float32 accumulator before the single store, saving XLA's separate GELU pass over the (M, 4·D)
-  activations. Its Triton GEMM reaches ~370 TFLOP/s on an H100 against cuBLAS's ~670, so it is slower
-  overall (0.84 against 0.77 ms for ViT-B/14's fc1 at batch 256): kept for other shapes and cards.
+  activations. Its Triton GEMM is slower than cuBLAS, so for ViT-B/14's fc1 it loses more than the fusion
+  saves (bench/RESULTS.md): kept opt-in, for other shapes and cards.
 
 Triton has no erf, so the exact GELU is written with erfc from exp and a rational polynomial
 (`gelu_erfc`, relative error below 1.2e-7): PyTorch's erf GELU to float32 rounding. Off the GPU the same
@@ -63,7 +63,7 @@ def gelu_erfc(x: jax.Array) -> jax.Array:
 @dataclasses.dataclass(frozen=True)
 class GemmTiles:
     """One program's output tile (block_m × block_n), the K step, and Triton's launch settings. The default
-    was the fastest of six for ViT-B/14's fc1 on an H100 (bench/pallas_kernels.py)."""
+    was the fastest of those `bench/pallas_kernels.py` tries for ViT-B/14's fc1."""
 
     block_m: int = 128
     block_n: int = 128
@@ -168,8 +168,8 @@ def _check_implementation(option: str, implementation: str | None) -> None:
 def mlp_implementation(implementation: str | None = None) -> str:
     """The MLP's first layer: "xla" unless `implementation` names "pallas" (`dense_gelu`).
 
-    The fused kernel saves the GELU pass but its Triton GEMM runs at ~370 TFLOP/s on an H100 against
-    cuBLAS's ~670, so it is slower overall (0.84 ms against 0.77 ms for ViT-B/14's fc1 at batch 256).
+    The fused kernel saves the GELU pass, but its Triton GEMM is slower than cuBLAS, so it is slower
+    overall for ViT-B/14's fc1; hence opt-in.
     """
     _check_implementation("mlp_impl", implementation)
     return implementation or "xla"
@@ -185,10 +185,9 @@ def norm_implementation(implementation: str | None = None, *, dtype: Any = jnp.f
     named, else "pallas" (`residual_layer_norm`) for 16-bit compute on an NVIDIA GPU with at least
     `PALLAS_NORM_MIN_ROWS` rows, else "xla". DINOv2 uses the kernel for widths that are multiples of 64.
 
-    On an H100 (ViT-B/14, 224×224, batch 256) the kernel makes the whole model 4.4% faster (7,596 against
-    7,275 img/s) and 4.6% with split q/k/v and a bfloat16 residual (8,203 against 7,843); at batch 1 it is
-    slower (1.27 against 1.09 ms), hence the row threshold. Float32 compute stays on XLA, where it has not
-    been timed.
+    The kernel speeds up the whole model at large batches but is slower at batch 1, whose few rows leave
+    most of the GPU idle: hence the row threshold (figures in bench/RESULTS.md). Float32 compute stays on
+    XLA, where the kernel has not been timed.
     """
     _check_implementation("norm_impl", implementation)
     if implementation:

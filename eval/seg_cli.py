@@ -17,7 +17,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--dataset", required=True, choices=DATASETS)
     p.add_argument("--root", metavar="PATH", help="the dataset's folder (not needed for sim)")
     p.add_argument("--dinov2", metavar="CKPT", help="DINOv2 checkpoint (not needed for --method maskclip)")
-    p.add_argument("--clip", required=True, metavar="CKPT", help="CLIP checkpoint")
+    p.add_argument("--clip", metavar="CKPT", help="CLIP checkpoint (default: $SEDINO_HOME/clip-b16)")
     p.add_argument("--aligner", metavar="CKPT", help="aligner φ; without it a RANDOM one (warned)")
     p.add_argument("--act", choices=("gelu", "tanh"), default="gelu", help="activation of the random φ")
     p.add_argument("--method", choices=METHOD_CHOICES, default="sedino")
@@ -57,8 +57,10 @@ def _loaded(args: argparse.Namespace, methods: list[str]):
 
     from sedino_jax.encoder.aligner import random_aligner_for
     from sedino_jax.errors import SedinoError
+    from sedino_jax.home import fill_defaults
     from sedino_jax.loading import load_aligner, load_clip, load_dinov2
 
+    fill_defaults(args, required=("clip",))  # installed checkpoints for unset --dinov2/--clip/--aligner
     dtype = jnp.bfloat16 if args.preset == "throughput" else None
     need_dino = any(m != "maskclip" for m in methods)
     if need_dino and not args.dinov2:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 from sedino_jax.errors import SedinoError
 
@@ -62,3 +63,13 @@ def require(value: str | None, family: str, flag: str) -> str:
                           f"{checkpoint_path(family)} (install one with sedino convert {family} SRC "
                           f"--install, or set ${HOME_ENV})")
     return path
+
+
+def fill_defaults(args: Any, required: tuple[str, ...] = ()) -> None:
+    """Give a CLI's `--dinov2/--clip/--aligner` (those of `args` that are unset) the installed checkpoints;
+    a family in `required` that is still unset is a SedinoError naming the flag and the default place."""
+    for family in NAMES:
+        if hasattr(args, family) and not getattr(args, family):
+            setattr(args, family, default_checkpoint(family))
+    for family in required:
+        require(getattr(args, family, None), family, f"--{family}")

@@ -32,9 +32,10 @@ def register_train(trainers: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, metavar="SRC", help="training pairs")
     p.add_argument("--val-data", metavar="SRC",
                    help="validation pairs (default: hold out val_fraction of the training images)")
-    p.add_argument("--dinov2", required=True, metavar="CKPT",
-                   help="DINOv2 checkpoint (sedino convert dinov2)")
-    p.add_argument("--clip", required=True, metavar="CKPT", help="CLIP checkpoint (sedino convert clip)")
+    p.add_argument("--dinov2", metavar="CKPT",
+                   help="DINOv2 checkpoint (sedino convert dinov2; default $SEDINO_HOME/dinov2-b14-reg)")
+    p.add_argument("--clip", metavar="CKPT",
+                   help="CLIP checkpoint (sedino convert clip; default $SEDINO_HOME/clip-b16)")
     p.add_argument("--out", required=True, metavar="DIR", help="run directory")
     p.add_argument("--config", metavar="FILE.py", help="a Python file with get_config()")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -64,6 +65,11 @@ def build_config(args: argparse.Namespace):
              "out": args.out, "steps": args.steps, "batch_size": args.batch_size, "lr": args.lr,
              "act": args.act, "image_size": args.image_size, "seed": args.seed, "preset": args.preset}
     config = dataclasses.replace(config, **{k: v for k, v in flags.items() if v is not None})
+    from sedino_jax.home import default_checkpoint
+
+    for family in ("dinov2", "clip"):  # unset by flags and config: the checkpoint installed in $SEDINO_HOME
+        if not getattr(config, family) and default_checkpoint(family):
+            config = dataclasses.replace(config, **{family: default_checkpoint(family)})
     validate(config)
     return config
 

@@ -323,7 +323,7 @@ def register_train(trainers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--dinov2", metavar="CKPT", help="DINOv2 checkpoint (dino, sedino)")
     p.add_argument(
-        "--clip", required=True, metavar="CKPT", help="CLIP checkpoint (text embedding; clip images)"
+        "--clip", metavar="CKPT", help="CLIP checkpoint (text; clip images; default $SEDINO_HOME/clip-b16)"
     )
     p.add_argument("--aligner", metavar="CKPT", help="aligner φ (sedino; random φ with a warning without)")
     p.add_argument("--out", required=True, metavar="DIR")
@@ -349,6 +349,9 @@ def register_train(trainers: argparse._SubParsersAction) -> None:
 
 
 def _train_policy(args: argparse.Namespace) -> int:
+    from sedino_jax.home import fill_defaults
+
+    fill_defaults(args, required=("clip",))  # installed checkpoints for unset --dinov2/--clip/--aligner
     config = PolicyTrainConfig(
         demos=args.demos,
         out=args.out,

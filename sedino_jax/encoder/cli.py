@@ -28,12 +28,15 @@ def _tags(args: argparse.Namespace) -> int:
 
 
 def _add_weights(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--dinov2", required=True, metavar="CKPT",
-                        help="DINOv2 checkpoint (sedino convert dinov2), or any source that command takes")
-    parser.add_argument("--clip", required=True, metavar="CKPT",
-                        help="CLIP checkpoint (sedino convert clip), or any source that command takes")
+    parser.add_argument("--dinov2", metavar="CKPT",
+                        help="DINOv2 checkpoint (sedino convert dinov2), or any source that command takes "
+                             "(default: $SEDINO_HOME/dinov2-b14-reg when installed)")
+    parser.add_argument("--clip", metavar="CKPT",
+                        help="CLIP checkpoint (sedino convert clip), or any source that command takes "
+                             "(default: $SEDINO_HOME/clip-b16 when installed)")
     parser.add_argument("--aligner", metavar="CKPT",
-                        help="aligner φ checkpoint; without it a RANDOM aligner is used (with a warning)")
+                        help="aligner φ checkpoint (default: $SEDINO_HOME/aligner when installed); without "
+                             "one a RANDOM aligner is used (with a warning)")
     parser.add_argument("--act", choices=("gelu", "tanh"), default="gelu",
                         help="activation of the random aligner used without --aligner")
     parser.add_argument("--bf16", action="store_true", help="run the towers in bfloat16")
@@ -109,8 +112,10 @@ def _load_encoder(args: argparse.Namespace, **kwargs):
 
     import jax.numpy as jnp
 
+    from sedino_jax.home import fill_defaults
     from sedino_jax.loading import load_encoder
 
+    fill_defaults(args, required=("dinov2", "clip"))  # installed checkpoints for unset flags
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         encoder = load_encoder(args.dinov2, args.clip, args.aligner, act=args.act, preset=args.preset,

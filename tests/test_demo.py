@@ -1,8 +1,13 @@
-"""`sedino demo` end to end: every stage runs and its outputs agree with the parts they come from."""
+"""`sedino demo --quick` end to end: summary.json against the report's HTML and against independent facts
+(the Wilson formula, mIoU recomputed with numpy from the saved label PNGs, a separate expert rollout, the
+demonstrations on disk, the tags of each instruction); bad input fails before any work."""
 
 from __future__ import annotations
 
 import json
+import math
+import re
+import time
 
 import numpy as np
 import pytest
@@ -12,38 +17,164 @@ from sedino_jax.cli import main
 from sedino_jax.encoder.tags import extract_tags
 
 
+def _wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    p = k / n
+    centre = p + z * z / (2 * n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return (centre - half) / (1 + z * z / n), (centre + half) / (1 + z * z / n)
+
+
+def _miou(pred_dir, gt_dir, num_classes: int) -> float:
+    """mmseg's mIoU by hand: per class I and U summed over the images (label 255 ignored), nan-mean."""
+    inter, union = np.zeros(num_classes), np.zeros(num_classes)
+    for gt_path in sorted(gt_dir.glob("*.png")):
+        gt = np.asarray(Image.open(gt_path)).astype(np.int64)
+        pred = np.asarray(Image.open(pred_dir / gt_path.name)).astype(np.int64)
+        keep = gt != 255
+        for c in range(num_classes):
+            p, g = (pred == c) & keep, (gt == c) & keep
+            inter[c] += (p & g).sum()
+            union[c] += (p | g).sum()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return float(np.nanmean(inter / union)) * 100
+
+
+@pytest.fixture(scope="module")
+def quick_demo(tmp_path_factory):
+    home = tmp_path_factory.mktemp("sedino_home")
+    out = tmp_path_factory.mktemp("demo") / "out"
+    mp = pytest.MonkeyPatch()
+    mp.setenv("SEDINO_HOME", str(home))
+    import contextlib
+    import io
+
+    stdout, stderr = io.StringIO(), io.StringIO()
+    started = time.perf_counter()
+    try:
+        with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+            code = main(["demo", "--quick", "--out", str(out)])
+    finally:
+        mp.undo()
+    assert code == 0, stderr.getvalue()[-2000:]
+    return {"out": out, "home": home, "stdout": stdout.getvalue(), "stderr": stderr.getvalue(),
+            "seconds": time.perf_counter() - started,
+            "summary": json.loads((out / "summary.json").read_text()),
+            "html": (out / "report.html").read_text(encoding="utf-8")}
+
+
 @pytest.mark.slow
-def test_demo_runs_the_whole_pipeline(tmp_path, capsys):
-    out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--num-envs", "2", "--size", "112"]) == 0
-    summary = json.loads((out / "summary.json").read_text())
+def test_quick_demo_writes_the_report_and_its_json_twin(quick_demo):
+    out, summary, html = quick_demo["out"], quick_demo["summary"], quick_demo["html"]
+    assert f"report: {(out / 'report.html').absolute()}" in quick_demo["stdout"]
+    # random towers: said in the terminal and at the top of the report, cached outside --out, small
+    assert summary["weights"] == "random"
+    assert "RANDOM weights" in quick_demo["stderr"]
+    assert html.index("Random weights") < html.index("<h2>")
+    random_dir = quick_demo["home"] / "random"
+    assert sum(p.stat().st_size for p in random_dir.rglob("*") if p.is_file()) < 30e6
+    assert str(random_dir) in summary["towers"]["dinov2"]
+    assert sum(p.stat().st_size for p in out.rglob("*") if p.is_file()) < 30e6
+    assert "Failed to import warp" not in quick_demo["stdout"] + quick_demo["stderr"]
+    # self-contained: every picture embedded, none linked
+    sources = re.findall(r'<img[^>]*src="([^"]*)"', html)
+    assert len(sources) >= 8 and all(s.startswith(("data:image/png;base64,", "data:image/gif;base64,"))
+                                     for s in sources)
+    assert summary["seconds"] > 0 and set(summary["timings"]) == {"worlds", "aligner", "heatmaps", "policies"}
+    assert summary["environment"]["versions"]["jax"] and summary["environment"]["devices"]
+    for part in ("worlds", "aligner", "encoder", "policies", "weights"):
+        for command in summary["commands"][part]:
+            assert command.startswith("sedino ")
+            assert command.replace('"', "&quot;") in html
 
-    rollout = summary["rollout"]
-    assert rollout["episodes"] == 2 and 0.0 <= rollout["success_rate"] <= 1.0
-    assert rollout["steps_per_second"] > 0
-    assert sum(t["episodes"] for t in rollout["per_task"].values()) == 2
+
+@pytest.mark.slow
+def test_quick_demo_worlds_and_heat_maps_per_tag(quick_demo):
+    summary = quick_demo["summary"]
+    tasks = summary["worlds"]["tasks"]
+    assert [t["task"] for t in tasks] == list(range(10))
+    for t in tasks:
+        assert t["tags"] == extract_tags(t["instruction"])
+    heat = summary["heatmaps"]
+    assert heat["tags"] and [r["tag"] for r in heat["tags"]] == extract_tags(heat["instruction"])
+    assert len(heat["tags"]) >= 2
+    maps = []
+    for row in heat["tags"]:
+        assert row["head"] == int(np.argmax(row["similarities"]))  # the selected head is the best one
+        dense = np.asarray(row["dense_similarity"])
+        weights = np.asarray(row["head_weights"])
+        assert dense.shape == weights.shape == tuple(heat["features_shape"][1:3])
+        assert np.all(np.abs(dense) <= 1 + 1e-4) and weights.mean() == pytest.approx(1.0, abs=1e-3)
+        maps.append(dense)
+    assert not np.allclose(maps[0], maps[1])  # per tag: two tags give two different similarity maps
+
+
+@pytest.mark.slow
+def test_quick_demo_segmentation_numbers(quick_demo):
+    out, summary, html = quick_demo["out"], quick_demo["summary"], quick_demo["html"]
+    seg = summary["segmentation"]
+    training = summary["aligner_training"]
+    assert training["steps"] == summary["settings"]["train_steps"]
+    first = json.loads((out / "aligner" / "metrics.jsonl").read_text().splitlines()[0])["loss"]
+    assert training["final_loss"] < 0.8 * first  # φ learned on the sim captions
+    gt = out / seg["ground_truth"]
+    assert len(list(gt.glob("*.png"))) == seg["images"] == summary["worlds"]["renders"]
+    for phi in ("random_aligner", "trained_aligner"):
+        block = seg[phi]
+        assert block["mIoU"] == block["methods"]["sedino"]["mIoU"]
+        for method, result in block["methods"].items():
+            ours = _miou(out / result["predictions"], gt, len(seg["classes"]))
+            assert result["mIoU"] == pytest.approx(ours, abs=1e-3), (phi, method)
+            assert f"{result['mIoU']:.2f}" in html
+
+
+@pytest.mark.slow
+def test_quick_demo_policies_against_a_separate_rollout(quick_demo):
+    from sedino_jax.policies.data import DemoDataset
+    from sedino_jax.sim import rollout
+    from sedino_jax.sim.env import EnvConfig, TabletopEnv
+
+    out, summary, html = quick_demo["out"], quick_demo["summary"], quick_demo["html"]
+    policy = summary["policy"]
+    per_task = summary["settings"]["eval_per_task"]
+    for name in ("expert", "cloned", "random"):
+        block = policy[name]
+        rows = block["episode_results"]
+        assert sorted(r["task_id"] for r in rows) == sorted(list(range(10)) * per_task)  # every task covered
+        k = sum(r["success"] for r in rows)
+        assert block["successes"] == k and block["success_rate"] == pytest.approx(k / len(rows))
+        lo, hi = _wilson(k, len(rows))
+        assert block["ci95"] == pytest.approx([lo, hi], abs=1e-9)
+        assert f"{block['success_rate']:.3f} [{lo:.3f}, {hi:.3f}]" in html
+    assert policy["expert"]["success_rate"] >= 0.7  # the scripted expert solves the held-out worlds
+    # the expert's episodes equal a separate rollout of the same seeds (another program, no camera)
+    env = TabletopEnv(EnvConfig(suite=summary["suite"]))
+    check = rollout.evaluate(env, "expert", num_envs=2, episodes=2, seed=policy["held_out_seed"],
+                             max_steps=policy["max_steps"], progress=False)
+    rows = policy["expert"]["episode_results"][:2]
+    assert [bool(s) for s in check.success] == [r["success"] for r in rows]
+    assert [int(n) for n in check.length] == [r["length"] for r in rows]
+    # the demonstrations on disk: the expert's successful episodes, one per task and seed
+    demos = DemoDataset(out / policy["demonstrations"]["folder"])
+    assert len(demos.episodes) == policy["demonstrations"]["kept"] >= 5
+    assert len(demos) == policy["demonstrations"]["steps"] == policy["training"]["demo_steps"]
+    assert policy["training"]["final_loss"] < 0.5 * policy["training"]["first_loss"]
     gif = Image.open(out / "rollout.gif")
-    assert gif.n_frames > 1
-
-    frame = np.asarray(Image.open(out / "frame.png"))
-    assert frame.shape == (224, 224, 3) and frame.std() > 5  # a rendered scene, not a blank image
-    assert summary["random_towers"] is True
-    assert "RANDOM weights" in capsys.readouterr().err
-
-    assert [t["tag"] for t in summary["tags"]] == extract_tags(summary["instruction"])
-    for tag in summary["tags"]:
-        heads = len(tag["similarities"])  # one similarity per DINOv2-S head
-        assert heads == 6 and tag["head"] == int(np.argmax(tag["similarities"]))
-        stem = "".join(c if c.isalnum() else "_" for c in tag["tag"])
-        assert (out / f"tag_{stem}.png").is_file()
-    assert summary["features_shape"] == [1, 8, 8, 384]  # 112 / 14 patches, ViT-S width
-
-    labels = np.asarray(Image.open(out / "frame_labels.png"))
-    assert labels.shape == (224, 224)
-    assert sum(summary["segmentation_pixels"].values()) == labels.size
-    assert labels.max() < len(summary["segmentation_pixels"])
+    assert gif.n_frames > 10
 
 
-def test_demo_needs_both_towers_or_neither(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path), "--dinov2", str(tmp_path)]) == 2
+def test_bad_input_fails_before_any_work(tmp_path, capsys):
+    started = time.perf_counter()
+    assert main(["demo", "--size", "100", "--out", str(tmp_path / "a")]) == 2
+    assert "--size must be a multiple of 14" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()
+    assert main(["demo", "--episodes-per-task", "0", "--out", str(tmp_path / "b")]) == 2
+    assert "--episodes-per-task must be in 1..100" in capsys.readouterr().err
+    (tmp_path / "file").write_text("x")
+    assert main(["demo", "--out", str(tmp_path / "file")]) == 2
+    assert "is a file" in capsys.readouterr().err
+    assert main(["demo", "--out", str(tmp_path / "c"), "--dinov2", str(tmp_path)]) == 2
     assert "both --dinov2 and --clip" in capsys.readouterr().err
+    assert main(["demo", "--out", str(tmp_path / "d"), "--dinov2", str(tmp_path / "no"),
+                 "--clip", str(tmp_path / "no")]) == 2
+    assert "no such checkpoint" in capsys.readouterr().err
+    assert time.perf_counter() - started < 10  # nothing was rendered or compiled

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 import transformers
+from PIL import Image
 
 from sedino_jax import load_dinov2
 from sedino_jax.cli import main as sedino_main
@@ -520,3 +521,52 @@ def test_in_memory_v5_names_convert_like_hub_names(tmp_path):
     model.save_pretrained(sharded, max_shard_size="50KB")
     assert (sharded / "model.safetensors.index.json").is_file()
     jax.tree.map(np.testing.assert_array_equal, from_hub_names, convert(sharded)[0])
+
+
+def test_num_heads_flag_sets_the_head_count_of_a_facebookresearch_checkpoint(photos, tmp_path):
+    """Widths other than 64 per head cannot be seen in a .pth: --num-heads gives them; the default
+    (width / 64) is a different model, which the reference shows."""
+    reference = FacebookDinoVisionTransformer(dim=128, depth=2, heads=4, mlp_dim=512, swiglu=False,
+                                              pos_grid=37, registers=0)
+    perturb_(reference, 21)
+    path = tmp_path / "dinov2_vitt14_heads4.pth"
+    torch.save(reference.state_dict(), path)
+    images = photo_batch(photos, "chelsea", (224, 224))
+    expected = fb_outputs(reference.eval(), images)
+
+    assert sedino_main(["convert", "dinov2", str(path), str(tmp_path / "four"), "--num-heads", "4"]) == 0
+    four = load_dinov2(tmp_path / "four")
+    assert four.config.num_heads == 4
+    assert_parity(four, expected, images, TOL_FP32, "--num-heads 4")
+
+    assert sedino_main(["convert", "dinov2", str(path), str(tmp_path / "default")]) == 0
+    default = load_dinov2(tmp_path / "default")
+    assert default.config.num_heads == 2  # 128 / 64
+    with jax.default_matmul_precision("highest"):
+        wrong = default(images)
+    assert rel_err(wrong.patch_tokens, expected["patch_tokens"]) > 100 * TOL_FP32
+
+
+def test_verify_runs_on_the_image_given(small_hf, photos, tmp_path, monkeypatch, capsys):
+    """--image PHOTO is the photo --verify compares on; an unreadable one is a one-line error."""
+    import weights_conversion.dinov2 as conversion
+
+    photo_path = tmp_path / "coffee.png"
+    Image.fromarray(photos["coffee"]).save(photo_path)
+    seen = []
+    real_verify = conversion.verify
+
+    def spy(source, params, config, *, image=None):
+        seen.append(image)
+        return real_verify(source, params, config, image=image)
+
+    monkeypatch.setattr(conversion, "verify", spy)
+    out = tmp_path / "out"
+    args = ["convert", "dinov2", str(small_hf), str(out), "--verify", "--image", str(photo_path)]
+    assert sedino_main(args) == 0
+    assert len(seen) == 1 and np.array_equal(seen[0], photos["coffee"])
+    capsys.readouterr()
+    assert sedino_main(["convert", "dinov2", str(small_hf), str(tmp_path / "out2"), "--verify",
+                        "--image", str(tmp_path / "missing.png")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--image" in err[0] and not (tmp_path / "out2").exists()

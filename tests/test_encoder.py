@@ -191,3 +191,17 @@ def test_cli_presets_are_the_models_presets():
     parser = argparse.ArgumentParser()
     add_preset_argument(parser)
     assert parser._actions[-1].choices == tuple(PRESETS)
+
+
+def test_templates_average_the_prompt_features_before_the_aligner(towers):
+    """With `templates`, a tag's text feature is the mean of CLIP's features over the filled templates."""
+    dinov2, clip, aligner = towers
+    templates = ["a photo of a {}.", "a drawing of the {}.", "{}"]
+    encoder = SedinoEncoder(dinov2, clip, aligner, image_size=SIZE, max_tags=4, templates=templates)
+    tags = ["black bowl", "drawer"]
+    got = encoder.tag_features(tags)
+    expected = np.stack([np.asarray(clip.encode_text([t.format(tag) for t in templates]), np.float64).mean(0)
+                         for tag in tags])
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-6)
+    plain = SedinoEncoder(dinov2, clip, aligner, image_size=SIZE, max_tags=4).tag_features(tags)
+    assert np.abs(plain - got).max() > 1e-3  # the templates change the features

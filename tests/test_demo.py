@@ -56,10 +56,15 @@ def quick_demo(tmp_path_factory):
     finally:
         mp.undo()
     assert code == 0, stderr.getvalue()[-2000:]
-    return {"out": out, "home": home, "stdout": stdout.getvalue(), "stderr": stderr.getvalue(),
-            "seconds": time.perf_counter() - started,
-            "summary": json.loads((out / "summary.json").read_text()),
-            "html": (out / "report.html").read_text(encoding="utf-8")}
+    return {
+        "out": out,
+        "home": home,
+        "stdout": stdout.getvalue(),
+        "stderr": stderr.getvalue(),
+        "seconds": time.perf_counter() - started,
+        "summary": json.loads((out / "summary.json").read_text()),
+        "html": (out / "report.html").read_text(encoding="utf-8"),
+    }
 
 
 @pytest.mark.slow
@@ -77,8 +82,9 @@ def test_quick_demo_writes_the_report_and_its_json_twin(quick_demo):
     assert "Failed to import warp" not in quick_demo["stdout"] + quick_demo["stderr"]
     # self-contained: every picture embedded, none linked
     sources = re.findall(r'<img[^>]*src="([^"]*)"', html)
-    assert len(sources) >= 8 and all(s.startswith(("data:image/png;base64,", "data:image/gif;base64,"))
-                                     for s in sources)
+    assert len(sources) >= 8 and all(
+        s.startswith(("data:image/png;base64,", "data:image/gif;base64,")) for s in sources
+    )
     assert summary["seconds"] > 0 and set(summary["timings"]) == {"worlds", "aligner", "heatmaps", "policies"}
     assert summary["environment"]["versions"]["jax"] and summary["environment"]["devices"]
     for part in ("worlds", "aligner", "encoder", "policies", "weights"):
@@ -148,8 +154,15 @@ def test_quick_demo_policies_against_a_separate_rollout(quick_demo):
     assert policy["expert"]["success_rate"] >= 0.7  # the scripted expert solves the held-out worlds
     # the expert's episodes equal a separate rollout of the same seeds (another program, no camera)
     env = TabletopEnv(EnvConfig(suite=summary["suite"]))
-    check = rollout.evaluate(env, "expert", num_envs=2, episodes=2, seed=policy["held_out_seed"],
-                             max_steps=policy["max_steps"], progress=False)
+    check = rollout.evaluate(
+        env,
+        "expert",
+        num_envs=2,
+        episodes=2,
+        seed=policy["held_out_seed"],
+        max_steps=policy["max_steps"],
+        progress=False,
+    )
     rows = policy["expert"]["episode_results"][:2]
     assert [bool(s) for s in check.success] == [r["success"] for r in rows]
     assert [int(n) for n in check.length] == [r["length"] for r in rows]
@@ -174,7 +187,66 @@ def test_bad_input_fails_before_any_work(tmp_path, capsys):
     assert "is a file" in capsys.readouterr().err
     assert main(["demo", "--out", str(tmp_path / "c"), "--dinov2", str(tmp_path)]) == 2
     assert "both --dinov2 and --clip" in capsys.readouterr().err
-    assert main(["demo", "--out", str(tmp_path / "d"), "--dinov2", str(tmp_path / "no"),
-                 "--clip", str(tmp_path / "no")]) == 2
+    assert (
+        main(
+            [
+                "demo",
+                "--out",
+                str(tmp_path / "d"),
+                "--dinov2",
+                str(tmp_path / "no"),
+                "--clip",
+                str(tmp_path / "no"),
+            ]
+        )
+        == 2
+    )
     assert "no such checkpoint" in capsys.readouterr().err
     assert time.perf_counter() - started < 10  # nothing was rendered or compiled
+
+
+def test_installed_checkpoints_are_the_default(tmp_path, monkeypatch, capsys):
+    """`sedino convert aligner SRC --install` writes to $SEDINO_HOME/aligner, which default_checkpoint and
+    the CLIs' fill_defaults then find; a wrong family in a slot and a missing required one are errors."""
+    import argparse
+
+    import torch
+
+    from sedino_jax.errors import SedinoError
+    from sedino_jax.home import checkpoint_path, default_checkpoint, fill_defaults, sedino_home
+    from sedino_jax.loading import load_aligner
+
+    monkeypatch.setenv("SEDINO_HOME", str(tmp_path / "home"))
+    assert sedino_home() == tmp_path / "home"
+    assert default_checkpoint("aligner") is None and default_checkpoint("dinov2") is None
+    gen = torch.Generator().manual_seed(0)
+    state = {
+        "linear_layer.weight": torch.randn(6, 4, generator=gen),
+        "linear_layer.bias": torch.randn(6, generator=gen),
+        "hidden_layers.0.weight": torch.randn(6, 6, generator=gen),
+        "hidden_layers.0.bias": torch.randn(6, generator=gen),
+    }
+    torch.save(state, tmp_path / "proj.pth")
+    assert main(["convert", "aligner", str(tmp_path / "proj.pth"), "--install"]) == 0
+    installed = default_checkpoint("aligner")
+    assert installed == str(checkpoint_path("aligner")) == str(tmp_path / "home" / "aligner")
+    phi = load_aligner(installed)
+    np.testing.assert_allclose(
+        np.asarray(phi.params["dense_0"]["kernel"]), state["linear_layer.weight"].numpy().T
+    )
+    np.testing.assert_allclose(
+        np.asarray(phi.params["dense_1"]["bias"]), state["hidden_layers.0.bias"].numpy()
+    )
+    args = argparse.Namespace(dinov2=None, clip="given", aligner=None)
+    fill_defaults(args)
+    assert (args.dinov2, args.clip, args.aligner) == (None, "given", installed)
+    with pytest.raises(SedinoError, match="--dinov2 CKPT is required"):
+        fill_defaults(args, required=("dinov2",))
+    assert main(["convert", "aligner", str(tmp_path / "proj.pth"), str(tmp_path / "x"), "--install"]) == 2
+    assert "not both" in capsys.readouterr().err
+    # an aligner sitting in the DINOv2 slot would load the wrong model: refused
+    import shutil
+
+    shutil.copytree(installed, checkpoint_path("dinov2"))
+    with pytest.raises(SedinoError, match="expected a 'dinov2' one"):
+        default_checkpoint("dinov2")

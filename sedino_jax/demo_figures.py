@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-RANDOM_NOTE = "random weights (no converted checkpoints): the maps show untrained towers"
+RANDOM_NOTE = "random weights: untrained towers (no converted checkpoints)"
 
 
 def _plt():
@@ -31,11 +31,18 @@ def _png(fig) -> bytes:
     return buffer.getvalue()
 
 
-def _stamp(fig, random_label: bool) -> None:
-    """A red line at the foot of the figure when the towers have random weights."""
+def _stamp(fig, random_label: bool, top: bool = False) -> None:
+    """A red line at the foot (or the top) of the figure when the towers have random weights."""
     if random_label:
         fig.text(
-            0.5, 0.005, RANDOM_NOTE, ha="center", va="bottom", color="#b00020", fontsize=10, fontweight="bold"
+            0.5,
+            0.995 if top else 0.005,
+            RANDOM_NOTE,
+            ha="center",
+            va="top" if top else "bottom",
+            color="#b00020",
+            fontsize=10,
+            fontweight="bold",
         )
 
 
@@ -145,7 +152,7 @@ def segmentation_panels(
     colours = class_colours(len(names))
     cols = 2 + len(phis) * len(vocabs)
     fig, axes = plt.subplots(
-        len(samples), cols, figsize=(2.5 * cols, 2.6 * len(samples) + 1.0), squeeze=False
+        len(samples), cols, figsize=(2.5 * cols, 2.9 * len(samples) + 1.2), squeeze=False
     )
     present: set[int] = set()
     for r, sample in enumerate(samples):
@@ -168,9 +175,9 @@ def segmentation_panels(
         fontsize=8,
         frameon=False,
     )
-    fig.suptitle("sedino segmentation of held-out renders", fontsize=11)
-    _stamp(fig, random_label)
-    fig.tight_layout(rect=(0, 0.1, 1, 0.96))
+    fig.suptitle("sedino segmentation of held-out renders", fontsize=11, y=0.97)
+    _stamp(fig, random_label, top=True)
+    fig.tight_layout(rect=(0, 0.08, 1, 0.95), h_pad=1.5)
     return _png(fig)
 
 

@@ -36,7 +36,8 @@ th, td { border: 1px solid #ccc; padding: 0.3em 0.6em; text-align: left; vertica
 th { background: #f3f3f3; } td.num { text-align: right; font-variant-numeric: tabular-nums; }
 img { max-width: 100%; border: 1px solid #eee; margin: 0.5em 0; }
 figure { margin: 1em 0; } figcaption { font-size: 0.9em; color: #555; }
-pre { background: #f6f8fa; padding: 0.7em; overflow-x: auto; font-size: 0.85em; border-radius: 4px; }
+pre { background: #f6f8fa; padding: 0.7em; font-size: 0.85em; border-radius: 4px; white-space: pre-wrap;
+      overflow-wrap: anywhere; }
 .banner { padding: 0.8em 1em; border-radius: 6px; margin: 1em 0; font-weight: 600; }
 .random { background: #fde8ec; color: #8a0019; border: 1px solid #f3a5b4; }
 .converted { background: #e7f6ec; color: #135b2c; border: 1px solid #9fd9b0; }
@@ -61,7 +62,12 @@ def environment() -> dict:
         "python": platform.python_version(),
         "platform": platform.platform(),
         "backend": jax.default_backend(),
-        "devices": [f"{d.platform}:{getattr(d, 'device_kind', '')}".rstrip(":") for d in devices],
+        "devices": [
+            d.platform
+            if getattr(d, "device_kind", d.platform) == d.platform
+            else f"{d.platform}: {d.device_kind}"
+            for d in devices
+        ],
         "device_count": len(devices),
         "cpu_count": __import__("os").cpu_count(),
         "versions": versions,
@@ -154,17 +160,20 @@ def render(summary: dict, figures: dict[str, bytes]) -> str:
         f"on {_esc(', '.join(summary['environment']['devices']))}</p>",
     ]
     if random_weights:
-        parts.append(f'<div class="banner random">Random weights. {_esc(summary["weights_note"])}.</div>')
+        parts.append(f'<div class="banner random">{_esc(summary["weights_note"])}.</div>')
     else:
         parts.append(
             f'<div class="banner converted">Converted weights: {_esc(summary["weights_note"])}.</div>'
         )
 
     # headline numbers
-    head_rows = [
-        ["segmentation mIoU (sedino), random φ", _fmt(seg["random_aligner"]["mIoU"])],
-        ["segmentation mIoU (sedino), trained φ", _fmt(seg["trained_aligner"]["mIoU"])],
-    ]
+    head_rows = []
+    for phi in ("random_aligner", "trained_aligner"):
+        for vocab, title in (("class_names", "class names"), ("captions", "training captions")):
+            value = seg[phi]["vocabularies"][vocab]["sedino"]["mIoU"]
+            head_rows.append(
+                [f"segmentation mIoU (%), sedino, {phi.replace('_aligner', ' φ')}, {title}", _fmt(value)]
+            )
     for name in ("expert", "cloned", "random"):
         b = policy[name]
         head_rows.append(
@@ -218,7 +227,7 @@ def render(summary: dict, figures: dict[str, bytes]) -> str:
     vocab_rows = [
         [
             titles.get(v, v),
-            " , ".join("; ".join(names) for names in seg["vocabularies"][v]["classes"]),
+            " | ".join("; ".join(names) for names in seg["vocabularies"][v]["classes"]),
             ", ".join(seg["vocabularies"][v]["templates"])
             if isinstance(seg["vocabularies"][v]["templates"], list)
             else seg["vocabularies"][v]["templates"],

@@ -257,7 +257,7 @@ def evaluate_host(
 
     if episodes < 1:
         raise SedinoError(f"--episodes must be >= 1 (episodes per task), got {episodes}")
-    records, paths = [], {}
+    records, paths, tcp_paths = [], {}, {}
     steps, seconds = 0, 0.0
     envs = (
         [env]
@@ -326,7 +326,8 @@ def evaluate_host(
             env_s.config.ctrl_dt,
         )
         paths[s] = mean_paths(cat["task_id"], cat["tcp"], cat["length"])
-    return _finish(
+        tcp_paths[s] = cat["tcp"]
+    out = _finish(
         records,
         paths,
         steps,
@@ -334,6 +335,8 @@ def evaluate_host(
         name,
         {"episodes_per_task": episodes, "seed": seed, "num_envs": num_envs, "max_steps": max_steps},
     )
+    out["_tcp_paths"] = tcp_paths  # suite -> (E, T + 1, 3) TCP paths; not written to the JSON
+    return out
 
 
 # ------------------------------------------------------------------------------------------------ outputs

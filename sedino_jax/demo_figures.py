@@ -226,9 +226,8 @@ def success_bars(results: dict[str, dict], random_label: bool) -> bytes:
     ax.bar_label(
         bars,
         labels=[f"{results[n]['successes']}/{results[n]['episodes']}" for n in names],
-        fontsize=8,
-        label_type="center",
-        color="white",
+        fontsize=9,
+        padding=2,
     )
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate (95% Wilson interval)")
@@ -277,7 +276,7 @@ def bc_curve(losses_path: Path, random_label: bool) -> bytes:
 
 
 def rollout_gif(
-    runs: dict[str, dict], random_label: bool, worlds: int = 4, scale: int = 2, every: int = 2
+    runs: dict[str, dict], random_label: bool, worlds: int = 4, scale: int = 3, every: int = 2
 ) -> bytes:
     """One row per policy of its first `worlds` episodes (agent view, every `every`-th step, upscaled), each
     tile marked with its task and, once the episode is over, SUCCESS or FAIL."""

@@ -45,7 +45,8 @@ RANDOM_DINOV2 = dict(
     mlp_dim=384,
     num_register_tokens=4,
     pos_grid=16,
-    origin="hf_registers",
+    origin="hf-registers",
+    interpolate_antialias=True,
 )
 RANDOM_CLIP_TEXT = dict(width=64, mlp_dim=256, depth=2, num_heads=2)
 RANDOM_CLIP_VISION = dict(image_size=32, patch_size=16, width=64, mlp_dim=256, depth=1, num_heads=2)

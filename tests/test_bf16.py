@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import torch
+from tiny_towers import hf_towers
 
 import sedino_jax
 from sedino_jax.cli import main as sedino_main
@@ -87,24 +88,9 @@ def test_dinov2_bf16_program_reduces_layernorm_and_softmax_in_float32(tiny_dinov
 @pytest.fixture(scope="module")
 def hf_dirs(tmp_path_factory):
     """Tiny random transformers DINOv2-with-registers and CLIP, saved (the package converts them)."""
-    from transformers import CLIPConfig, CLIPModel, Dinov2WithRegistersConfig, Dinov2WithRegistersModel
-
     root = tmp_path_factory.mktemp("bf16_towers")
-    torch.manual_seed(0)
-    dino = Dinov2WithRegistersModel(Dinov2WithRegistersConfig(
-        hidden_size=64, num_hidden_layers=2, num_attention_heads=4, intermediate_size=128, image_size=SIZE,
-        patch_size=14, num_register_tokens=4)).eval()
-    clip = CLIPModel(CLIPConfig(
-        text_config=dict(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=2),
-        vision_config=dict(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=2,
-                           image_size=32, patch_size=8),
-        projection_dim=32)).eval()
-    with torch.no_grad():
-        for model in (dino, clip):
-            for param in model.parameters():
-                param.add_(0.1 * torch.randn_like(param))
-    dino.save_pretrained(root / "dino")
-    clip.save_pretrained(root / "clip")
+    _, clip = hf_towers(root, width=64, image_size=SIZE, clip_text_layers=2, clip_vision_layers=2,
+                        clip_patch=8, projection_dim=32, perturb=0.1, names=("dino", "clip"))
     from sedino_jax.encoder.aligner import Aligner
 
     Aligner.random(32, 64, act="tanh", seed=1).save(root / "phi")

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from tiny_towers import hf_towers
 
 from eval import datasets as ds
 from eval.metrics import Areas, compute_metrics, intersect_and_union
@@ -217,27 +218,11 @@ def test_pamr_padded_equals_pamr_on_the_crop():
 @pytest.fixture(scope="module")
 def towers(tmp_path_factory):
     """Tiny transformers DINOv2-with-registers and CLIP (2 vision blocks), saved; loaded in memory."""
-    from transformers import CLIPConfig, CLIPModel, Dinov2WithRegistersConfig, Dinov2WithRegistersModel
-
     from sedino_jax.encoder.aligner import Aligner
     from sedino_jax.loading import load_clip, load_dinov2
 
     root = tmp_path_factory.mktemp("eval_towers")
-    torch.manual_seed(0)
-    dino = Dinov2WithRegistersModel(Dinov2WithRegistersConfig(
-        hidden_size=32, num_hidden_layers=2, num_attention_heads=4, intermediate_size=64, image_size=56,
-        patch_size=14, num_register_tokens=4)).eval()
-    clip = CLIPModel(CLIPConfig(
-        text_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2),
-        vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2,
-                           image_size=32, patch_size=16),
-        projection_dim=16)).eval()
-    with torch.no_grad():
-        for model in (dino, clip):
-            for param in model.parameters():
-                param.add_(0.05 * torch.randn_like(param))
-    dino.save_pretrained(root / "hf_dino")
-    clip.save_pretrained(root / "hf_clip")
+    _, clip = hf_towers(root, clip_vision_layers=2)
     Aligner.random(16, 32, act="tanh", seed=1).save(root / "phi")
     return {"root": root, "dinov2": load_dinov2(str(root / "hf_dino")), "hf_clip": clip,
             "clip": load_clip(str(root / "hf_clip")), "aligner": Aligner.from_checkpoint(root / "phi")}

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from tiny_towers import hf_towers
 
 from sedino_jax.cli import main as sedino_main
 from sedino_jax.encoder.segmentation import (
@@ -96,24 +97,8 @@ def test_background_clean_matches_talk2dino_equations():
 @pytest.fixture(scope="module")
 def checkpoints(tmp_path_factory):
     """Tiny transformers DINOv2-with-registers and CLIP models, saved and converted with `sedino convert`."""
-    from transformers import CLIPConfig, CLIPModel, Dinov2WithRegistersConfig, Dinov2WithRegistersModel
-
     root = tmp_path_factory.mktemp("sedino_towers")
-    torch.manual_seed(0)
-    dino = Dinov2WithRegistersModel(Dinov2WithRegistersConfig(
-        hidden_size=32, num_hidden_layers=2, num_attention_heads=4, intermediate_size=64, image_size=56,
-        patch_size=14, num_register_tokens=4)).eval()
-    clip = CLIPModel(CLIPConfig(
-        text_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2),
-        vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
-                           image_size=32, patch_size=16),
-        projection_dim=16)).eval()
-    with torch.no_grad():
-        for model in (dino, clip):
-            for param in model.parameters():
-                param.add_(0.05 * torch.randn_like(param))
-    dino.save_pretrained(root / "hf_dino")
-    clip.save_pretrained(root / "hf_clip")
+    hf_towers(root)
     assert sedino_main(["convert", "dinov2", str(root / "hf_dino"), str(root / "dino")]) == 0
     assert sedino_main(["convert", "clip", str(root / "hf_clip"), str(root / "clip")]) == 0
     return root

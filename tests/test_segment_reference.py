@@ -19,6 +19,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 from PIL import Image
+from tiny_towers import hf_towers
 
 from sedino_jax.encoder.segmentation import Segmenter
 
@@ -33,28 +34,15 @@ PAMR_DILATIONS = (1, 2, 4, 8, 12, 24)
 @pytest.fixture(scope="module")
 def towers(tmp_path_factory):
     """Tiny random transformers DINOv2-with-registers and CLIP (saved, loaded by the package), φ."""
-    from transformers import CLIPConfig, CLIPModel, Dinov2WithRegistersConfig, Dinov2WithRegistersModel
+    from transformers import Dinov2WithRegistersModel
 
     import sedino_jax
     from sedino_jax.encoder.aligner import Aligner
     from sedino_jax.encoder.encoder import SedinoEncoder
 
     root = tmp_path_factory.mktemp("seg_reference")
-    torch.manual_seed(0)
-    dino = Dinov2WithRegistersModel(Dinov2WithRegistersConfig(
-        hidden_size=32, num_hidden_layers=2, num_attention_heads=4, intermediate_size=64, image_size=SIZE,
-        patch_size=14, num_register_tokens=4)).eval()
-    clip = CLIPModel(CLIPConfig(
-        text_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2),
-        vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
-                           image_size=32, patch_size=16),
-        projection_dim=16)).eval()
-    with torch.no_grad():  # away from the init: distinct heads, patches and synonyms
-        for model in (dino, clip):
-            for param in model.parameters():
-                param.add_(0.3 * torch.randn_like(param))
-    dino.save_pretrained(root / "dino")
-    clip.save_pretrained(root / "clip")
+    # far from the init: distinct heads, patches and synonyms
+    hf_towers(root, image_size=SIZE, perturb=0.3, names=("dino", "clip"))
     aligner = Aligner.random(16, 32, act="tanh", seed=3)
     encoder = SedinoEncoder(sedino_jax.load_dinov2(root / "dino"), sedino_jax.load_clip(root / "clip"),
                             aligner, image_size=SIZE)

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image, ImageDraw
+from tiny_towers import hf_towers
 
 from sedino_jax.cli import main as sedino_main
 
@@ -28,21 +29,8 @@ COLOURS = {"red": (220, 30, 30), "green": (30, 170, 40), "blue": (30, 60, 220), 
 @pytest.fixture(scope="module")
 def towers(tmp_path_factory):
     """Tiny transformers DINOv2-with-registers and CLIP models, saved and converted with `sedino convert`."""
-    import torch
-    from transformers import CLIPConfig, CLIPModel, Dinov2WithRegistersConfig, Dinov2WithRegistersModel
-
     root = tmp_path_factory.mktemp("train_towers")
-    torch.manual_seed(0)
-    dino = Dinov2WithRegistersModel(Dinov2WithRegistersConfig(
-        hidden_size=32, num_hidden_layers=2, num_attention_heads=4, intermediate_size=64, image_size=SIZE,
-        patch_size=14, num_register_tokens=4)).eval()
-    clip = CLIPModel(CLIPConfig(
-        text_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2),
-        vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
-                           image_size=32, patch_size=16),
-        projection_dim=16)).eval()
-    dino.save_pretrained(root / "hf_dino")
-    clip.save_pretrained(root / "hf_clip")
+    hf_towers(root, image_size=SIZE, perturb=0.0)
     assert sedino_main(["convert", "dinov2", str(root / "hf_dino"), str(root / "dino")]) == 0
     assert sedino_main(["convert", "clip", str(root / "hf_clip"), str(root / "clip")]) == 0
     return root

@@ -74,7 +74,7 @@ def test_quick_demo_writes_the_report_and_its_json_twin(quick_demo):
     # random towers: said in the terminal and at the top of the report, cached outside --out, small
     assert summary["weights"] == "random"
     assert "RANDOM weights" in quick_demo["stderr"]
-    assert html.index("Random weights") < html.index("<h2>")
+    assert html.index("RANDOM weights") < html.index("<h2>")  # the banner, above every section
     random_dir = quick_demo["home"] / "random"
     assert sum(p.stat().st_size for p in random_dir.rglob("*") if p.is_file()) < 30e6
     assert str(random_dir) in summary["towers"]["dinov2"]
@@ -127,10 +127,15 @@ def test_quick_demo_segmentation_numbers(quick_demo):
     for phi in ("random_aligner", "trained_aligner"):
         block = seg[phi]
         assert block["mIoU"] == block["methods"]["sedino"]["mIoU"]
-        for method, result in block["methods"].items():
-            ours = _miou(out / result["predictions"], gt, len(seg["classes"]))
-            assert result["mIoU"] == pytest.approx(ours, abs=1e-3), (phi, method)
-            assert f"{result['mIoU']:.2f}" in html
+        assert block["methods"] == block["vocabularies"]["class_names"]
+        for vocab, results in block["vocabularies"].items():
+            for method, result in results.items():
+                ours = _miou(out / result["predictions"], gt, len(seg["classes"]))
+                assert result["mIoU"] == pytest.approx(ours, abs=1e-3), (phi, vocab, method)
+                assert f"{result['mIoU']:.2f}" in html
+    # the captions vocabulary: per class the trainer's captions, in the dataset's label order
+    classes = seg["vocabularies"]["captions"]["classes"]
+    assert ["a black bowl", "a white bowl"] in classes and len(classes) == len(seg["classes"]) - 1
 
 
 @pytest.mark.slow

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import statistics
 import time
 
 import numpy as np
@@ -17,7 +18,9 @@ from sedino_jax.cli import main
 from sedino_jax.encoder.tags import extract_tags
 
 
-def _wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+def _wilson(k: int, n: int) -> tuple[float, float]:
+    """The 95% Wilson score interval by its formula, z the normal quantile of 0.975."""
+    z = statistics.NormalDist().inv_cdf(0.975)
     p = k / n
     centre = p + z * z / (2 * n)
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))

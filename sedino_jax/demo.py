@@ -90,11 +90,11 @@ FULL = Settings(
     train_render=128,
     train_crop=112,
     train_steps=600,
-    demos_per_task=4,
+    demos_per_task=3,
     eval_per_task=2,
     policy_image=56,
     bc_steps=800,
-    max_steps=None,
+    max_steps=120,
 )
 
 
@@ -120,7 +120,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--demos-per-task",
         type=int,
         metavar="K",
-        help="expert demonstrations per task (default 1 with --quick, else 4)",
+        help="expert demonstrations per task (default 1 with --quick, else 3)",
     )
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument(

@@ -2,9 +2,18 @@
 
 from __future__ import annotations
 
-import jax
-import numpy as np
-import pytest
+import os
+from pathlib import Path
+
+# Many tests build the same MJX environment or towers in new objects, so XLA sees the same program again:
+# a persistent compilation cache (also read by the tests' subprocesses) compiles each one once per run.
+CACHE = Path(__file__).resolve().parents[1] / ".jax_cache" / "tests"  # git-ignored
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(CACHE))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+
+import jax  # noqa: E402 (after the cache settings it reads)
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 # Parity with PyTorch float32 needs full-precision matmuls (GPUs default to TF32-like passes).
 jax.config.update("jax_default_matmul_precision", "highest")

@@ -2,13 +2,13 @@
 to a higher one.
 
 Layers, low to high (a module may import its own layer and any lower one):
-    base        sedino_jax.errors, sedino_jax.io, sedino_jax.checkpoint
+    base        sedino_jax.errors, sedino_jax.io, sedino_jax.checkpoint, sedino_jax.home
     towers      sedino_jax.towers.*
     encoder     sedino_jax.encoder.*
     conversion  weights_conversion.* (reads PyTorch weights into the towers' and the aligner's configs)
     loading     sedino_jax.loading and the `sedino_jax` facade (checkpoints or raw sources)
     users       train.*, eval.*, sedino_jax.policies.*
-    commands    every `*.cli` module and sedino_jax.demo
+    commands    every `*.cli` module, sedino_jax.demo and its figures and report
 The simulator (sedino_jax.sim.*) stands apart: it imports only base and itself, and only users and
 commands import it. Imports inside functions and under `if TYPE_CHECKING:` count like the others.
 """
@@ -63,9 +63,10 @@ def _imports(name: str, path: Path, modules: dict[str, Path]) -> set[str]:
 
 
 def layer(name: str) -> str:
-    if name.rpartition(".")[2] == "cli" or name == "sedino_jax.demo":
+    if name.rpartition(".")[2] == "cli" or name in ("sedino_jax.demo", "sedino_jax.demo_figures",
+                                                    "sedino_jax.report"):
         return "commands"
-    if name in ("sedino_jax.errors", "sedino_jax.io", "sedino_jax.checkpoint"):
+    if name in ("sedino_jax.errors", "sedino_jax.io", "sedino_jax.checkpoint", "sedino_jax.home"):
         return "base"
     if name in ("sedino_jax", "sedino_jax.loading"):
         return "loading"

@@ -72,8 +72,8 @@ class Settings:
 
 QUICK = Settings(
     size=112,
-    eval_images=16,
-    train_worlds=24,
+    eval_images=12,
+    train_worlds=16,
     train_render=96,
     train_crop=56,
     train_steps=200,

@@ -31,13 +31,13 @@ def _png(fig) -> bytes:
     return buffer.getvalue()
 
 
-def _stamp(fig, random_label: bool, top: bool = False) -> None:
+def _stamp(fig, random_label: bool, top: bool = False, note: str = RANDOM_NOTE) -> None:
     """A red line at the foot (or the top) of the figure when the towers have random weights."""
     if random_label:
         fig.text(
             0.5,
             0.995 if top else 0.005,
-            RANDOM_NOTE,
+            note,
             ha="center",
             va="top" if top else "bottom",
             color="#b00020",
@@ -233,17 +233,7 @@ def success_bars(results: dict[str, dict], random_label: bool) -> bytes:
     ax.set_ylabel("success rate (95% Wilson interval)")
     ax.set_title("held-out episodes, every task")
     ax.grid(axis="y", alpha=0.3)
-    if random_label:
-        fig.text(
-            0.5,
-            0.005,
-            "cloned policy on random-weight towers",
-            ha="center",
-            va="bottom",
-            color="#b00020",
-            fontsize=10,
-            fontweight="bold",
-        )
+    _stamp(fig, random_label, note="cloned policy on random-weight towers")
     fig.tight_layout(rect=(0, 0.05 if random_label else 0, 1, 1))
     return _png(fig)
 
@@ -260,17 +250,7 @@ def bc_curve(losses_path: Path, random_label: bool) -> bytes:
     ax.set(xlabel="step", ylabel="masked MSE of action chunks", title="behaviour cloning", yscale="log")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    if random_label:
-        fig.text(
-            0.5,
-            0.005,
-            "random-weight towers",
-            ha="center",
-            va="bottom",
-            color="#b00020",
-            fontsize=10,
-            fontweight="bold",
-        )
+    _stamp(fig, random_label, note="random-weight towers")
     fig.tight_layout(rect=(0, 0.05 if random_label else 0, 1, 1))
     return _png(fig)
 

@@ -75,3 +75,22 @@ def gpu_kernel_table(fn: Callable[[], object], log_dir: str, repeats: int = 3, t
     for r in rows[:top]:
         print(f"  {r['ms']:8.3f} ms {r['share']:6.1%} x{r['calls']:<5.0f} {r['name'][:110]}")
     return rows
+
+
+def tower_configs(smoke: bool, *, width: int = 64, clip_vision_depth: int = 1):
+    """(DINOv2, CLIP) configs the benchmarks time: ViT-B/14 with 4 registers (Talk2DINO's dinov2_vitb14_reg)
+    and CLIP B/16, or with `smoke` tiny ones of `width` channels (a CPU check of the script, not a figure)."""
+    from sedino_jax.towers.clip import ClipConfig, ClipTextConfig, ClipVisionConfig
+    from sedino_jax.towers.dinov2 import Dinov2Config
+
+    if not smoke:
+        return Dinov2Config.from_variant("B/14", registers=4), ClipConfig.from_variant("B/16")
+    dino = Dinov2Config(hidden_size=width, num_layers=2, num_heads=4, mlp_dim=2 * width,
+                        num_register_tokens=4, pos_grid=4, origin="hf-registers", interpolate_antialias=True)
+    clip = ClipConfig(
+        text=ClipTextConfig(width=width, mlp_dim=2 * width, depth=1, num_heads=2),
+        vision=ClipVisionConfig(image_size=32, patch_size=16, width=width, mlp_dim=2 * width,
+                                depth=clip_vision_depth, num_heads=2),
+        projection_dim=width // 2,
+    )
+    return dino, clip

@@ -49,35 +49,21 @@ def main(argv: list[str] | None = None) -> int:
     from sedino_jax.policies.model import PolicyConfig, PolicyModel, init_head_params
     from sedino_jax.sim import render, rollout
     from sedino_jax.sim.env import EnvConfig, TabletopEnv
-    from sedino_jax.towers.clip import ClipConfig, ClipModel, ClipTextConfig, ClipVisionConfig, init_params
-    from sedino_jax.towers.dinov2 import Dinov2Config, Dinov2Model
+    from sedino_jax.towers.clip import ClipModel, init_params
+    from sedino_jax.towers.dinov2 import Dinov2Model
 
     t_start = time.time()
     stamp = lambda: f"[{time.time() - t_start:6.0f} s]"  # noqa: E731
     device = jax.devices()[0]
     dtype = jnp.bfloat16 if args.dtype == "bfloat16" else jnp.float32
     if args.smoke:
-        dino_config = Dinov2Config(
-            hidden_size=32,
-            num_layers=2,
-            num_heads=4,
-            mlp_dim=64,
-            num_register_tokens=4,
-            pos_grid=4,
-            origin="hf-registers",
-            interpolate_antialias=True,
-        )
-        clip_config = ClipConfig(
-            text=ClipTextConfig(width=32, mlp_dim=64, depth=1, num_heads=2),
-            vision=ClipVisionConfig(image_size=32, patch_size=16, width=32, mlp_dim=64, depth=1, num_heads=2),
-            projection_dim=16,
-        )
         args.num_envs, args.steps, args.size, args.repeats = 2, 3, 28, 1
         name = "tiny SeDINO (smoke)"
     else:
-        dino_config = Dinov2Config.from_variant("B/14", registers=4)
-        clip_config = ClipConfig.from_variant("B/16")
         name = "SeDINO-B/14 (DINOv2-B/14-reg + CLIP B/16)"
+    from benchutil import tower_configs
+
+    dino_config, clip_config = tower_configs(args.smoke, width=32)
     n, size = args.num_envs, args.size
     print(
         f"device: {device.device_kind} ({device.platform}); {name} at {size}x{size}, {n} worlds, "

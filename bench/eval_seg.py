@@ -75,22 +75,16 @@ def main(argv: list[str] | None = None) -> int:
     from eval.datasets import get_dataset
     from eval.segmentation import EvalConfig, build_method, evaluate, scored_classes
     from sedino_jax.encoder.aligner import Aligner
-    from sedino_jax.towers.clip import ClipConfig, ClipModel, ClipTextConfig, ClipVisionConfig, init_params
-    from sedino_jax.towers.dinov2 import Dinov2Config, Dinov2Model
+    from sedino_jax.towers.clip import ClipModel, init_params
+    from sedino_jax.towers.dinov2 import Dinov2Model
 
     device = jax.devices()[0]
     print(f"device: {device.device_kind} ({device.platform}) x{jax.device_count()}, jax {jax.__version__}")
     if args.smoke:
-        dino_config = Dinov2Config(hidden_size=64, num_layers=2, num_heads=4, mlp_dim=128,
-                                   num_register_tokens=4, pos_grid=4, origin="hf-registers",
-                                   interpolate_antialias=True)
-        clip_config = ClipConfig(text=ClipTextConfig(width=64, mlp_dim=128, depth=1, num_heads=2),
-                                 vision=ClipVisionConfig(image_size=32, patch_size=16, width=64, mlp_dim=128,
-                                                         depth=2, num_heads=2), projection_dim=32)
         args.size, args.images, args.batch = 112, min(args.images, 4), 2
-    else:
-        dino_config = Dinov2Config.from_variant("B/14", registers=4)  # dinov2_vitb14_reg, as Talk2DINO
-        clip_config = ClipConfig.from_variant("B/16")
+    from benchutil import tower_configs
+
+    dino_config, clip_config = tower_configs(args.smoke, clip_vision_depth=2)
     dinov2 = Dinov2Model.random(dino_config, seed=0, preset=args.preset)
     clip = ClipModel(clip_config, init_params(clip_config, 1),
                      dtype=jnp.bfloat16 if args.preset == "throughput" else jnp.float32)

@@ -24,7 +24,7 @@ import sys
 import time
 
 import numpy as np
-from benchutil import median_seconds
+from benchutil import median_seconds, tower_configs
 
 INSTRUCTIONS = {  # 1, 3 and 8 tags
     1: "open the microwave",
@@ -52,23 +52,15 @@ def main(argv: list[str] | None = None) -> int:
     from sedino_jax.encoder.aligner import Aligner
     from sedino_jax.encoder.encoder import SedinoEncoder
     from sedino_jax.encoder.tags import extract_tags
-    from sedino_jax.towers.clip import ClipConfig, ClipModel, ClipTextConfig, ClipVisionConfig, init_params
-    from sedino_jax.towers.dinov2 import Dinov2Config, Dinov2Model
+    from sedino_jax.towers.clip import ClipModel, init_params
+    from sedino_jax.towers.dinov2 import Dinov2Model
 
     device = jax.devices()[0]
     print(f"device: {device.device_kind} ({device.platform}), jax {jax.__version__}")
     stamp = lambda: f"[{time.time() - t_start:5.0f} s]"  # noqa: E731
     if args.smoke:
-        dino_config = Dinov2Config(hidden_size=64, num_layers=2, num_heads=4, mlp_dim=128,
-                                   num_register_tokens=4, pos_grid=4, origin="hf-registers",
-                                   interpolate_antialias=True)
-        clip_config = ClipConfig(text=ClipTextConfig(width=64, mlp_dim=128, depth=1, num_heads=2),
-                                 vision=ClipVisionConfig(image_size=32, patch_size=16, width=64, mlp_dim=128,
-                                                         depth=1, num_heads=2), projection_dim=32)
         args.size, args.batch, args.repeats, args.extra_size = 56, 8, 3, 0
-    else:
-        dino_config = Dinov2Config.from_variant("B/14", registers=4)  # dinov2_vitb14_reg, as Talk2DINO
-        clip_config = ClipConfig.from_variant("B/16")
+    dino_config, clip_config = tower_configs(args.smoke)
     results: dict = {"device": device.device_kind, "size": args.size, "batch": args.batch}
 
     clip = ClipModel(clip_config, init_params(clip_config, 1), dtype=jnp.bfloat16)

@@ -57,21 +57,13 @@ def synthetic_jpegs(folder: Path, count: int, seed: int = 0) -> Path:
 
 
 def towers(smoke: bool, preset: str):
-    import sedino_jax
-    from sedino_jax.towers.clip import ClipConfig, ClipModel, ClipTextConfig, ClipVisionConfig, init_params
-    from sedino_jax.towers.dinov2 import Dinov2Config, Dinov2Model
+    from benchutil import tower_configs
 
-    if smoke:
-        dino_config = Dinov2Config(hidden_size=32, num_layers=2, num_heads=4, mlp_dim=64,
-                                   num_register_tokens=4, pos_grid=4)
-        clip_config = ClipConfig(
-            text=ClipTextConfig(width=32, mlp_dim=64, depth=1, num_heads=2),
-            vision=ClipVisionConfig(image_size=32, patch_size=16, width=32, mlp_dim=64, depth=1, num_heads=2),
-            projection_dim=16)
-    else:
-        dino_config = Dinov2Config.from_variant("B/14", registers=4)
-        variant = getattr(ClipConfig, "from_variant", None) or ClipConfig.variant
-        clip_config = variant("B/16")
+    import sedino_jax
+    from sedino_jax.towers.clip import ClipModel, init_params
+    from sedino_jax.towers.dinov2 import Dinov2Model
+
+    dino_config, clip_config = tower_configs(smoke, width=32)
     dino = Dinov2Model.random(dino_config, seed=0)
     dtype = jnp.bfloat16 if preset == "throughput" else jnp.float32
     try:

@@ -13,7 +13,6 @@ Class names live in `eval/classnames/<dataset>.txt` in the one class-name syntax
 from __future__ import annotations
 
 import dataclasses
-import functools
 import glob
 import os
 from collections.abc import Callable, Sequence
@@ -290,22 +289,6 @@ def sim_object_lut() -> np.ndarray:
     return np.asarray([names.index(SIM_CLASS_OF_OBJECT[o]) for o in scene.OBJECT_NAMES], np.uint8)
 
 
-@functools.lru_cache(maxsize=8)
-def _sim_renderer(suite: str, camera: str, size: int) -> Callable:
-    """jit(vmap(seed, index -> reset world (seed, task index % tasks), render)); compiled once per setting."""
-    import jax
-
-    from sedino_jax.sim.env import EnvConfig, TabletopEnv
-
-    env = TabletopEnv(EnvConfig(suite=suite, camera=camera, image_size=(size, size)))
-
-    def one(seed, index):
-        state = env.reset(jax.random.PRNGKey(seed), index % env.num_tasks)
-        return {"rgb": state.obs["rgb"], "segmentation": state.obs["segmentation"]}
-
-    return jax.jit(jax.vmap(one))
-
-
 class SimDataset(SegDataset):
     """Held-out MJX renders: image i is `env.reset(PRNGKey(seed + i), task i % tasks)` of `suite`, seen
     from `camera` at size×size; the label is the renderer's per-pixel object id mapped through
@@ -327,12 +310,11 @@ class SimDataset(SegDataset):
         self._rendered: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def render_chunk(self, start: int) -> dict[str, np.ndarray]:
-        """Renders `chunk` worlds from index `start` (vmapped): the renderer's {'rgb', 'segmentation'}."""
-        import jax
+        """Renders `chunk` worlds from index `start`: `sim.env.reset_renders`'s {'rgb', 'segmentation'}."""
+        from sedino_jax.sim.env import reset_renders
 
         indices = np.arange(start, start + self.chunk, dtype=np.int32)
-        render = _sim_renderer(self.suite, self.camera, self.size_px)
-        return jax.tree.map(np.asarray, render(self.seed + indices, indices))
+        return reset_renders(self.suite, self.camera, self.size_px, self.seed + indices, indices)
 
     def size(self, index: int) -> tuple[int, int]:
         return self.size_px, self.size_px

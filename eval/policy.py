@@ -178,13 +178,15 @@ _HOST_FNS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # env -> (vr
 def _host_fns(env) -> tuple[Callable, Callable]:
     import jax
 
+    from sedino_jax.sim import xla
+
     if env not in _HOST_FNS:
 
         def reset_one(rng, task_id):
             k_reset, _, _ = jax.random.split(rng, 3)  # the rollout's split: reset, policy init, policy steps
             return env.reset(k_reset, task_id)
 
-        _HOST_FNS[env] = (jax.jit(jax.vmap(reset_one)), jax.jit(jax.vmap(env.step)))
+        _HOST_FNS[env] = (xla.jit(jax.vmap(reset_one)), xla.jit(jax.vmap(env.step)))
     return _HOST_FNS[env]
 
 

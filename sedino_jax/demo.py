@@ -74,7 +74,7 @@ QUICK = Settings(
     size=112,
     eval_images=12,
     train_worlds=16,
-    train_render=96,
+    train_render=112,
     train_crop=56,
     train_steps=200,
     demos_per_task=1,
@@ -777,7 +777,7 @@ def stage_policies(
     from sedino_jax.policies.data import EpisodeWriter
     from sedino_jax.policies.features import Towers
     from sedino_jax.policies.model import PolicyConfig, PolicyModel, init_head_params
-    from sedino_jax.sim import rollout
+    from sedino_jax.sim import rollout, xla
     from sedino_jax.sim.env import EnvConfig, TabletopEnv
     from train.policy import PolicyTrainConfig, train_policy
 
@@ -793,7 +793,7 @@ def stage_policies(
     limits = np.asarray(env.tables.max_steps)
     num_steps = int(limits.max() if settings.max_steps is None else min(limits.max(), settings.max_steps))
     worlds = worlds_per_round(args.num_envs, jax.default_backend())
-    program = jax.jit(
+    program = xla.jit(
         rollout.episode_fn(
             env,
             SwitchPolicy(env, untrained.policy()),

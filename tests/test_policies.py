@@ -24,7 +24,7 @@ from sedino_jax.errors import SedinoError
 from sedino_jax.policies import metrics
 from sedino_jax.policies.data import DemoDataset, EpisodeWriter, action_chunks
 from sedino_jax.sim import expert as expert_lib
-from sedino_jax.sim import rollout
+from sedino_jax.sim import rollout, xla
 from sedino_jax.sim.env import EnvConfig, TabletopEnv
 from sedino_jax.sim.policy import PRIVILEGED
 
@@ -399,7 +399,7 @@ def untrained(towers):
 @pytest.fixture(scope="module")
 def program(env, untrained):
     """The module's one compiled rollout: WORLDS worlds, BUDGET steps, agentview frames recorded."""
-    return jax.jit(
+    return xla.jit(
         rollout.episode_fn(
             env,
             ModePolicy(env, untrained.policy()),

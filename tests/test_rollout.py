@@ -15,7 +15,7 @@ import pytest
 
 from sedino_jax.cli import main
 from sedino_jax.errors import SedinoError
-from sedino_jax.sim import render, rollout
+from sedino_jax.sim import render, rollout, xla
 from sedino_jax.sim.env import EnvConfig, TabletopEnv
 from sedino_jax.sim.policy import PRIVILEGED, ExpertPolicy, Policy, RandomPolicy
 
@@ -87,7 +87,7 @@ def result(env, features):
 @pytest.fixture(scope="module")
 def reference(env, features):
     """Each episode alone: reset from PRNGKey(seed + e), env.step in a Python loop, images by render()."""
-    reset, step = jax.jit(env.reset), jax.jit(env.step)
+    reset, step = xla.jit(env.reset), xla.jit(env.step)
     ids = {cam: env.mj_model.camera(cam).id for cam in CAMS}
     draw = {
         cam: jax.jit(functools.partial(render.render, env, camera_id=ids[cam], image_size=(SIZE, SIZE)))

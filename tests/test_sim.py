@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from sedino_jax.errors import SedinoError
-from sedino_jax.sim import render, rollout, scene, tasks
+from sedino_jax.sim import render, rollout, scene, tasks, xla
 from sedino_jax.sim.env import EnvConfig, State, TabletopEnv
 
 
@@ -22,12 +22,12 @@ def env():
 
 @pytest.fixture(scope="module")
 def vreset(env):
-    return jax.jit(jax.vmap(env.reset))
+    return xla.jit(jax.vmap(env.reset))
 
 
 @pytest.fixture(scope="module")
 def vstep(env):
-    return jax.jit(jax.vmap(env.step))
+    return xla.jit(jax.vmap(env.step))
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +88,7 @@ def test_step_is_deterministic_and_vmap_equals_a_loop(env, vstep, batch):
     s1, s2 = vstep(batch, actions), vstep(batch, actions)
     for a, b in zip(jax.tree.leaves(s1), jax.tree.leaves(s2), strict=False):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    looped = jax.jit(lambda s, a: jax.lax.map(lambda sa: env.step(*sa), (s, a)))(batch, actions)
+    looped = xla.jit(lambda s, a: jax.lax.map(lambda sa: env.step(*sa), (s, a)))(batch, actions)
     np.testing.assert_allclose(np.asarray(s1.data.qpos), np.asarray(looped.data.qpos), atol=1e-5)
     np.testing.assert_allclose(np.asarray(s1.obs["proprio"]), np.asarray(looped.obs["proprio"]), atol=1e-5)
     # the controller moved the TCP the commanded way (world 0: +x, world 2: -y, +z)
@@ -213,7 +213,7 @@ def test_scripted_expert_succeeds(env):
     task_ids = jnp.asarray([3, 17, 20, 21, 26, 32, 38])  # spatial, object, goal drawer + mug, long x 2
     rngs = jax.random.split(jax.random.PRNGKey(3), len(task_ids) - 1)
     rngs = jnp.concatenate([rngs, jax.random.fold_in(jax.random.PRNGKey(7000), 68)[None]])  # bowl stalls
-    out = jax.jit(rollout.episode_fn(env, "expert", 300))(rngs, task_ids)
+    out = xla.jit(rollout.episode_fn(env, "expert", 300))(rngs, task_ids)
     assert np.asarray(out["success"]).all(), np.asarray(out["success"])
     assert np.all(np.asarray(out["length"]) < np.asarray(env.tables.max_steps)[np.asarray(task_ids)])
 
@@ -341,7 +341,7 @@ def test_episode_limit_and_auto_reset():
 
     batched = wrap_for_training(_CountingEnv(), episode_length=2)
     states = batched.reset(jax.random.split(jax.random.PRNGKey(1), 2), jnp.asarray([0, 25]))
-    step = jax.jit(batched.step)
+    step = xla.jit(batched.step)
     ones = jnp.ones((2, 3))
     s1 = step(states, ones)
     np.testing.assert_array_equal(np.asarray(s1.done), [0, 0])

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sedino_jax.sim import scene, tasks
+from sedino_jax.sim import scene, tasks, xla
 
 REST_TOLERANCE = 0.012  # m
 REST_SPEED = 0.05  # m/s
@@ -176,7 +176,7 @@ NAMES = ["put the black bowl on the plate", "put the black bowl on the plate",
 def worlds(env):
     """One reset world per entry of NAMES (one compile of the vmapped reset for both tests)."""
     ids = [env.instructions.index(n) for n in NAMES]
-    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(11), len(ids)),
+    states = xla.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(11), len(ids)),
                                           jnp.asarray(ids, jnp.int32))
     return ids, states
 
@@ -277,7 +277,7 @@ def test_step_reward_done_and_success_agree_with_the_rule(env, worlds):
             _set(env, data, {"bowl_2": (plate[0], plate[1] - BESIDE_OFFSET, z["bowl_2"])}),
         ][i])
     batch = states.replace(data=jax.tree.map(lambda *x: jnp.stack(x), *datas))
-    stepped = jax.jit(jax.vmap(env.step))(batch, jnp.zeros((len(ids), 5)))
+    stepped = xla.jit(jax.vmap(env.step))(batch, jnp.zeros((len(ids), 5)))
     success = np.asarray(stepped.info["success"])
     np.testing.assert_array_equal(np.asarray(stepped.reward), success.astype(np.float32))
     np.testing.assert_array_equal(np.asarray(stepped.done), success.astype(np.float32))

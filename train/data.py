@@ -19,6 +19,7 @@ are dropped, rather than the run stopping.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -199,27 +200,32 @@ _SIM_NAMES = {
 
 
 def sim_captions(suite: str, worlds: int, size: int, seed: int) -> tuple[np.ndarray, np.ndarray, list]:
-    """Render `worlds` reset states of the suite from the agent-view camera.
+    """Render `worlds` reset states of the suite from the agent-view camera: world w is
+    `reset(PRNGKey(seed + w), task w % tasks)`, as `sim.env.reset_renders` numbers them.
 
     Returns rgb (W, S, S, 3) uint8, segmentation (W, S, S) int32 (indices of scene.OBJECT_NAMES) and, per
-    world, {object name: caption} for the objects the world contains."""
-    import jax
+    world, {object name: caption} for the objects the world contains. The arrays are read-only: the renders
+    of a setting are made (and their program compiled) once per process."""
+    rgb, seg, names = _sim_renders(suite, worlds, size, seed)
+    return rgb, seg, [dict(world) for world in names]
 
+
+@functools.lru_cache(maxsize=4)
+def _sim_renders(suite: str, worlds: int, size: int, seed: int) -> tuple[np.ndarray, np.ndarray, list]:
     from sedino_jax.sim import scene
-    from sedino_jax.sim.env import EnvConfig, TabletopEnv
-    from sedino_jax.sim.tasks import SUITES
+    from sedino_jax.sim.env import reset_renders
+    from sedino_jax.sim.tasks import SUITES, suite_tasks
 
     if suite not in SUITES:
         raise SedinoError(f"sim:{suite}: unknown suite; expected sim:{' | sim:'.join(SUITES)}")
-    env = TabletopEnv(EnvConfig(suite=suite, camera="agentview", image_size=(size, size)))
-    keys = jax.random.split(jax.random.key(seed), worlds)
-    task_ids = np.arange(worlds) % env.num_tasks
-    states = jax.jit(jax.vmap(env.reset))(keys, task_ids)
-    rgb = np.asarray(states.obs["rgb"])  # (W, S, S, 3)
-    seg = np.asarray(states.obs["segmentation"])  # (W, S, S)
+    indices = np.arange(worlds)
+    task_list = suite_tasks(suite)
+    out = reset_renders(suite, "agentview", size, seed + indices, indices)  # world w: task w % tasks
+    rgb, seg = out["rgb"], out["segmentation"]  # (W, S, S, 3) uint8, (W, S, S) int32
+    rgb.flags.writeable = seg.flags.writeable = False
     names = []
-    for t in task_ids:
-        colours = env.task_list[int(t)].colours
+    for w in indices:
+        colours = task_list[w % len(task_list)].colours
         world = {slot: f"a {colours[slot]} {scene.MOVABLE[slot][0]}" for slot in scene.MOVABLE}
         world.update(_SIM_NAMES)
         names.append(world)
@@ -250,7 +256,7 @@ def sim_source(suite: str, *, worlds: int, size: int, min_pixels: int, seed: int
             mask = seg[w] == scene.OBJECT_NAMES.index(obj)
             if mask.sum() < min_pixels:  # out of view or hidden behind something
                 continue
-            crops.append(np.ascontiguousarray(region_crop(rgb[w], mask)))
+            crops.append(np.array(region_crop(rgb[w], mask)))
             image_names.append(f"sim:{suite}:world{w}:{obj}")
             captions.append(caption)
     if not crops:

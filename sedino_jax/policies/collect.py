@@ -49,7 +49,7 @@ def collect(
     and task, steps/s). `tasks_subset` keeps only those task ids of each suite (e.g. one easy task)."""
     from tqdm import tqdm
 
-    from sedino_jax.sim import rollout
+    from sedino_jax.sim import rollout, xla
     from sedino_jax.sim.env import EnvConfig, TabletopEnv
 
     if episodes_per_task < 1:
@@ -73,7 +73,7 @@ def collect(
             print(note)
         limits = np.asarray(env.tables.max_steps)
         num_steps = int(limits.max() if max_steps is None else min(limits.max(), max_steps))
-        run = jax.jit(
+        run = xla.jit(
             rollout.episode_fn(
                 env,
                 "expert",

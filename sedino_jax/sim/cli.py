@@ -71,15 +71,15 @@ def _picture(args: argparse.Namespace) -> int:
     import numpy as np
     from PIL import Image
 
-    from sedino_jax.sim import render, scene
+    from sedino_jax.sim import render, scene, xla
     from sedino_jax.sim.env import EnvConfig, TabletopEnv
 
     env = TabletopEnv(EnvConfig(suite=args.suite))
     n, size = args.worlds, (args.size, args.size)
     task_ids = (jnp.arange(n) * max(1, env.num_tasks // n)) % env.num_tasks
-    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(args.seed), n), task_ids)
+    states = xla.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(args.seed), n), task_ids)
     agent, wrist = env.mj_model.camera("agentview").id, env.mj_model.camera("wrist").id
-    draw = jax.jit(
+    draw = xla.jit(
         jax.vmap(lambda d, c: (render.render(env, d, agent, size, c), render.render(env, d, wrist, size, c)))
     )
     views, wrists = jax.device_get(draw(states.data, states.info["geom_rgb"]))

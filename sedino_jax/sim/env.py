@@ -11,6 +11,7 @@ physics then runs `n_substeps` MJX steps.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -18,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sedino_jax.errors import SedinoError
-from sedino_jax.sim import render, scene, tasks
+from sedino_jax.sim import render, scene, tasks, xla
 
 CAMERAS = ("agentview", "wrist", "sideview")
 HOME_TCP = (-0.17, 0.0, 0.25)
@@ -335,6 +336,39 @@ class TabletopEnv:
                 )
             )
         return obs
+
+
+RENDER_CHUNK = 8  # worlds per call of the reset renderer: one compiled program serves every count
+
+
+@functools.lru_cache(maxsize=8)
+def _reset_renderer(suite: str, camera: str, size: int) -> tuple[TabletopEnv, Any]:
+    """(env, jit(vmap(seed, index -> reset world (seed, task index % tasks), its obs images))), built and
+    compiled once per setting."""
+    env = TabletopEnv(EnvConfig(suite=suite, camera=camera, image_size=(size, size)))
+
+    def one(seed, index):
+        state = env.reset(jax.random.PRNGKey(seed), index % env.num_tasks)
+        return {"rgb": state.obs["rgb"], "segmentation": state.obs["segmentation"]}
+
+    return env, xla.jit(jax.vmap(one))
+
+
+def reset_renders(suite: str, camera: str, size: int, seeds: Any, indices: Any) -> dict[str, np.ndarray]:
+    """World k = `reset(PRNGKey(seeds[k]), task indices[k] % tasks)` of `suite`, seen from `camera`:
+    {"rgb": (N, S, S, 3) uint8, "segmentation": (N, S, S) int32 object ids}. The worlds go through in chunks
+    of RENDER_CHUNK (the last one padded), so the segmentation datasets and the trainer's sim captions share
+    one compiled program per (suite, camera, size)."""
+    seeds, indices = np.asarray(seeds, np.int32), np.asarray(indices, np.int32)
+    _, run = _reset_renderer(suite, camera, int(size))
+    parts = []
+    for start in range(0, len(seeds), RENDER_CHUNK):
+        chunk = slice(start, start + RENDER_CHUNK)
+        n = len(seeds[chunk])
+        pad = RENDER_CHUNK - n
+        out = run(np.pad(seeds[chunk], (0, pad), mode="edge"), np.pad(indices[chunk], (0, pad), mode="edge"))
+        parts.append({k: np.asarray(v)[:n] for k, v in out.items()})
+    return {k: np.concatenate([p[k] for p in parts]) for k in ("rgb", "segmentation")}
 
 
 def _rot_error_np(current: np.ndarray, desired: np.ndarray) -> np.ndarray:

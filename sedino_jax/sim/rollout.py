@@ -21,7 +21,7 @@ import numpy as np
 from flax import struct
 
 from sedino_jax.errors import SedinoError
-from sedino_jax.sim import render
+from sedino_jax.sim import render, xla
 from sedino_jax.sim.env import CAMERAS, TabletopEnv
 from sedino_jax.sim.policy import PRIVILEGED, ExpertPolicy, Policy, RandomPolicy, is_privileged, policy_name
 
@@ -300,7 +300,7 @@ def evaluate(
             f"note: the demonstrations hold {gb:.2f} GB of uint8 images ({episodes} episodes x {num_steps} "
             f"steps x {len(cameras)} cameras x {image_size}x{image_size}x3)"
         )
-    run = jax.jit(
+    run = xla.jit(
         episode_fn(
             env,
             policy,

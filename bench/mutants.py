@@ -130,6 +130,13 @@ MUTANTS = [
            'nanmean = lambda x: float(np.nanmean(x)) if np.isfinite(x).any() else float("nan")',
            'nanmean = lambda x: float(np.mean(np.nan_to_num(x))) if np.isfinite(x).any() else float("nan")',
            "mIoU counts absent classes as 0 instead of skipping them", ("tests/test_eval_seg.py",)),
+    Mutant("collect-drops-last-step", "sedino_jax/policies/collect.py",
+           '"action": res["action"][:length, i].astype(np.float32),',
+           '"action": res["action"][: length - 1, i].astype(np.float32),',
+           "collected episodes lose their last action", ("tests/test_collect.py",)),
+    Mutant("collect-seed-off-by-one", "sedino_jax/policies/collect.py",
+           "seed=int(seed + ep[i]),", "seed=int(seed + ep[i] + 1),",
+           "collected episodes record the next episode's seed", ("tests/test_collect.py",)),
 ]
 
 

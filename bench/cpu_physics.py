@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import time
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -20,6 +19,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from benchutil import median_seconds  # noqa: E402
 
 
 def timed(fn, args, repeats: int) -> tuple[float, float, object]:
@@ -27,13 +27,9 @@ def timed(fn, args, repeats: int) -> tuple[float, float, object]:
     t0 = time.perf_counter()
     compiled = fn.lower(*args).compile()
     compile_s = time.perf_counter() - t0
-    out = jax.block_until_ready(compiled(*args))  # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - t0)
-    return compile_s, statistics.median(times), jax.device_get(out)
+    out = jax.block_until_ready(compiled(*args))  # warm-up, and the output to compare
+    run_s = median_seconds(lambda: jax.block_until_ready(compiled(*args)), repeats, warmup=0)
+    return compile_s, run_s, jax.device_get(out)
 
 
 def main() -> None:

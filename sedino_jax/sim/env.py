@@ -342,16 +342,16 @@ RENDER_CHUNK = 8  # worlds per call of the reset renderer: one compiled program 
 
 
 @functools.lru_cache(maxsize=8)
-def _reset_renderer(suite: str, camera: str, size: int) -> tuple[TabletopEnv, Any]:
-    """(env, jit(vmap(seed, index -> reset world (seed, task index % tasks), its obs images))), built and
-    compiled once per setting."""
+def _reset_renderer(suite: str, camera: str, size: int) -> Any:
+    """jit(vmap(seed, index -> reset world (seed, task index % tasks), its obs images)), built and compiled
+    once per setting."""
     env = TabletopEnv(EnvConfig(suite=suite, camera=camera, image_size=(size, size)))
 
     def one(seed, index):
         state = env.reset(jax.random.PRNGKey(seed), index % env.num_tasks)
         return {"rgb": state.obs["rgb"], "segmentation": state.obs["segmentation"]}
 
-    return env, xla.jit(jax.vmap(one))
+    return xla.jit(jax.vmap(one))
 
 
 def reset_renders(suite: str, camera: str, size: int, seeds: Any, indices: Any) -> dict[str, np.ndarray]:
@@ -360,7 +360,7 @@ def reset_renders(suite: str, camera: str, size: int, seeds: Any, indices: Any) 
     of RENDER_CHUNK (the last one padded), so the segmentation datasets and the trainer's sim captions share
     one compiled program per (suite, camera, size)."""
     seeds, indices = np.asarray(seeds, np.int32), np.asarray(indices, np.int32)
-    _, run = _reset_renderer(suite, camera, int(size))
+    run = _reset_renderer(suite, camera, int(size))
     parts = []
     for start in range(0, len(seeds), RENDER_CHUNK):
         chunk = slice(start, start + RENDER_CHUNK)

@@ -357,6 +357,26 @@ def test_sim_source_captions_objects_from_the_segmentation(monkeypatch):
         np.testing.assert_array_equal(data.load(k), region_crop(rgb[world], mask))
 
 
+@pytest.mark.parametrize("hw", [(480, 640), (427, 640), (640, 427), (375, 500), (333, 500), (448, 448)])
+def test_resize_crop_is_torchvisions_resize_and_center_crop(hw):
+    """Against the transform written out by hand: PIL bicubic to the shortest edge (long side truncated, as
+    torchvision's Resize), then torchvision CenterCrop's offsets int(round(margin / 2.0)) (half to even:
+    640x427 at 448 is 671 wide, margin 223, so the crop starts at column 112)."""
+    from train.data import resize_crop
+
+    height, width = hw
+    rng = np.random.default_rng(height * width)
+    image = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+    short, long = min(hw), max(hw)
+    new_long = int(448 * long / short)
+    new_h, new_w = (448, new_long) if height <= width else (new_long, 448)
+    resized = np.asarray(Image.fromarray(image).resize((new_w, new_h), Image.BICUBIC))
+    top, left = int(round((new_h - 448) / 2.0)), int(round((new_w - 448) / 2.0))
+    if hw == (427, 640):
+        assert (new_w, left) == (671, 112)
+    np.testing.assert_array_equal(resize_crop(image, 448), resized[top : top + 448, left : left + 448])
+
+
 def test_region_crop_is_the_widened_square_box():
     from train.data import region_crop
 

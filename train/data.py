@@ -83,13 +83,15 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
 
 
 def resize_crop(image: np.ndarray, size: int) -> np.ndarray:
-    """Talk2DINO's training transform on uint8: shortest edge to `size` (PIL bicubic), center crop `size`."""
+    """Talk2DINO's training transform on uint8 (torchvision `Resize(size, BICUBIC)` + `CenterCrop(size)` on a
+    PIL image): shortest edge to `size` (PIL bicubic, the long side truncated), then a center crop whose
+    offsets round half to even as torchvision's do (an odd margin of 223 starts the crop at 112, not 111)."""
     from sedino_jax.towers.preprocessing import shortest_edge_size
 
     height, width = image.shape[:2]
     new_h, new_w = shortest_edge_size(height, width, size)
     resized = np.asarray(Image.fromarray(image).resize((new_w, new_h), Image.BICUBIC))
-    top, left = (new_h - size) // 2, (new_w - size) // 2
+    top, left = round((new_h - size) / 2), round((new_w - size) / 2)
     return resized[top : top + size, left : left + size]  # (size, size, 3)
 
 

@@ -34,7 +34,7 @@ import numpy as np
 from sedino_jax.errors import SedinoError
 from train.data import CaptionSet, image_batches
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: center-crop offsets round half to even, as torchvision's (caches of 1 are not reused)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 

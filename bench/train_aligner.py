@@ -9,8 +9,10 @@ Measures, in one run, on ViT-B/14 with 4 registers and CLIP B/16's text tower (r
 1. extraction images/s at 448 through the whole pipeline (`train.features.extract_features`: JPEG files
    decoded and resized by grain threads, uint8 to the device, DINOv2 + per-head embeddings, shards written),
    against the bare tower's images/s (the same jitted feature function on a device-resident batch), and
-   their ratio. Without `--coco`, the images are synthetic JPEGs of COCO's sizes (640×480 and 480×640,
-   smooth noise so they compress like photos) and the JSON says so.
+   their ratio; plus the host pipeline alone (decode + resize, no device), which bounds the first. The
+   pipeline's rate is taken over the second half of the images, after the prefetch buffer filled during
+   compilation is spent. Without `--coco`, the images are synthetic JPEGs of COCO's sizes (640×480 and
+   480×640, smooth noise so they compress like photos; 64 distinct, repeated) and the JSON says so.
 2. CLIP text features/s (77-token captions) for the caption side of the cache.
 3. train steps/s at batch 128 and 1024 (the jitted scan of `steps_per_call` steps on device-resident
    tables of COCO 2014 train's size: 83k images × 12 heads × 768, 414k captions × 512, float16).
@@ -39,18 +41,25 @@ COCO_IMAGES, COCO_CAPTIONS, EPOCHS, BATCH = 82_783, 414_113, 100, 128
 
 def synthetic_jpegs(folder: Path, count: int, seed: int = 0) -> Path:
     """`count` JPEGs of COCO's sizes (640×480 / 480×640) with smooth noise, and a JSONL of captions."""
+    import io
+
     from PIL import Image
 
     folder.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
-    lines = []
-    for i in range(count):
+    encoded = []  # 64 distinct JPEGs (making one costs ~20 ms), then copies: decoding costs the same
+    for i in range(min(count, 64)):
         h, w = (480, 640) if i % 3 else (640, 480)
         coarse = rng.integers(0, 256, (h // 16 + 1, w // 16 + 1, 3), dtype=np.uint8)
         image = Image.fromarray(coarse).resize((w, h), Image.BILINEAR)
         noise = rng.integers(-12, 13, (h, w, 3))
-        Image.fromarray(np.clip(np.asarray(image) + noise, 0, 255).astype(np.uint8)).save(
-            folder / f"{i:06d}.jpg", quality=90)
+        buffer = io.BytesIO()
+        Image.fromarray(np.clip(np.asarray(image) + noise, 0, 255).astype(np.uint8)).save(buffer, "JPEG",
+                                                                                         quality=90)
+        encoded.append(buffer.getvalue())
+    lines = []
+    for i in range(count):
+        (folder / f"{i:06d}.jpg").write_bytes(encoded[i % len(encoded)])
         lines.append(json.dumps({"image": f"{i:06d}.jpg", "text": f"a photo of thing number {i}"}))
     (folder / "pairs.jsonl").write_text("\n".join(lines) + "\n")
     return folder / "pairs.jsonl"
@@ -88,6 +97,27 @@ def bare_tower_rate(dino, mesh, size: int, batch: int, repeats: int) -> float:
                             sharding)
     seconds = median_seconds(lambda: jax.block_until_ready(fn(params, images)), repeats)
     return batch / seconds
+
+
+def steady_rate(batches: list[tuple[float, int]]) -> float:
+    """images/s over the second half of the images: the decode threads fill their prefetch buffer while the
+    first batch compiles, so the early batches arrive faster than the pipeline can sustain."""
+    half = next(k for k, (_, done) in enumerate(batches) if done >= batches[-1][1] / 2)
+    if half == len(batches) - 1:
+        raise SystemExit("too few batches for a steady rate: give more --images than 2 --extract-batch")
+    (t0, n0), (t1, n1) = batches[half], batches[-1]
+    return (n1 - n0) / (t1 - t0)
+
+
+def host_pipeline_rate(data, size: int, batch: int, workers: int) -> float:
+    """images/s of decoding and resizing alone (the grain threads, no device): the pipeline's ceiling."""
+    from train.data import image_batches
+
+    start, count = time.perf_counter(), 0
+    for item in image_batches(data.load, range(data.num_images), size=size, batch_size=batch,
+                              workers=workers):
+        count += len(item["ok"])
+    return count / (time.perf_counter() - start)
 
 
 def text_rate(clip, mesh, batch: int, repeats: int) -> float:
@@ -184,10 +214,10 @@ def main() -> None:
                          preset=args.preset, cache_dir=tmp / "cache", extract_batch=args.extract_batch,
                          shard_size=4096, workers=args.workers, mesh=mesh, towers=(dino, clip),
                          timings=timings)
-        steady = (data.num_images - timings["first_batch_images"]) / (timings["images_end"]
-                                                                      - timings["first_batch"])
-        result["extraction_img_per_s"] = steady
+        result["extraction_img_per_s"] = steady_rate(timings["batches"])
         result["extraction_first_batch_s"] = timings["first_batch"] - timings["images_start"]
+        result["host_pipeline_img_per_s"] = host_pipeline_rate(data, args.size, args.extract_batch,
+                                                               args.workers)
     result["bare_tower_img_per_s"] = bare_tower_rate(dino, mesh, args.size, args.extract_batch,
                                                      3 if args.smoke else 10)
     result["pipeline_fraction_of_bare"] = result["extraction_img_per_s"] / result["bare_tower_img_per_s"]

@@ -196,8 +196,10 @@ def extract_features(
     """Features of every image and caption of `data`, from the cache where present (see module doc).
 
     `towers` = (dinov2_model, clip_model) skips loading them (benchmarks, tests). `timings`, a dict, gets
-    perf_counter stamps: "images_start", "first_batch" (its results on the host: compilation included),
-    "images_end", "text_start", "text_end", and "first_batch_images"."""
+    perf_counter stamps: "images_start", "compiled", "first_batch" (its results on the host),
+    "images_end", "text_start", "text_end", "first_batch_images", and "batches": (stamp, images
+    received) as each batch leaves the decode threads, then (images_end, all images) once every result is
+    on the host."""
     import time
 
     timings = {} if timings is None else timings
@@ -238,6 +240,12 @@ def extract_features(
         replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
         batch_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
         params = jax.device_put(dino_model.params, replicated)
+        # compiled before the decode threads start, so that no images pile up in their buffer meanwhile
+        # (the steady rate is then what the pipeline sustains from its first batch)
+        timings["images_start"] = time.perf_counter()
+        fn = fn.lower(params, jax.ShapeDtypeStruct((batch, image_size, image_size, 3), jnp.uint8,
+                                                   sharding=batch_sharding)).compile()
+        timings["compiled"] = time.perf_counter()
         indices = [i for s in missing
                    for i in range(s * shard_size, min((s + 1) * shard_size, data.num_images))]
         buffers: dict[int, list] = {s: [] for s in missing}
@@ -262,11 +270,11 @@ def extract_features(
             if "first_batch" not in timings:
                 timings["first_batch"], timings["first_batch_images"] = time.perf_counter(), count
 
-        timings["images_start"] = time.perf_counter()
         position = 0
         for item in image_batches(data.load, indices, size=image_size, batch_size=batch, workers=workers):
             images, ok = item["image"], np.asarray(item["ok"], bool)
             count = len(ok)
+            timings.setdefault("batches", []).append((time.perf_counter(), position + count))
             if count < batch:  # pad the last batch to the compiled size
                 images = np.concatenate([images, np.zeros((batch - count, *images.shape[1:]), images.dtype)])
             results = fn(params, jax.device_put(images, batch_sharding))
@@ -278,6 +286,7 @@ def extract_features(
             finish(pending)
         bar.close()
         timings["images_end"] = time.perf_counter()
+        timings["batches"].append((timings["images_end"], position))
     if not text_path.is_file():
         timings["text_start"] = time.perf_counter()
         batch = -(-text_batch // devices) * devices

@@ -137,6 +137,11 @@ MUTANTS = [
     Mutant("collect-seed-off-by-one", "sedino_jax/policies/collect.py",
            "seed=int(seed + ep[i]),", "seed=int(seed + ep[i] + 1),",
            "collected episodes record the next episode's seed", ("tests/test_collect.py",)),
+    Mutant("crop-offset-floor", "train/data.py",
+           "top, left = round((new_h - size) / 2), round((new_w - size) / 2)",
+           "top, left = (new_h - size) // 2, (new_w - size) // 2",
+           "the trainer's center crop floors its offsets instead of rounding half to even",
+           ("tests/test_train_aligner.py",)),
 ]
 
 
@@ -172,10 +177,12 @@ def run_mutant(mutant: Mutant, copy: Path, timeout: int) -> dict:
         proc = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider",
                                *mutant.tests], cwd=copy, env=environment(copy), capture_output=True,
                               text=True, timeout=timeout)
-        status = "SURVIVED" if proc.returncode == 0 else "killed"
-        if proc.returncode not in (0, 1):  # collection error, crash: still a detected change, say so
-            status = "killed (error)"
         tail = [line for line in proc.stdout.splitlines() if line.startswith(("FAILED", "ERROR"))]
+        status = "SURVIVED" if proc.returncode == 0 else "killed"
+        # exit 2 is also how parallel workers stop at -x's first failure; without a FAILED line it is a
+        # collection error or crash: still a detected change, but said so
+        if proc.returncode not in (0, 1) and not any(line.startswith("FAILED") for line in tail):
+            status = "killed (error)"
         detail = (tail[0] if tail else proc.stdout.strip().splitlines()[-1] if proc.stdout.strip() else "")
     except subprocess.TimeoutExpired:
         status, detail = "timeout", f"over {timeout} s"

@@ -142,6 +142,10 @@ MUTANTS = [
            "top, left = (new_h - size) // 2, (new_w - size) // 2",
            "the trainer's center crop floors its offsets instead of rounding half to even",
            ("tests/test_train_aligner.py",)),
+    Mutant("device-crop-offset-floor", "train/data.py",
+           "top = round((resized - size) / 2)  # torchvision's",
+           "top = (resized - size) // 2  # torchvision's",
+           "the device resize's crop band starts at floored offsets", ("tests/test_train_aligner.py",)),
 ]
 
 

@@ -7,9 +7,10 @@ wall time of Talk2DINO's whole schedule.
 
 Measures, in one run, on ViT-B/14 with 4 registers and CLIP B/16's text tower (random weights):
 1. extraction images/s at 448 through the whole pipeline (`train.features.extract_features`: JPEG files
-   decoded and resized by grain threads, uint8 to the device, DINOv2 + per-head embeddings, shards written),
-   against the bare tower's images/s (the same jitted feature function on a device-resident batch), and
-   their ratio; plus the host pipeline alone (decode + resize, no device), which bounds the first. The
+   decoded by grain threads and padded into canvases, uint8 to the device, the PIL-exact resize and crop,
+   DINOv2 + per-head embeddings, shards written; on a CPU backend the threads resize instead), against the
+   bare tower's images/s (the same jitted feature function on a device-resident 448² batch), and their
+   ratio; plus the grain threads alone, decoding + padding and decoding + PIL resize (no device). The
    pipeline's rate is taken over the second half of the images, after the prefetch buffer filled during
    compilation is spent. Without `--coco`, the images are synthetic JPEGs of COCO's sizes (640×480 and
    480×640, smooth noise so they compress like photos; 64 distinct, repeated) and the JSON says so.
@@ -109,13 +110,14 @@ def steady_rate(batches: list[tuple[float, int]]) -> float:
     return (n1 - n0) / (t1 - t0)
 
 
-def host_pipeline_rate(data, size: int, batch: int, workers: int) -> float:
-    """images/s of decoding and resizing alone (the grain threads, no device): the pipeline's ceiling."""
+def host_pipeline_rate(data, size: int, batch: int, workers: int, device_resize: bool) -> float:
+    """images/s of the grain threads alone (no device): decoding and padding when the device resizes,
+    decoding and PIL's resize otherwise. The first bounds the extraction on an accelerator."""
     from train.data import image_batches
 
     start, count = time.perf_counter(), 0
     for item in image_batches(data.load, range(data.num_images), size=size, batch_size=batch,
-                              workers=workers):
+                              workers=workers, device_resize=device_resize):
         count += len(item["ok"])
     return count / (time.perf_counter() - start)
 
@@ -216,8 +218,9 @@ def main() -> None:
                          timings=timings)
         result["extraction_img_per_s"] = steady_rate(timings["batches"])
         result["extraction_first_batch_s"] = timings["first_batch"] - timings["images_start"]
-        result["host_pipeline_img_per_s"] = host_pipeline_rate(data, args.size, args.extract_batch,
-                                                               args.workers)
+        result["resize_on"] = "host (CPU backend)" if jax.default_backend() == "cpu" else "device"
+        for key, on_device in (("host_decode_pad_img_per_s", True), ("host_decode_resize_img_per_s", False)):
+            result[key] = host_pipeline_rate(data, args.size, args.extract_batch, args.workers, on_device)
     result["bare_tower_img_per_s"] = bare_tower_rate(dino, mesh, args.size, args.extract_batch,
                                                      3 if args.smoke else 10)
     result["pipeline_fraction_of_bare"] = result["extraction_img_per_s"] / result["bare_tower_img_per_s"]

@@ -286,6 +286,31 @@ def test_cache_reused_and_resumed_at_the_first_missing_shard(towers, shapes, mon
     np.testing.assert_allclose(first.heads[5].astype(np.float64), expected, rtol=2e-2, atol=2e-3)  # float16
 
 
+def test_device_resize_gives_the_features_of_the_host_resize(towers, photos, tmp_path):
+    """extract_features with the resize on the device (canvases + coefficient bands) and with PIL in the
+    decode threads: the same cache, bit for bit, on real photos of several sizes (one larger than the
+    canvas, resized on the host either way) and an unreadable file."""
+    from train.data import CANVAS, parse_source
+    from train.features import extract_features
+
+    sizes = [(300, 451), (480, 640), (40, 90), (CANVAS + 30, 500)]
+    lines = []
+    for k, (name, (h, w)) in enumerate(zip(sorted(photos), sizes, strict=True)):
+        Image.fromarray(photos[name]).resize((w, h), Image.BILINEAR).save(tmp_path / f"{k}.jpg", quality=90)
+        lines.append(json.dumps({"image": f"{k}.jpg", "text": f"a photo of {name}"}))
+    (tmp_path / "broken.jpg").write_bytes(b"not a jpeg")
+    lines.append(json.dumps({"image": "broken.jpg", "text": "nothing"}))
+    (tmp_path / "pairs.jsonl").write_text("\n".join(lines) + "\n")
+    data = parse_source(f"jsonl:{tmp_path / 'pairs.jsonl'}")
+    common = dict(dinov2=str(towers / "dino"), clip=str(towers / "clip"), image_size=SIZE, extract_batch=4,
+                  workers=2, progress=False, cache_dtype="float32")
+    host = extract_features(data, cache_dir=tmp_path / "host", device_resize=False, **common)
+    device = extract_features(data, cache_dir=tmp_path / "device", device_resize=True, **common)
+    assert not host.ok[-1] and host.ok[:-1].all()
+    for field in ("heads", "cls", "mean", "ok"):
+        np.testing.assert_array_equal(getattr(device, field), getattr(host, field), err_msg=field)
+
+
 def test_unreadable_images_are_skipped_counted_and_named(towers, shapes, tmp_path, capsys):
     from train.run import train_aligner
 
@@ -375,6 +400,40 @@ def test_resize_crop_is_torchvisions_resize_and_center_crop(hw):
     if hw == (427, 640):
         assert (new_w, left) == (671, 112)
     np.testing.assert_array_equal(resize_crop(image, 448), resized[top : top + 448, left : left + 448])
+
+
+@pytest.mark.parametrize("size", [448, 56])
+def test_device_resize_crop_is_pils_resize_and_crop_bit_for_bit(photos, size):
+    """The pipeline's canvases and coefficient bands through `device_resize_crop` (jitted) equal PIL
+    (`resize_crop`) on real photos and noise: COCO's sizes, downscales, upscales of tiny crops, an image that
+    keeps its size, one larger than the canvas (resized on the host) and an unreadable one (zeros)."""
+    import jax
+
+    from train.data import CANVAS, _LoadAndPad, device_resize_crop, resize_crop
+
+    rng = np.random.default_rng(size)
+    shapes = [(480, 640), (640, 427), (375, 500), (640, 640), (448, 448), (12, 30), (100, 7), (2, 3),
+              (CANVAS - 50, CANVAS + 60)]
+    names = sorted(photos)
+    images = [np.asarray(Image.fromarray(photos[names[k % 4]]).resize((w, h), Image.BILINEAR))
+              for k, (h, w) in enumerate(shapes)]
+    images.append(rng.integers(0, 256, (480, 640, 3), dtype=np.uint8))  # noise: every coefficient matters
+
+    def load(k):
+        if k == len(images):
+            raise OSError("unreadable")
+        return images[k]
+
+    pad = _LoadAndPad(load, size)
+    items = [pad(k) for k in range(len(images) + 1)]
+    batch = {key: np.stack([item[key] for item in items]) for key in items[0]}
+    assert batch["image"].shape == (len(items), max(CANVAS, size), max(CANVAS, size), 3)
+    out = np.asarray(jax.jit(device_resize_crop)(batch["image"], batch["rows_start"], batch["rows_coef"],
+                                                 batch["cols_start"], batch["cols_coef"]))
+    assert out.shape == (len(items), size, size, 3) and out.dtype == np.uint8
+    for k, image in enumerate(images):
+        np.testing.assert_array_equal(out[k], resize_crop(image, size), err_msg=f"{image.shape}")
+    assert not batch["ok"][-1] and not out[-1].any()
 
 
 def test_region_crop_is_the_widened_square_box():

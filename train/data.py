@@ -10,10 +10,15 @@ Sources (`parse_source(spec)`), each a `CaptionSet` of unique images and (image,
                         view is cropped from the renderer's exact segmentation and captioned by what it is
                         ("a black bowl", "a wooden cabinet with a drawer"); built in memory, needs no files
 
-`image_batches` runs decoding and the Talk2DINO resize (shortest edge to `size`, PIL bicubic, then a center
-crop) in a grain pipeline with worker threads (PIL releases the GIL), in a deterministic order. An image
-that cannot be read comes out as zeros with `ok = False`: the extraction counts and names it, and its pairs
-are dropped, rather than the run stopping.
+`image_batches` decodes images in a grain pipeline with worker threads (PIL releases the GIL), in a
+deterministic order, and the Talk2DINO resize (shortest edge to `size`, PIL bicubic, then a center crop).
+On a CPU the threads resize with PIL (`resize_crop`). With an accelerator the resize runs there
+(`device_resize=True`): on the host it costs twice the decoding, and decoding then bounds the extraction.
+Each decoded image is padded into a square canvas and comes with PIL's 8-bit coefficients for the crop's
+rows and columns (`resize_tables`), which `device_resize_crop` applies with PIL's integer arithmetic, so
+the result equals `resize_crop` bit for bit; images larger than the canvas are resized on the host. An
+image that cannot be read comes out as zeros with `ok = False`: the extraction counts and names it, and its
+pairs are dropped, rather than the run stopping.
 """
 
 from __future__ import annotations
@@ -93,6 +98,67 @@ def resize_crop(image: np.ndarray, size: int) -> np.ndarray:
     resized = np.asarray(Image.fromarray(image).resize((new_w, new_h), Image.BICUBIC))
     top, left = round((new_h - size) / 2), round((new_w - size) / 2)
     return resized[top : top + size, left : left + size]  # (size, size, 3)
+
+
+CANVAS = 640  # images up to this on a side (all of COCO) are resized on the device, larger ones on the host
+_PIL_BITS = 22  # PIL's fixed-point precision for 8-bit resampling
+
+
+def canvas_side(size: int) -> int:
+    return max(CANVAS, size)
+
+
+def resize_taps(size: int) -> int:
+    """Coefficients per output pixel that cover any image fitting the canvas (bicubic: 4 × the scale + 2)."""
+    return int(np.ceil(4 * max(canvas_side(size) / size, 1.0))) + 2
+
+
+@functools.lru_cache(maxsize=4096)
+def resize_tables(in_size: int, resized: int, size: int, taps: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """PIL's 8-bit bicubic resize of one axis, in_size -> resized, then the center `size` of it, as a band:
+    start (size,) int32 and coefficients (size, taps) int32 in units of 2**-22, such that
+    output[o] = Σ_k coefficients[o, k] · input[start[o] + k]. An axis that keeps its size is PIL's skipped
+    pass (the identity). None when the band is wider than `taps`."""
+    from sedino_jax.towers.image import pil_fixed_point_matrix
+
+    if in_size == resized:
+        matrix = np.eye(in_size, dtype=np.int64) << _PIL_BITS
+    else:
+        matrix = pil_fixed_point_matrix(in_size, resized, "bicubic")
+    top = round((resized - size) / 2)  # torchvision's CenterCrop offset, as resize_crop
+    rows = matrix[top : top + size]  # (size, in_size)
+    nonzero = rows != 0
+    first = nonzero.argmax(axis=1)
+    last = in_size - 1 - nonzero[:, ::-1].argmax(axis=1)
+    if (last - first + 1).max() > taps:
+        return None
+    # the band may reach past the image into the canvas's zero padding, never past the canvas
+    start = np.minimum(first, max(canvas_side(size) - taps, 0))
+    columns = start[:, None] + np.arange(taps)  # (size, taps)
+    inside = columns < in_size
+    coefficients = np.where(inside, np.take_along_axis(rows, np.minimum(columns, in_size - 1), axis=1), 0)
+    return start.astype(np.int32), coefficients.astype(np.int32)
+
+
+def device_resize_crop(canvas, rows_start, rows_coef, cols_start, cols_coef):
+    """PIL's 8-bit two-pass resample (horizontal first, each pass rounded and clipped to 0..255) of a batch
+    of canvases, jittable. canvas (B, C, C, 3) uint8; *_start (B, S) int32; *_coef (B, S, K) int32 from
+    `resize_tables` -> (B, S, S, 3) uint8."""
+    import jax.numpy as jnp
+
+    half = 1 << (_PIL_BITS - 1)
+
+    def one_pass(x, start, coef, axis):  # x (B, R, C, 3) int32; gathers along `axis` (1 rows, 2 columns)
+        total = None
+        for k in range(coef.shape[-1]):
+            index = (start + k)[:, :, None, None] if axis == 1 else (start + k)[:, None, :, None]
+            weight = coef[:, :, k, None, None] if axis == 1 else coef[:, None, :, k, None]
+            term = weight * jnp.take_along_axis(x, index, axis=axis)
+            total = term if total is None else total + term
+        return jnp.clip(jnp.right_shift(total + half, _PIL_BITS), 0, 255)  # PIL's clip8
+
+    x = one_pass(canvas.astype(jnp.int32), cols_start, cols_coef, axis=2)  # (B, C, S, 3)
+    return one_pass(x, rows_start, rows_coef, axis=1).astype(jnp.uint8)  # (B, S, S, 3)
 
 
 # ------------------------------------------------------------------------------------------- sources
@@ -276,29 +342,68 @@ def sim_source(suite: str, *, worlds: int, size: int, min_pixels: int, seed: int
 
 # ------------------------------------------------------------------------------------------ pipeline
 class _LoadAndResize:
-    """The grain map: image index -> {"image": (S, S, 3) uint8, "ok": bool}; failures become zeros."""
+    """The grain map of the host path: image index -> {"image": (S, S, 3) uint8, "ok": bool}."""
 
     def __init__(self, load: Callable[[int], np.ndarray], size: int):
         self.load, self.size = load, size
 
     def __call__(self, index: int) -> dict:
         try:
-            image = self.load(int(index))
-            if image.ndim != 3 or image.shape[-1] != 3 or min(image.shape[:2]) < 1:
-                raise ValueError(f"shape {image.shape}")
+            image = _checked(self.load(int(index)))
             return {"image": resize_crop(image, self.size), "ok": np.bool_(True)}
         except Exception:  # unreadable, truncated, missing: skipped and counted by the caller
             return {"image": np.zeros((self.size, self.size, 3), np.uint8), "ok": np.bool_(False)}
 
 
+def _checked(image: np.ndarray) -> np.ndarray:
+    if image.ndim != 3 or image.shape[-1] != 3 or min(image.shape[:2]) < 1 or image.dtype != np.uint8:
+        raise ValueError(f"shape {image.shape}, dtype {image.dtype}")
+    return image
+
+
+class _LoadAndPad:
+    """The grain map: image index -> {"image": (C, C, 3) uint8 canvas, its resize tables, "ok": bool}.
+    An image larger than the canvas is resized on the host and given identity tables; failures are zeros."""
+
+    def __init__(self, load: Callable[[int], np.ndarray], size: int):
+        self.load, self.size = load, size
+        self.side, self.taps = canvas_side(size), resize_taps(size)
+
+    def _item(self, image: np.ndarray, ok: bool) -> dict:
+        from sedino_jax.towers.preprocessing import shortest_edge_size
+
+        height, width = image.shape[:2]
+        new_h, new_w = shortest_edge_size(height, width, self.size)
+        rows = resize_tables(height, new_h, self.size, self.taps)
+        cols = resize_tables(width, new_w, self.size, self.taps)
+        if max(height, width) > self.side or rows is None or cols is None:
+            image = resize_crop(image, self.size)
+            return self._item(image, ok)  # (S, S): identity tables, always within the band
+        canvas = np.zeros((self.side, self.side, 3), np.uint8)
+        canvas[:height, :width] = image
+        return {"image": canvas, "rows_start": rows[0], "rows_coef": rows[1], "cols_start": cols[0],
+                "cols_coef": cols[1], "ok": np.bool_(ok)}
+
+    def __call__(self, index: int) -> dict:
+        try:
+            return self._item(_checked(self.load(int(index))), True)
+        except Exception:  # unreadable, truncated, missing: skipped and counted by the caller
+            return self._item(np.zeros((self.size, self.size, 3), np.uint8), False)
+
+
 def image_batches(
     load: Callable[[int], np.ndarray], indices: Sequence[int], *, size: int, batch_size: int, workers: int,
+    device_resize: bool = False,
 ) -> Iterator[dict]:
-    """Batches {"image": (b, S, S, 3) uint8, "ok": (b,) bool} of `indices`, in order, decoded by `workers`
-    threads ahead of the consumer (grain)."""
+    """Batches of `indices`, in order, decoded by `workers` threads ahead of the consumer (grain):
+    {"image": (b, S, S, 3) uint8, "ok": (b,) bool}, resized on the host; with `device_resize`,
+    {"image": (b, C, C, 3) uint8 canvases, "rows_start"/"cols_start": (b, S) int32,
+    "rows_coef"/"cols_coef": (b, S, K) int32, "ok"}, of which `device_resize_crop` of the first five gives
+    the same (b, S, S, 3) images."""
     import grain
 
-    dataset = grain.MapDataset.source(list(map(int, indices))).map(_LoadAndResize(load, size))
+    transform = (_LoadAndPad if device_resize else _LoadAndResize)(load, size)
+    dataset = grain.MapDataset.source(list(map(int, indices))).map(transform)
     # per-image parallelism: the threads decode single images ahead, then they are batched in order
     options = grain.ReadOptions(num_threads=workers, prefetch_buffer_size=max(2 * batch_size, 4 * workers))
     return iter(dataset.to_iter_dataset(options).batch(batch_size, drop_remainder=False))

@@ -9,7 +9,8 @@ Per image (DINOv2, last block; a_i = softmax over patches of head i's CLS-row lo
 and per unique caption its CLIP text feature (the projected, un-normalised `encode_text`, (P,)).
 
 Both are extracted in jitted batches sharded over every device (`shard_map` on a "data" mesh axis; params
-replicated), while grain threads decode and resize the next images. Results are written as numpy shards
+replicated), while grain threads decode (and on a CPU resize) the next images; with an accelerator the
+Talk2DINO resize runs in the same jitted function (`train.data`). Results are written as numpy shards
 (`images-00000.npz`, ... of `shard_size` images, then `text.npz`) under CACHE/<key>/ with an `index.json`;
 the key hashes the checkpoint identities (paths, file sizes and times), the image size, the data source's
 identity, the preset and the storage dtype, so a second run with the same inputs reuses them, and an
@@ -32,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sedino_jax.errors import SedinoError
-from train.data import CaptionSet, image_batches
+from train.data import CaptionSet, canvas_side, image_batches, resize_taps
 
 CACHE_VERSION = 2  # 2: center-crop offsets round half to even, as torchvision's (caches of 1 are not reused)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -95,15 +96,20 @@ def load_towers(dinov2: str, clip: str, preset: str, bf16: bool) -> tuple[Any, A
 
 
 # -------------------------------------------------------------------------------------- extraction fns
-def image_feature_fn(dinov2: Any, mesh: jax.sharding.Mesh, out_dtype: Any):
-    """jitted (params, images uint8 (B, S, S, 3)) -> heads (B, H, D), cls (B, D), mean (B, D), sharded."""
+def image_feature_fn(dinov2: Any, mesh: jax.sharding.Mesh, out_dtype: Any, resize: bool = False):
+    """jitted (params, images uint8 (B, S, S, 3)) -> heads (B, H, D), cls (B, D), mean (B, D), sharded.
+    resize=True: (params, canvases, rows_start, rows_coef, cols_start, cols_coef) as `image_batches` gives
+    them, resized and cropped on the device first (`train.data.device_resize_crop`)."""
     from jax.sharding import PartitionSpec as P
 
     from sedino_jax.encoder.heads import cls_patch_logits
+    from train.data import device_resize_crop
 
     module, registers = dinov2.module, dinov2.config.num_register_tokens
 
-    def per_shard(params, images):
+    def per_shard(params, images, *tables):
+        if resize:
+            images = device_resize_crop(images, *tables)  # (b, S, S, 3) uint8
         out = module.apply({"params": params}, _normalize(images))
         logits = cls_patch_logits(out.attn_logits, registers).astype(jnp.float32)  # (b, H, P)
         attention = jax.nn.softmax(logits, axis=-1)
@@ -113,7 +119,8 @@ def image_feature_fn(dinov2: Any, mesh: jax.sharding.Mesh, out_dtype: Any):
         return (heads.astype(out_dtype), out.cls_token.astype(out_dtype),
                 patches.mean(axis=1).astype(out_dtype))
 
-    sharded = jax.shard_map(per_shard, mesh=mesh, in_specs=(P(), P("data")), out_specs=P("data"),
+    batch_specs = (P("data"),) * (5 if resize else 1)
+    sharded = jax.shard_map(per_shard, mesh=mesh, in_specs=(P(), *batch_specs), out_specs=P("data"),
                             check_vma=False)
     return jax.jit(sharded)
 
@@ -191,10 +198,12 @@ def extract_features(
     bf16: bool = False, cache_dir: str | os.PathLike | None = None, cache_dtype: str = "float16",
     extract_batch: int = 64, text_batch: int = 256, shard_size: int = 4096, workers: int = 8,
     mesh: jax.sharding.Mesh | None = None, progress: bool = True, towers: tuple | None = None,
-    timings: dict | None = None,
+    timings: dict | None = None, device_resize: bool | None = None,
 ) -> Features:
     """Features of every image and caption of `data`, from the cache where present (see module doc).
 
+    `device_resize`: the Talk2DINO resize on the device (True) or by the decode threads (False); None picks
+    the device unless it is a CPU. Both give the same pixels (`train.data`).
     `towers` = (dinov2_model, clip_model) skips loading them (benchmarks, tests). `timings`, a dict, gets
     perf_counter stamps: "images_start", "compiled", "first_batch" (its results on the host),
     "images_end", "text_start", "text_end", "first_batch_images", and "batches": (stamp, images
@@ -236,15 +245,25 @@ def extract_features(
         if image_size % patch:
             raise SedinoError(f"image_size {image_size} is not a multiple of the patch size {patch}")
         batch = -(-extract_batch // devices) * devices  # a multiple of the device count
-        fn = image_feature_fn(dino_model, mesh, out_dtype)
+        if device_resize is None:  # XLA's CPU gathers are slower than PIL; accelerators make it free
+            device_resize = jax.default_backend() != "cpu"
+        fn = image_feature_fn(dino_model, mesh, out_dtype, resize=device_resize)
         replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
         batch_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
         params = jax.device_put(dino_model.params, replicated)
+        side, taps = canvas_side(image_size), resize_taps(image_size)
+        shapes = {"image": ((batch, side, side, 3), jnp.uint8),  # what image_batches yields, by name
+                  "rows_start": ((batch, image_size), jnp.int32),
+                  "rows_coef": ((batch, image_size, taps), jnp.int32),
+                  "cols_start": ((batch, image_size), jnp.int32),
+                  "cols_coef": ((batch, image_size, taps), jnp.int32)}
+        if not device_resize:
+            shapes = {"image": ((batch, image_size, image_size, 3), jnp.uint8)}
         # compiled before the decode threads start, so that no images pile up in their buffer meanwhile
         # (the steady rate is then what the pipeline sustains from its first batch)
         timings["images_start"] = time.perf_counter()
-        fn = fn.lower(params, jax.ShapeDtypeStruct((batch, image_size, image_size, 3), jnp.uint8,
-                                                   sharding=batch_sharding)).compile()
+        fn = fn.lower(params, *(jax.ShapeDtypeStruct(shape, dtype, sharding=batch_sharding)
+                                for shape, dtype in shapes.values())).compile()
         timings["compiled"] = time.perf_counter()
         indices = [i for s in missing
                    for i in range(s * shard_size, min((s + 1) * shard_size, data.num_images))]
@@ -271,13 +290,16 @@ def extract_features(
                 timings["first_batch"], timings["first_batch_images"] = time.perf_counter(), count
 
         position = 0
-        for item in image_batches(data.load, indices, size=image_size, batch_size=batch, workers=workers):
-            images, ok = item["image"], np.asarray(item["ok"], bool)
+        for item in image_batches(data.load, indices, size=image_size, batch_size=batch, workers=workers,
+                                  device_resize=device_resize):
+            ok = np.asarray(item["ok"], bool)
             count = len(ok)
             timings.setdefault("batches", []).append((time.perf_counter(), position + count))
-            if count < batch:  # pad the last batch to the compiled size
-                images = np.concatenate([images, np.zeros((batch - count, *images.shape[1:]), images.dtype)])
-            results = fn(params, jax.device_put(images, batch_sharding))
+            arrays = [np.asarray(item[name]) for name in shapes]
+            if count < batch:  # pad the last batch to the compiled size (zero coefficients: black images)
+                arrays = [np.concatenate([a, np.zeros((batch - count, *a.shape[1:]), a.dtype)])
+                          for a in arrays]
+            results = fn(params, *jax.device_put(arrays, batch_sharding))
             if pending is not None:
                 finish(pending)
             pending = (position, count, ok, results)

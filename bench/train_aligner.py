@@ -11,8 +11,8 @@ Measures, in one run, on ViT-B/14 with 4 registers and CLIP B/16's text tower (r
    DINOv2 + per-head embeddings, shards written; on a CPU backend the threads resize instead), against the
    bare tower's images/s (the same jitted feature function on a device-resident 448² batch), and their
    ratio; plus the grain threads alone, decoding + padding and decoding + PIL resize (no device). The
-   pipeline's rate is taken over the second half of the images, after the prefetch buffer filled during
-   compilation is spent. Without `--coco`, the images are synthetic JPEGs of COCO's sizes (640×480 and
+   feature function is compiled before the threads start, and the pipeline's rate is taken over the second
+   half of the images. Without `--coco`, the images are synthetic JPEGs of COCO's sizes (640×480 and
    480×640, smooth noise so they compress like photos; 64 distinct, repeated) and the JSON says so.
 2. CLIP text features/s (77-token captions) for the caption side of the cache.
 3. train steps/s at batch 128 and 1024 (the jitted scan of `steps_per_call` steps on device-resident
@@ -101,8 +101,8 @@ def bare_tower_rate(dino, mesh, size: int, batch: int, repeats: int) -> float:
 
 
 def steady_rate(batches: list[tuple[float, int]]) -> float:
-    """images/s over the second half of the images: the decode threads fill their prefetch buffer while the
-    first batch compiles, so the early batches arrive faster than the pipeline can sustain."""
+    """images/s over the second half of the images, past the start-up (threads starting, the first batch's
+    device time, the prefetch buffer filling), which would otherwise be counted in or against the rate."""
     half = next(k for k, (_, done) in enumerate(batches) if done >= batches[-1][1] / 2)
     if half == len(batches) - 1:
         raise SystemExit("too few batches for a steady rate: give more --images than 2 --extract-batch")

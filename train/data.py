@@ -148,17 +148,17 @@ def device_resize_crop(canvas, rows_start, rows_coef, cols_start, cols_coef):
 
     half = 1 << (_PIL_BITS - 1)
 
-    def one_pass(x, start, coef, axis):  # x (B, R, C, 3) int32; gathers along `axis` (1 rows, 2 columns)
+    def one_pass(x, start, coef, axis):  # x (B, R, C, 3) uint8; gathers along `axis` (1 rows, 2 columns)
         total = None
-        for k in range(coef.shape[-1]):
+        for k in range(coef.shape[-1]):  # PIL's int32 sum over the band
             index = (start + k)[:, :, None, None] if axis == 1 else (start + k)[:, None, :, None]
             weight = coef[:, :, k, None, None] if axis == 1 else coef[:, None, :, k, None]
-            term = weight * jnp.take_along_axis(x, index, axis=axis)
+            term = weight * jnp.take_along_axis(x, index, axis=axis).astype(jnp.int32)
             total = term if total is None else total + term
-        return jnp.clip(jnp.right_shift(total + half, _PIL_BITS), 0, 255)  # PIL's clip8
+        return jnp.clip(jnp.right_shift(total + half, _PIL_BITS), 0, 255).astype(jnp.uint8)  # PIL's clip8
 
-    x = one_pass(canvas.astype(jnp.int32), cols_start, cols_coef, axis=2)  # (B, C, S, 3)
-    return one_pass(x, rows_start, rows_coef, axis=1).astype(jnp.uint8)  # (B, S, S, 3)
+    x = one_pass(canvas, cols_start, cols_coef, axis=2)  # (B, C, S, 3)
+    return one_pass(x, rows_start, rows_coef, axis=1)  # (B, S, S, 3)
 
 
 # ------------------------------------------------------------------------------------------- sources

@@ -245,7 +245,7 @@ def extract_features(
         if image_size % patch:
             raise SedinoError(f"image_size {image_size} is not a multiple of the patch size {patch}")
         batch = -(-extract_batch // devices) * devices  # a multiple of the device count
-        if device_resize is None:  # XLA's CPU gathers are slower than PIL; accelerators make it free
+        if device_resize is None:  # XLA's CPU gathers are slower than PIL; elsewhere it unburdens the host
             device_resize = jax.default_backend() != "cpu"
         fn = image_feature_fn(dino_model, mesh, out_dtype, resize=device_resize)
         replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())

@@ -137,7 +137,9 @@ def resize_tables(in_size: int, resized: int, size: int, taps: int) -> tuple[np.
     columns = start[:, None] + np.arange(taps)  # (size, taps)
     inside = columns < in_size
     coefficients = np.where(inside, np.take_along_axis(rows, np.minimum(columns, in_size - 1), axis=1), 0)
-    return start.astype(np.int32), coefficients.astype(np.int32)
+    start, coefficients = start.astype(np.int32), coefficients.astype(np.int32)
+    start.flags.writeable = coefficients.flags.writeable = False  # cached: shared by every image of the size
+    return start, coefficients
 
 
 def device_resize_crop(canvas, rows_start, rows_coef, cols_start, cols_coef):

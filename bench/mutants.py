@@ -138,14 +138,9 @@ MUTANTS = [
            "seed=int(seed + ep[i]),", "seed=int(seed + ep[i] + 1),",
            "collected episodes record the next episode's seed", ("tests/test_collect.py",)),
     Mutant("crop-offset-floor", "train/data.py",
-           "top, left = round((new_h - size) / 2), round((new_w - size) / 2)",
-           "top, left = (new_h - size) // 2, (new_w - size) // 2",
-           "the trainer's center crop floors its offsets instead of rounding half to even",
+           "return round((resized - size) / 2)", "return (resized - size) // 2",
+           "the trainer's center crop (host and device) floors its offsets instead of rounding half to even",
            ("tests/test_train_aligner.py",)),
-    Mutant("device-crop-offset-floor", "train/data.py",
-           "top = round((resized - size) / 2)  # torchvision's",
-           "top = (resized - size) // 2  # torchvision's",
-           "the device resize's crop band starts at floored offsets", ("tests/test_train_aligner.py",)),
 ]
 
 

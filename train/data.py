@@ -87,16 +87,22 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         return np.asarray(image.convert("RGB"))
 
 
+def center_crop_offset(resized: int, size: int) -> int:
+    """Where a center crop of `size` starts in `resized`: torchvision's CenterCrop, int(round(margin / 2)),
+    which rounds half to even (an odd margin of 223 starts the crop at 112, not 111)."""
+    return round((resized - size) / 2)
+
+
 def resize_crop(image: np.ndarray, size: int) -> np.ndarray:
     """Talk2DINO's training transform on uint8 (torchvision `Resize(size, BICUBIC)` + `CenterCrop(size)` on a
-    PIL image): shortest edge to `size` (PIL bicubic, the long side truncated), then a center crop whose
-    offsets round half to even as torchvision's do (an odd margin of 223 starts the crop at 112, not 111)."""
+    PIL image): shortest edge to `size` (PIL bicubic, the long side truncated), then a center crop at
+    torchvision's offsets (`center_crop_offset`)."""
     from sedino_jax.towers.preprocessing import shortest_edge_size
 
     height, width = image.shape[:2]
     new_h, new_w = shortest_edge_size(height, width, size)
     resized = np.asarray(Image.fromarray(image).resize((new_w, new_h), Image.BICUBIC))
-    top, left = round((new_h - size) / 2), round((new_w - size) / 2)
+    top, left = center_crop_offset(new_h, size), center_crop_offset(new_w, size)
     return resized[top : top + size, left : left + size]  # (size, size, 3)
 
 
@@ -125,7 +131,7 @@ def resize_tables(in_size: int, resized: int, size: int, taps: int) -> tuple[np.
         matrix = np.eye(in_size, dtype=np.int64) << _PIL_BITS
     else:
         matrix = pil_fixed_point_matrix(in_size, resized, "bicubic")
-    top = round((resized - size) / 2)  # torchvision's CenterCrop offset, as resize_crop
+    top = center_crop_offset(resized, size)
     rows = matrix[top : top + size]  # (size, in_size)
     nonzero = rows != 0
     first = nonzero.argmax(axis=1)
@@ -375,12 +381,13 @@ class _LoadAndPad:
         from sedino_jax.towers.preprocessing import shortest_edge_size
 
         height, width = image.shape[:2]
+        if max(height, width) > self.side:  # (S, S) after the host resize: identity tables, within the band
+            return self._item(resize_crop(image, self.size), ok)
         new_h, new_w = shortest_edge_size(height, width, self.size)
         rows = resize_tables(height, new_h, self.size, self.taps)
         cols = resize_tables(width, new_w, self.size, self.taps)
-        if max(height, width) > self.side or rows is None or cols is None:
-            image = resize_crop(image, self.size)
-            return self._item(image, ok)  # (S, S): identity tables, always within the band
+        if rows is None or cols is None:
+            return self._item(resize_crop(image, self.size), ok)
         canvas = np.zeros((self.side, self.side, 3), np.uint8)
         canvas[:height, :width] = image
         return {"image": canvas, "rows_start": rows[0], "rows_coef": rows[1], "cols_start": cols[0],

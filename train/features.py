@@ -251,13 +251,15 @@ def extract_features(
         replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
         batch_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
         params = jax.device_put(dino_model.params, replicated)
-        side, taps = canvas_side(image_size), resize_taps(image_size)
-        shapes = {"image": ((batch, side, side, 3), jnp.uint8),  # what image_batches yields, by name
-                  "rows_start": ((batch, image_size), jnp.int32),
-                  "rows_coef": ((batch, image_size, taps), jnp.int32),
-                  "cols_start": ((batch, image_size), jnp.int32),
-                  "cols_coef": ((batch, image_size, taps), jnp.int32)}
-        if not device_resize:
+        # what image_batches yields, by name: canvases and resize tables, or the resized images
+        if device_resize:
+            side, taps = canvas_side(image_size), resize_taps(image_size)
+            shapes = {"image": ((batch, side, side, 3), jnp.uint8),
+                      "rows_start": ((batch, image_size), jnp.int32),
+                      "rows_coef": ((batch, image_size, taps), jnp.int32),
+                      "cols_start": ((batch, image_size), jnp.int32),
+                      "cols_coef": ((batch, image_size, taps), jnp.int32)}
+        else:
             shapes = {"image": ((batch, image_size, image_size, 3), jnp.uint8)}
         # compiled before the decode threads start, so that no images pile up in their buffer meanwhile
         # (the steady rate is then what the pipeline sustains from its first batch)

@@ -1,9 +1,11 @@
-"""Shared test fixtures: real photos shipped by packages, float32-exact matmuls."""
+"""Shared test fixtures (real photos shipped by packages, the all-suites MJX programs), float32-exact matmuls,
+and how the files are handed to the xdist workers."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
+from types import SimpleNamespace
 
 # Many tests build the same MJX environment or towers in new objects, so XLA sees the same program again:
 # a persistent compilation cache (also read by the tests' subprocesses) compiles each one once per run.
@@ -35,3 +37,45 @@ def _photos() -> dict[str, np.ndarray]:
 def photos() -> dict[str, np.ndarray]:
     """Real RGB uint8 photos (H, W, 3) by name."""
     return _photos()
+
+
+@pytest.fixture(scope="session")
+def all_suites() -> SimpleNamespace:
+    """The env of all 40 tasks (`env`) with its jitted `reset = vmap(env.reset)` and `step = vmap(env.step)`,
+    for batches of `worlds` = 8 worlds (another batch compiles again). The files that use it run in one
+    worker (WORKER_GROUPS), so each program traces and compiles once a run instead of once a file (about a
+    minute each on 2 CPU cores)."""
+    from sedino_jax.sim import xla
+    from sedino_jax.sim.env import EnvConfig, TabletopEnv
+
+    env = TabletopEnv(EnvConfig(suite="all"))
+    reset, step = xla.jit(jax.vmap(env.reset)), xla.jit(jax.vmap(env.step))
+    return SimpleNamespace(env=env, reset=reset, step=step, worlds=8)
+
+
+# ------------------------------------------------------------------ files over xdist workers
+# A file runs in one worker (its module fixtures are built once). Files in one group share a worker, and so
+# the session fixtures above. The files that compile MJX programs cost most: they are handed out first,
+# heaviest first (as measured on 2 CPU cores), so that the workers finish together; the rest follow in file
+# order. A file missing from HEAVY_FIRST only runs later than it might.
+WORKER_GROUPS = {"test_success_boundaries.py": "test_sim.py"}  # file -> the group it joins
+HEAVY_FIRST = [
+    "test_demo.py",
+    "test_sim.py",
+    "test_policies.py",
+    "test_eval_seg.py",
+    "test_train_aligner.py",
+    "test_rollout.py",
+    "test_collect.py",
+    "test_dinov2.py",
+]
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    def group(item: pytest.Item) -> str:
+        return WORKER_GROUPS.get(item.path.name, item.path.name)
+
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(group(item), len(rank)))  # stable: file order otherwise
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(group(item)))

@@ -1,6 +1,7 @@
 """The MJX tabletop environment: determinism, vmap = loop, success predicates, expert success, ray-cast images
 against CPU MuJoCo's mj_ray, and numerical health under random actions. One env (all 40 tasks) and its
-compiled functions are shared by every test (module-scoped fixtures: MJX compiles slowly on CPU)."""
+compiled functions are shared by every test, and with test_success_boundaries.py (the session fixture
+`all_suites`: MJX compiles slowly on CPU)."""
 
 from __future__ import annotations
 
@@ -14,27 +15,30 @@ from sedino_jax.errors import SedinoError
 from sedino_jax.sim import render, rollout, scene, tasks, xla
 from sedino_jax.sim.env import EnvConfig, State, TabletopEnv
 
-
-@pytest.fixture(scope="module")
-def env():
-    return TabletopEnv(EnvConfig(suite="all"))
+# spatial task 0, goal task 0 (drawer), long task 9 (the worlds the tests read), then one of each suite more
+TASKS = [0, 20, 39, 4, 13, 27, 31, 9]
 
 
 @pytest.fixture(scope="module")
-def vreset(env):
-    return xla.jit(jax.vmap(env.reset))
+def env(all_suites):
+    return all_suites.env
 
 
 @pytest.fixture(scope="module")
-def vstep(env):
-    return xla.jit(jax.vmap(env.step))
+def vreset(all_suites):
+    return all_suites.reset
 
 
 @pytest.fixture(scope="module")
-def batch(env, vreset):
-    """Three worlds: spatial task 0, goal task 0 (drawer), long task 9."""
-    rngs = jax.random.split(jax.random.PRNGKey(7), 3)
-    return vreset(rngs, jnp.asarray([0, 20, 39]))
+def vstep(all_suites):
+    return all_suites.step
+
+
+@pytest.fixture(scope="module")
+def batch(all_suites, vreset):
+    """One world per entry of TASKS."""
+    assert len(TASKS) == all_suites.worlds  # the batch the shared programs were compiled for
+    return vreset(jax.random.split(jax.random.PRNGKey(7), len(TASKS)), jnp.asarray(TASKS))
 
 
 def _world(tree, i):
@@ -68,16 +72,16 @@ def test_suites_have_ten_instructed_tasks():
 
 
 def test_reset_is_deterministic_per_seed(env, vreset, batch):
-    again = vreset(jax.random.split(jax.random.PRNGKey(7), 3), jnp.asarray([0, 20, 39]))
+    again = vreset(jax.random.split(jax.random.PRNGKey(7), len(TASKS)), jnp.asarray(TASKS))
     for a, b in zip(jax.tree.leaves(batch), jax.tree.leaves(again), strict=False):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    other = vreset(jax.random.split(jax.random.PRNGKey(8), 3), jnp.asarray([0, 20, 39]))
+    other = vreset(jax.random.split(jax.random.PRNGKey(8), len(TASKS)), jnp.asarray(TASKS))
     pos, _, _ = jax.vmap(env.slot_state)(batch.data)
     pos2, _, _ = jax.vmap(env.slot_state)(other.data)
     assert np.abs(np.asarray(pos) - np.asarray(pos2)).max() > 1e-3  # another seed, another layout
     # home pose: TCP at the requested point, pointing down, fingers open, objects resting on the table
     tcp = np.asarray(batch.obs["proprio"][:, :3])
-    np.testing.assert_allclose(tcp, np.tile([-0.17, 0.0, 0.25], (3, 1)), atol=2e-3)
+    np.testing.assert_allclose(tcp, np.tile([-0.17, 0.0, 0.25], (len(TASKS), 1)), atol=2e-3)
     assert np.all(np.asarray(pos[:, :, 2]) > 0.0)
 
 
@@ -85,6 +89,8 @@ def test_step_is_deterministic_and_vmap_equals_a_loop(env, vstep, batch):
     actions = jnp.asarray(
         [[1.0, 0.2, -0.5, 0.3, -1.0], [-0.4, 0.8, 0.1, -1.0, 1.0], [0.0, -1.0, 0.9, 0.5, 0.2]]
     )
+    more = jax.random.uniform(jax.random.PRNGKey(2), (len(TASKS) - 3, 5), minval=-1.0)
+    actions = jnp.concatenate([actions, more])
     s1, s2 = vstep(batch, actions), vstep(batch, actions)
     for a, b in zip(jax.tree.leaves(s1), jax.tree.leaves(s2), strict=False):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -117,9 +123,9 @@ def test_wrong_action_shapes_and_task_ids_are_errors(env, vstep, batch):
         with pytest.raises(SedinoError, match=r"expected \(5,\)"):
             jax.jit(env.step)(one, bad)  # shapes are static: the check holds under jit
     with pytest.raises(SedinoError, match=r"expected \(5,\)"):
-        vstep(batch, jnp.zeros((3, 6)))  # and under vmap
+        vstep(batch, jnp.zeros((len(TASKS), 6)))  # and under vmap
     batched = VmapWrapper(env)
-    with pytest.raises(SedinoError, match=r"actions of shape \(5,\) for 3 worlds"):
+    with pytest.raises(SedinoError, match=rf"actions of shape \(5,\) for {len(TASKS)} worlds"):
         batched.step(batch, jnp.zeros(5))
     key = jax.random.PRNGKey(0)
     for task in (env.num_tasks, -1, 1000):
@@ -153,7 +159,7 @@ def test_friction_reaches_the_finger_contacts():
 
 
 def test_out_of_range_actions_are_clipped(vstep, batch):
-    big = jnp.asarray([[7.0, -9.0, 3.0, 4.0, 5.0]] * 3)
+    big = jnp.asarray([[7.0, -9.0, 3.0, 4.0, 5.0]] * len(TASKS))
     clipped = jnp.clip(big, -1.0, 1.0)
     a, b = vstep(batch, big), vstep(batch, clipped)
     np.testing.assert_array_equal(np.asarray(a.data.qpos), np.asarray(b.data.qpos))
@@ -313,7 +319,7 @@ def test_no_nan_after_1000_random_steps(env, vstep, batch):
     state, key = batch, jax.random.PRNGKey(0)
     for _ in range(1000):
         key, k = jax.random.split(key)
-        state = vstep(state, jax.random.uniform(k, (3, 5), minval=-1.0, maxval=1.0))
+        state = vstep(state, jax.random.uniform(k, (len(TASKS), 5), minval=-1.0, maxval=1.0))
     for leaf in jax.tree.leaves(state.data):
         if jnp.issubdtype(leaf.dtype, jnp.floating):
             assert np.isfinite(np.asarray(leaf)).all()

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sedino_jax.sim import scene, tasks, xla
+from sedino_jax.sim import scene, tasks
 
 REST_TOLERANCE = 0.012  # m
 REST_SPEED = 0.05  # m/s
@@ -159,10 +159,8 @@ def test_goals_met_either_side_of_every_threshold(suite):
 
 # ------------------------------------------------------------------------------- MJX states and env.step
 @pytest.fixture(scope="module")
-def env():
-    from sedino_jax.sim.env import EnvConfig, TabletopEnv
-
-    return TabletopEnv(EnvConfig(suite="all"))
+def env(all_suites):
+    return all_suites.env
 
 
 NAMES = ["put the black bowl on the plate", "put the black bowl on the plate",
@@ -173,11 +171,11 @@ NAMES = ["put the black bowl on the plate", "put the black bowl on the plate",
 
 
 @pytest.fixture(scope="module")
-def worlds(env):
-    """One reset world per entry of NAMES (one compile of the vmapped reset for both tests)."""
+def worlds(env, all_suites):
+    """One reset world per entry of NAMES, by the session's compiled vmap(reset) (shared with test_sim.py)."""
     ids = [env.instructions.index(n) for n in NAMES]
-    states = xla.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(11), len(ids)),
-                                          jnp.asarray(ids, jnp.int32))
+    assert len(ids) == all_suites.worlds
+    states = all_suites.reset(jax.random.split(jax.random.PRNGKey(11), len(ids)), jnp.asarray(ids, jnp.int32))
     return ids, states
 
 
@@ -255,7 +253,7 @@ def test_env_reads_speed_and_drawer_from_the_mjx_state(env, worlds):
         assert _rule(env, ids[k], data) == holds
 
 
-def test_step_reward_done_and_success_agree_with_the_rule(env, worlds):
+def test_step_reward_done_and_success_agree_with_the_rule(env, worlds, all_suites):
     """One control step from hand-set states on both sides of success: reward, done, info["success"] and
     the documented rule on the stepped state all agree, and both outcomes occur."""
     ids, states = worlds
@@ -277,7 +275,7 @@ def test_step_reward_done_and_success_agree_with_the_rule(env, worlds):
             _set(env, data, {"bowl_2": (plate[0], plate[1] - BESIDE_OFFSET, z["bowl_2"])}),
         ][i])
     batch = states.replace(data=jax.tree.map(lambda *x: jnp.stack(x), *datas))
-    stepped = xla.jit(jax.vmap(env.step))(batch, jnp.zeros((len(ids), 5)))
+    stepped = all_suites.step(batch, jnp.zeros((len(ids), 5)))
     success = np.asarray(stepped.info["success"])
     np.testing.assert_array_equal(np.asarray(stepped.reward), success.astype(np.float32))
     np.testing.assert_array_equal(np.asarray(stepped.done), success.astype(np.float32))

@@ -54,28 +54,11 @@ def all_suites() -> SimpleNamespace:
 
 
 # ------------------------------------------------------------------ files over xdist workers
-# A file runs in one worker (its module fixtures are built once). Files in one group share a worker, and so
-# the session fixtures above. The files that compile MJX programs cost most: they are handed out first,
-# heaviest first (as measured on 2 CPU cores), so that the workers finish together; the rest follow in file
-# order. A file missing from HEAVY_FIRST only runs later than it might.
+# A file runs in one worker (its module fixtures are built once); files in one group share a worker, and so
+# the session fixtures above.
 WORKER_GROUPS = {"test_success_boundaries.py": "test_sim.py"}  # file -> the group it joins
-HEAVY_FIRST = [
-    "test_demo.py",
-    "test_sim.py",
-    "test_policies.py",
-    "test_eval_seg.py",
-    "test_train_aligner.py",
-    "test_rollout.py",
-    "test_collect.py",
-    "test_dinov2.py",
-]
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    def group(item: pytest.Item) -> str:
-        return WORKER_GROUPS.get(item.path.name, item.path.name)
-
-    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
-    items.sort(key=lambda item: rank.get(group(item), len(rank)))  # stable: file order otherwise
     for item in items:
-        item.add_marker(pytest.mark.xdist_group(group(item)))
+        item.add_marker(pytest.mark.xdist_group(WORKER_GROUPS.get(item.path.name, item.path.name)))

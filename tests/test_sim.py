@@ -15,7 +15,7 @@ from sedino_jax.errors import SedinoError
 from sedino_jax.sim import render, rollout, scene, tasks, xla
 from sedino_jax.sim.env import EnvConfig, State, TabletopEnv
 
-# spatial task 0, goal task 0 (drawer), long task 9 (the worlds the tests read), then one of each suite more
+# spatial task 0, goal task 0 (drawer), long task 9 (the worlds the tests read), then five more of all suites
 TASKS = [0, 20, 39, 4, 13, 27, 31, 9]
 
 

@@ -172,6 +172,13 @@ def train_rate(images: int, captions: int, heads: int, dim: int, text_dim: int, 
     return calls * chunk / (time.perf_counter() - start), first
 
 
+def _show(result: dict, *keys: str) -> None:
+    """Print figures as soon as they are measured, so a run killed by its time limit still reports them."""
+    for key in keys:
+        value = result[key]
+        print(f"{key}: {value:.4g}" if isinstance(value, float) else f"{key}: {value}", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--smoke", action="store_true", help="tiny towers and tables on CPU")
@@ -221,10 +228,14 @@ def main() -> None:
         result["resize_on"] = "host (CPU backend)" if jax.default_backend() == "cpu" else "device"
         for key, on_device in (("host_decode_pad_img_per_s", True), ("host_decode_resize_img_per_s", False)):
             result[key] = host_pipeline_rate(data, args.size, args.extract_batch, args.workers, on_device)
+    _show(result, "extraction_img_per_s", "extraction_first_batch_s", "host_decode_pad_img_per_s",
+          "host_decode_resize_img_per_s")
     result["bare_tower_img_per_s"] = bare_tower_rate(dino, mesh, args.size, args.extract_batch,
                                                      3 if args.smoke else 10)
     result["pipeline_fraction_of_bare"] = result["extraction_img_per_s"] / result["bare_tower_img_per_s"]
+    _show(result, "bare_tower_img_per_s", "pipeline_fraction_of_bare")
     result["text_per_s"] = text_rate(clip, mesh, 256 if not args.smoke else 16, 3 if args.smoke else 10)
+    _show(result, "text_per_s")
 
     table_images, table_captions = (COCO_IMAGES, COCO_CAPTIONS) if not args.smoke else (512, 2048)
     for batch in (128, 1024):
@@ -232,6 +243,7 @@ def main() -> None:
                                  args.steps_per_call, 2 if args.smoke else 10, mesh)
         result[f"train_steps_per_s@{batch}"] = rate
         result[f"train_first_call_s@{batch}"] = first
+        _show(result, f"train_steps_per_s@{batch}", f"train_first_call_s@{batch}")
 
     steps = EPOCHS * (COCO_CAPTIONS // BATCH)
     projection = {
@@ -248,12 +260,13 @@ def main() -> None:
                           "100 epochs; validation and checkpoint writes not included")
     result["talk2dino_schedule"] = projection
 
+    print("\nsummary:")
     for key, value in result.items():
         if isinstance(value, dict):
             for k, v in value.items():
                 print(f"  {key}.{k}: {v:.4g}" if isinstance(v, float) else f"  {key}.{k}: {v}")
         else:
-            print(f"{key}: {value:.4g}" if isinstance(value, float) else f"{key}: {value}")
+            _show(result, key)
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
 

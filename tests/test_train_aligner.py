@@ -286,29 +286,73 @@ def test_cache_reused_and_resumed_at_the_first_missing_shard(towers, shapes, mon
     np.testing.assert_allclose(first.heads[5].astype(np.float64), expected, rtol=2e-2, atol=2e-3)  # float16
 
 
-def test_device_resize_gives_the_features_of_the_host_resize(towers, photos, tmp_path):
-    """extract_features with the resize on the device (canvases + coefficient bands) and with PIL in the
-    decode threads: the same cache, bit for bit, on real photos of several sizes (one larger than the
-    canvas, resized on the host either way) and an unreadable file."""
-    from train.data import CANVAS, parse_source
-    from train.features import extract_features
+@pytest.fixture(scope="module")
+def sized_photos(photos, tmp_path_factory) -> Path:
+    """A JSONL of real photos at several sizes (one larger than the canvas, resized on the host by either
+    path) and an unreadable file."""
+    from train.data import CANVAS
 
+    folder = tmp_path_factory.mktemp("sized_photos")
     sizes = [(300, 451), (480, 640), (40, 90), (CANVAS + 30, 500)]
     lines = []
     for k, (name, (h, w)) in enumerate(zip(sorted(photos), sizes, strict=True)):
-        Image.fromarray(photos[name]).resize((w, h), Image.BILINEAR).save(tmp_path / f"{k}.jpg", quality=90)
+        Image.fromarray(photos[name]).resize((w, h), Image.BILINEAR).save(folder / f"{k}.jpg", quality=90)
         lines.append(json.dumps({"image": f"{k}.jpg", "text": f"a photo of {name}"}))
-    (tmp_path / "broken.jpg").write_bytes(b"not a jpeg")
+    (folder / "broken.jpg").write_bytes(b"not a jpeg")
     lines.append(json.dumps({"image": "broken.jpg", "text": "nothing"}))
-    (tmp_path / "pairs.jsonl").write_text("\n".join(lines) + "\n")
-    data = parse_source(f"jsonl:{tmp_path / 'pairs.jsonl'}")
-    common = dict(dinov2=str(towers / "dino"), clip=str(towers / "clip"), image_size=SIZE, extract_batch=4,
-                  workers=2, progress=False, cache_dtype="float32")
-    host = extract_features(data, cache_dir=tmp_path / "host", device_resize=False, **common)
-    device = extract_features(data, cache_dir=tmp_path / "device", device_resize=True, **common)
+    (folder / "pairs.jsonl").write_text("\n".join(lines) + "\n")
+    return folder / "pairs.jsonl"
+
+
+def _extract(towers, jsonl, cache_dir, device_resize):
+    from train.data import parse_source
+    from train.features import extract_features
+
+    return extract_features(parse_source(f"jsonl:{jsonl}"), dinov2=str(towers / "dino"),
+                            clip=str(towers / "clip"), image_size=SIZE, extract_batch=4, workers=2,
+                            progress=False, cache_dtype="float32", cache_dir=cache_dir,
+                            device_resize=device_resize)
+
+
+def test_device_resize_gives_the_features_of_the_host_resize(towers, sized_photos, tmp_path):
+    """extract_features with the resize on the device (canvases + coefficient bands) and with PIL in the
+    decode threads: the same cache, bit for bit, on real photos of several sizes and an unreadable file."""
+    host = _extract(towers, sized_photos, tmp_path / "host", device_resize=False)
+    device = _extract(towers, sized_photos, tmp_path / "device", device_resize=True)
     assert not host.ok[-1] and host.ok[:-1].all()
     for field in ("heads", "cls", "mean", "ok"):
         np.testing.assert_array_equal(getattr(device, field), getattr(host, field), err_msg=field)
+
+
+_EXTRACT_ON_EIGHT = """
+import sys
+import jax, numpy as np
+from train.data import parse_source
+from train.features import extract_features
+towers, jsonl, cache, out, size = sys.argv[1:]
+assert jax.device_count() == 8, jax.devices()
+features = extract_features(parse_source("jsonl:" + jsonl), dinov2=towers + "/dino", clip=towers + "/clip",
+                            image_size=int(size), extract_batch=4, workers=2, progress=False,
+                            cache_dtype="float32", cache_dir=cache, device_resize=True)
+np.savez(out, heads=features.heads, cls=features.cls, mean=features.mean, ok=features.ok)
+"""
+
+
+def test_device_resize_sharded_over_eight_devices_gives_the_features_of_one(towers, sized_photos, tmp_path):
+    """The multi-accelerator extraction path: canvases and resize tables sharded over 8 forced host devices
+    (the batch of 4 padded to 8, one image per device), against the host resize on one device."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO),
+               XLA_FLAGS="--xla_force_host_platform_device_count=8")
+    out = tmp_path / "eight.npz"
+    done = subprocess.run([sys.executable, "-c", _EXTRACT_ON_EIGHT, str(towers), str(sized_photos),
+                           str(tmp_path / "eight"), str(out), str(SIZE)], env=env, cwd=str(REPO),
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    eight = np.load(out)
+    host = _extract(towers, sized_photos, tmp_path / "host", device_resize=False)
+    np.testing.assert_array_equal(eight["ok"], host.ok)
+    for field in ("heads", "cls", "mean"):  # one image per device: XLA may block the matmuls differently
+        np.testing.assert_allclose(eight[field], getattr(host, field), rtol=1e-5, atol=1e-6, err_msg=field)
 
 
 def test_unreadable_images_are_skipped_counted_and_named(towers, shapes, tmp_path, capsys):

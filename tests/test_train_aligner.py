@@ -194,11 +194,16 @@ print("REPORT", json.dumps(report))
 """
 
 
+def _cpu_env(devices: int) -> dict:
+    """The environment of a child interpreter on `devices` forced host CPU devices, importing this repo."""
+    return dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO),
+                XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+
+
 def _subprocess(config, mode="fresh", devices=1, kill_after_save=None):
     import dataclasses
 
-    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
-    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    env = _cpu_env(devices)
     if kill_after_save is not None:
         env["SEDINO_TRAIN_KILL_AFTER_SAVE"] = str(kill_after_save)
     return subprocess.Popen([sys.executable, "-c", _RUN, json.dumps(dataclasses.asdict(config)), mode],
@@ -304,52 +309,60 @@ def sized_photos(photos, tmp_path_factory) -> Path:
     return folder / "pairs.jsonl"
 
 
-def _extract(towers, jsonl, cache_dir, device_resize):
+def _extract_kwargs(towers, cache_dir, device_resize: bool) -> dict:
+    """extract_features' arguments for `sized_photos`, the same in this process and in a child one."""
+    return dict(dinov2=str(towers / "dino"), clip=str(towers / "clip"), image_size=SIZE, extract_batch=4,
+                workers=2, progress=False, cache_dtype="float32", cache_dir=str(cache_dir),
+                device_resize=device_resize)
+
+
+def _extract(towers, jsonl, cache_dir, device_resize: bool):
     from train.data import parse_source
     from train.features import extract_features
 
-    return extract_features(parse_source(f"jsonl:{jsonl}"), dinov2=str(towers / "dino"),
-                            clip=str(towers / "clip"), image_size=SIZE, extract_batch=4, workers=2,
-                            progress=False, cache_dtype="float32", cache_dir=cache_dir,
-                            device_resize=device_resize)
+    kwargs = _extract_kwargs(towers, cache_dir, device_resize)
+    return extract_features(parse_source(f"jsonl:{jsonl}"), **kwargs)
 
 
-def test_device_resize_gives_the_features_of_the_host_resize(towers, sized_photos, tmp_path):
+@pytest.fixture(scope="module")
+def host_features(towers, sized_photos, tmp_path_factory):
+    """`sized_photos` through the host (PIL) resize on one device: what the device paths must give."""
+    host = _extract(towers, sized_photos, tmp_path_factory.mktemp("host_cache"), device_resize=False)
+    assert not host.ok[-1] and host.ok[:-1].all()
+    return host
+
+
+def test_device_resize_gives_the_features_of_the_host_resize(towers, sized_photos, host_features, tmp_path):
     """extract_features with the resize on the device (canvases + coefficient bands) and with PIL in the
     decode threads: the same cache, bit for bit, on real photos of several sizes and an unreadable file."""
-    host = _extract(towers, sized_photos, tmp_path / "host", device_resize=False)
+    host = host_features
     device = _extract(towers, sized_photos, tmp_path / "device", device_resize=True)
-    assert not host.ok[-1] and host.ok[:-1].all()
     for field in ("heads", "cls", "mean", "ok"):
         np.testing.assert_array_equal(getattr(device, field), getattr(host, field), err_msg=field)
 
 
 _EXTRACT_ON_EIGHT = """
-import sys
+import json, sys
 import jax, numpy as np
 from train.data import parse_source
 from train.features import extract_features
-towers, jsonl, cache, out, size = sys.argv[1:]
+jsonl, kwargs, out = sys.argv[1:]
 assert jax.device_count() == 8, jax.devices()
-features = extract_features(parse_source("jsonl:" + jsonl), dinov2=towers + "/dino", clip=towers + "/clip",
-                            image_size=int(size), extract_batch=4, workers=2, progress=False,
-                            cache_dtype="float32", cache_dir=cache, device_resize=True)
+features = extract_features(parse_source("jsonl:" + jsonl), **json.loads(kwargs))
 np.savez(out, heads=features.heads, cls=features.cls, mean=features.mean, ok=features.ok)
 """
 
 
-def test_device_resize_sharded_over_eight_devices_gives_the_features_of_one(towers, sized_photos, tmp_path):
+def test_device_resize_sharded_over_eight_devices_gives_the_features_of_one(towers, sized_photos,
+                                                                            host_features, tmp_path):
     """The multi-accelerator extraction path: canvases and resize tables sharded over 8 forced host devices
     (the batch of 4 padded to 8, one image per device), against the host resize on one device."""
-    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO),
-               XLA_FLAGS="--xla_force_host_platform_device_count=8")
     out = tmp_path / "eight.npz"
-    done = subprocess.run([sys.executable, "-c", _EXTRACT_ON_EIGHT, str(towers), str(sized_photos),
-                           str(tmp_path / "eight"), str(out), str(SIZE)], env=env, cwd=str(REPO),
-                          capture_output=True, text=True, timeout=300)
+    kwargs = json.dumps(_extract_kwargs(towers, tmp_path / "eight", device_resize=True))
+    done = subprocess.run([sys.executable, "-c", _EXTRACT_ON_EIGHT, str(sized_photos), kwargs, str(out)],
+                          env=_cpu_env(8), cwd=str(REPO), capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
-    eight = np.load(out)
-    host = _extract(towers, sized_photos, tmp_path / "host", device_resize=False)
+    eight, host = np.load(out), host_features
     np.testing.assert_array_equal(eight["ok"], host.ok)
     for field in ("heads", "cls", "mean"):  # one image per device: XLA may block the matmuls differently
         np.testing.assert_allclose(eight[field], getattr(host, field), rtol=1e-5, atol=1e-6, err_msg=field)

@@ -19,7 +19,6 @@ Everything goes to DIR/report.html (self-contained) and DIR/summary.json (its JS
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import io
@@ -30,10 +29,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-from sedino_jax.encoder.cli import add_preset_argument
-
-# = sedino_jax.sim.tasks.SUITES, written out so that `sedino --help` does not import jax
-SUITES = ("spatial", "object", "goal", "long")
 HELD_OUT_RENDER_SEED = 1_000_000  # eval.datasets.SimDataset's default: clear of the training renders
 HELD_OUT_EPISODE_SEED = 10_000  # eval.policy.DEFAULT_SEED: clear of the demonstrations' seeds
 RANDOM_SOURCE = "random (sedino demo)"
@@ -98,52 +93,22 @@ FULL = Settings(
 )
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    demo = subparsers.add_parser(
-        "demo",
-        help="offline end-to-end run: worlds, aligner training, segmentation mIoU, heat maps, "
-        "policies; writes DIR/report.html",
-    )
-    demo.add_argument("--out", default="demo_out", metavar="DIR", help="output directory (default demo_out)")
-    demo.add_argument(
-        "--quick", action="store_true", help="smaller settings (about 3 minutes on 2 CPU cores)"
-    )
-    demo.add_argument("--suite", choices=SUITES, default="goal")
-    demo.add_argument("--num-envs", type=int, default=10, help="worlds rolled out in parallel (default 10)")
-    demo.add_argument(
-        "--episodes-per-task",
-        type=int,
-        metavar="K",
-        help="held-out episodes of every task per policy (default 1 with --quick, else 2)",
-    )
-    demo.add_argument(
-        "--demos-per-task",
-        type=int,
-        metavar="K",
-        help="expert demonstrations per task (default 1 with --quick, else 3)",
-    )
-    demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument(
-        "--dinov2",
-        metavar="CKPT",
-        help="DINOv2 checkpoint (default: $SEDINO_HOME/dinov2-b14-reg, else random towers)",
-    )
-    demo.add_argument(
-        "--clip", metavar="CKPT", help="CLIP checkpoint (default: $SEDINO_HOME/clip-b16, else random towers)"
-    )
-    demo.add_argument(
-        "--aligner",
-        metavar="CKPT",
-        help="an aligner φ to evaluate beside the trained one (default: $SEDINO_HOME/aligner)",
-    )
-    demo.add_argument(
-        "--size",
-        type=int,
-        help="render and DINOv2 input side for segmentation and heat maps, a multiple of 14 "
-        "in 56..224 (default 112 with --quick, else 224)",
-    )
-    add_preset_argument(demo)
-    demo.set_defaults(func=run_demo)
+@dataclasses.dataclass
+class DemoOptions:
+    """What `sedino demo` was asked for (its flags; the parser is sedino_jax.cli.demo)."""
+
+    out: str = "demo_out"
+    quick: bool = False
+    suite: str = "goal"
+    num_envs: int = 10
+    episodes_per_task: int | None = None  # default: the settings' (1 with quick, else 2)
+    demos_per_task: int | None = None
+    seed: int = 0
+    dinov2: str | None = None
+    clip: str | None = None
+    aligner: str | None = None
+    size: int | None = None  # default: the settings' (112 with quick, else 224)
+    preset: str = "default"
 
 
 # ----------------------------------------------------------------------------------------- inputs
@@ -164,7 +129,7 @@ def _check_int(name: str, value: int, lo: int, hi: int | None = None) -> None:
         raise SedinoError(f"{name} must be {expected}, got {value}")
 
 
-def check_inputs(args: argparse.Namespace) -> tuple[Settings, Path, Weights]:
+def check_inputs(args: DemoOptions) -> tuple[Settings, Path, Weights]:
     """Every flag checked before any work; returns the settings, the output folder and the weights."""
     from sedino_jax.errors import SedinoError
 
@@ -202,7 +167,7 @@ def check_inputs(args: argparse.Namespace) -> tuple[Settings, Path, Weights]:
     return dataclasses.replace(base, **changes), out, weights
 
 
-def resolve_weights(args: argparse.Namespace) -> Weights:
+def resolve_weights(args: DemoOptions) -> Weights:
     """The flags, else the checkpoints installed under $SEDINO_HOME, else random towers (paths empty until
     `random_towers()` builds or finds them)."""
     from sedino_jax.errors import SedinoError
@@ -372,7 +337,7 @@ def worlds_per_round(num_envs: int, backend: str) -> int:
 
 
 # ----------------------------------------------------------------------------------------- the run
-def run_demo(args: argparse.Namespace) -> int:
+def run_demo(args: DemoOptions) -> int:
     import jax
 
     settings, out, weights = check_inputs(args)
@@ -404,7 +369,7 @@ def _compile_cache() -> str | None:
     return str(path)
 
 
-def _run(args: argparse.Namespace, settings: Settings, out: Path, weights: Weights) -> int:
+def _run(args: DemoOptions, settings: Settings, out: Path, weights: Weights) -> int:
     started = time.perf_counter()
     timings: dict[str, float] = {}
     if weights.kind == "random":

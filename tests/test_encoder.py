@@ -185,7 +185,7 @@ def test_load_takes_checkpoints_or_models_not_raw_sources(towers, checkpoints, t
 def test_cli_presets_are_the_models_presets():
     import argparse
 
-    from sedino_jax.encoder.cli import add_preset_argument
+    from sedino_jax.cli.encode import add_preset_argument
     from sedino_jax.towers.dinov2 import PRESETS
 
     parser = argparse.ArgumentParser()

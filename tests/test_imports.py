@@ -8,7 +8,8 @@ Layers, low to high (a module may import its own layer and any lower one):
     conversion  weights_conversion.* (reads PyTorch weights into the towers' and the aligner's configs)
     loading     sedino_jax.loading and the `sedino_jax` facade (checkpoints or raw sources)
     users       train.*, eval.*, sedino_jax.policies.*
-    commands    every `*.cli` module, sedino_jax.demo and its figures and report
+    commands    sedino_jax.demo (a module or a package) and its figures and report
+    cli         sedino_jax.cli.* (the `sedino` command: argument parsing, one module per command group)
 The simulator (sedino_jax.sim.*) stands apart: it imports only base and itself, and only users and
 commands import it. Imports inside functions and under `if TYPE_CHECKING:` count like the others.
 """
@@ -22,7 +23,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("sedino_jax", "weights_conversion", "train", "eval")
-LAYERS = ("base", "towers", "encoder", "conversion", "loading", "users", "commands")
+LAYERS = ("base", "towers", "encoder", "conversion", "loading", "users", "commands", "cli")
 
 
 def _module_name(path: Path) -> str:
@@ -62,9 +63,14 @@ def _imports(name: str, path: Path, modules: dict[str, Path]) -> set[str]:
     return found
 
 
+def _in(name: str, package: str) -> bool:
+    return name == package or name.startswith(package + ".")
+
+
 def layer(name: str) -> str:
-    if name.rpartition(".")[2] == "cli" or name in ("sedino_jax.demo", "sedino_jax.demo_figures",
-                                                    "sedino_jax.report"):
+    if _in(name, "sedino_jax.cli"):
+        return "cli"
+    if _in(name, "sedino_jax.demo") or name in ("sedino_jax.demo_figures", "sedino_jax.report"):
         return "commands"
     if name in ("sedino_jax.errors", "sedino_jax.io", "sedino_jax.checkpoint", "sedino_jax.home"):
         return "base"
@@ -73,7 +79,7 @@ def layer(name: str) -> str:
     for prefix, group in (("sedino_jax.towers", "towers"), ("sedino_jax.encoder", "encoder"),
                           ("weights_conversion", "conversion"), ("sedino_jax.sim", "sim"),
                           ("sedino_jax.policies", "users"), ("train", "users"), ("eval", "users")):
-        if name == prefix or name.startswith(prefix + "."):
+        if _in(name, prefix):
             return group
     raise AssertionError(f"{name} belongs to no layer: add it to tests/test_imports.py")
 
@@ -83,7 +89,7 @@ def _allowed(source: str, target: str) -> bool:
     if src == "sim":
         return dst in ("base", "sim")
     if dst == "sim":
-        return src in ("sim", "users", "commands")
+        return src in ("sim", "users", "commands", "cli")
     return LAYERS.index(dst) <= LAYERS.index(src)
 
 

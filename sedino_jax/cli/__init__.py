@@ -17,8 +17,8 @@ from sedino_jax.errors import SedinoError
 SUBCOMMAND_MODULES = [
     "weights_conversion.cli",  # convert
     "sedino_jax.sim.cli",  # env
-    "sedino_jax.encoder.cli",  # tags, encode, segment
-    "sedino_jax.demo",  # demo
+    "sedino_jax.cli.encode",  # tags, encode, segment
+    "sedino_jax.cli.demo",  # demo
     "eval.cli",  # eval seg
     "sedino_jax.policies.cli",  # collect
     "train.cli",  # train aligner

@@ -508,7 +508,7 @@ def test_region_crop_is_the_widened_square_box():
 # --------------------------------------------------------------------------------------- config, CLI
 def test_config_file_set_and_flags(tmp_path):
     from sedino_jax.cli import build_parser
-    from train.cli import build_config
+    from sedino_jax.cli.train import build_config
     from train.config import get_config
 
     assert get_config().batch_size == 128 and get_config().temperature == 0.07 and get_config().lr == 1e-4

@@ -16,7 +16,6 @@
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import json
@@ -306,78 +305,3 @@ def train_policy(
         "checkpoint": str(out / "policy"),
         "config": policy_config.to_dict(),
     }
-
-
-def register_train(trainers: argparse._SubParsersAction) -> None:
-    p = trainers.add_parser(
-        "policy",
-        help="behaviour-clone a policy on CLIP / DINOv2 / SeDINO features from demonstrations",
-        description="Behaviour cloning with action chunking on features of frozen towers, cached once.",
-    )
-    p.add_argument("--demos", required=True, metavar="DIR", help="`sedino collect` output")
-    p.add_argument(
-        "--encoder",
-        choices=ENCODER_CHOICES,
-        required=True,
-        help="visual features (none: proprioception and instruction only)",
-    )
-    p.add_argument("--dinov2", metavar="CKPT", help="DINOv2 checkpoint (dino, sedino)")
-    p.add_argument(
-        "--clip", metavar="CKPT", help="CLIP checkpoint (text; clip images; default $SEDINO_HOME/clip-b16)"
-    )
-    p.add_argument("--aligner", metavar="CKPT", help="aligner φ (sedino; random φ with a warning without)")
-    p.add_argument("--out", required=True, metavar="DIR")
-    p.add_argument("--steps", type=int, default=2000)
-    p.add_argument("--resume", action="store_true", help="continue from OUT/state's latest checkpoint")
-    p.add_argument("--json", metavar="FILE", help="write the run's report as JSON")
-    p.add_argument("--batch-size", type=int, default=256)
-    p.add_argument("--lr", type=float, default=3e-4)
-    p.add_argument("--horizon", type=int, default=8, help="actions per predicted chunk (H)")
-    p.add_argument(
-        "--execution",
-        choices=("first", "ensemble"),
-        default="first",
-        help="execute each chunk's first action, or a temporal ensemble of the last H chunks",
-    )
-    p.add_argument("--grid", type=int, default=4, help="patch tokens pooled to GRID x GRID")
-    p.add_argument("--tower-size", type=int, default=224, help="DINOv2 input side (multiple of 14)")
-    p.add_argument("--camera", default="agentview")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--save-every", type=int, default=500)
-    p.add_argument("--bf16", action="store_true", help="towers in bfloat16 for the feature extraction")
-    p.set_defaults(func=_train_policy)
-
-
-def _train_policy(args: argparse.Namespace) -> int:
-    from sedino_jax.home import fill_defaults
-
-    fill_defaults(args, required=("clip",))  # installed checkpoints for unset --dinov2/--clip/--aligner
-    config = PolicyTrainConfig(
-        demos=args.demos,
-        out=args.out,
-        encoder=args.encoder,
-        dinov2=args.dinov2,
-        clip=args.clip,
-        aligner=args.aligner,
-        steps=args.steps,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        horizon=args.horizon,
-        execution=args.execution,
-        grid=args.grid,
-        tower_size=args.tower_size,
-        camera=args.camera,
-        seed=args.seed,
-        save_every=args.save_every,
-        bf16=args.bf16,
-    )
-    report = train_policy(config, resume=args.resume)
-    print(
-        f"{report['steps']} steps ({report['start_step']} resumed) in {report['seconds']:.1f} s: loss "
-        f"{report['first_loss']:.4f} -> {report['final_loss']:.4f}; policy written to {report['checkpoint']}"
-    )
-    if args.json:
-        Path(args.json).write_text(
-            json.dumps({k: v for k, v in report.items() if k != "losses"}, indent=2) + "\n"
-        )
-    return 0

@@ -21,7 +21,7 @@ SUBCOMMAND_MODULES = [
     "sedino_jax.cli.demo",  # demo
     "eval.cli",  # eval seg
     "sedino_jax.policies.cli",  # collect
-    "train.cli",  # train aligner
+    "sedino_jax.cli.train",  # train aligner, train policy
 ]
 
 

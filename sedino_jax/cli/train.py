@@ -1,30 +1,23 @@
-"""`sedino train ...`: the trainers' subcommands.
-
-`register(subparsers)` adds the `train` parser; each module named in `TRAIN_MODULES` then adds its own
-trainer to `train`'s subparsers through a `register_train(train_subparsers)` function (this module adds
-`aligner`). To add a trainer, write `register_train` in its module and append the module's name here.
-"""
+"""`sedino train aligner` and `sedino train policy`: the trainers' parsers (the training is train/)."""
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 from pathlib import Path
 
-# modules exposing `register_train(train_subparsers)`, in the order `sedino train --help` lists them
-TRAIN_MODULES = ["train.cli", "train.policy"]
+from train.policy import ENCODER_CHOICES
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     train = subparsers.add_parser("train", help="train the aligner φ (and other trainers)",
                                   description="Trainers. `sedino train TRAINER --help` for each.")
     trainers = train.add_subparsers(dest="trainer", metavar="TRAINER", required=True)
-    for name in TRAIN_MODULES:
-        importlib.import_module(name).register_train(trainers)
+    _register_aligner(trainers)
+    _register_policy(trainers)
 
 
-def register_train(trainers: argparse._SubParsersAction) -> None:
+def _register_aligner(trainers: argparse._SubParsersAction) -> None:
     p = trainers.add_parser(
         "aligner", help="train φ with symmetric InfoNCE on image–caption pairs (cached tower features)",
         description="Train the aligner φ (CLIP text -> DINOv2) with max-score head selection and symmetric "
@@ -57,6 +50,7 @@ def build_config(args: argparse.Namespace):
     """Defaults <- --config FILE <- --set KEY=VALUE <- flags."""
     import dataclasses
 
+    from sedino_jax.home import default_checkpoint
     from train.config import apply_overrides, get_config, load_config_file, validate
 
     config = load_config_file(args.config) if args.config else get_config()
@@ -65,8 +59,6 @@ def build_config(args: argparse.Namespace):
              "out": args.out, "steps": args.steps, "batch_size": args.batch_size, "lr": args.lr,
              "act": args.act, "image_size": args.image_size, "seed": args.seed, "preset": args.preset}
     config = dataclasses.replace(config, **{k: v for k, v in flags.items() if v is not None})
-    from sedino_jax.home import default_checkpoint
-
     for family in ("dinov2", "clip"):  # unset by flags and config: the checkpoint installed in $SEDINO_HOME
         if not getattr(config, family) and default_checkpoint(family):
             config = dataclasses.replace(config, **{family: default_checkpoint(family)})
@@ -87,4 +79,80 @@ def _train_aligner(args: argparse.Namespace) -> int:
     print(f"φ written to {report['checkpoint']} (use it as --aligner)")
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+def _register_policy(trainers: argparse._SubParsersAction) -> None:
+    p = trainers.add_parser(
+        "policy",
+        help="behaviour-clone a policy on CLIP / DINOv2 / SeDINO features from demonstrations",
+        description="Behaviour cloning with action chunking on features of frozen towers, cached once.",
+    )
+    p.add_argument("--demos", required=True, metavar="DIR", help="`sedino collect` output")
+    p.add_argument(
+        "--encoder",
+        choices=ENCODER_CHOICES,
+        required=True,
+        help="visual features (none: proprioception and instruction only)",
+    )
+    p.add_argument("--dinov2", metavar="CKPT", help="DINOv2 checkpoint (dino, sedino)")
+    p.add_argument(
+        "--clip", metavar="CKPT", help="CLIP checkpoint (text; clip images; default $SEDINO_HOME/clip-b16)"
+    )
+    p.add_argument("--aligner", metavar="CKPT", help="aligner φ (sedino; random φ with a warning without)")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--resume", action="store_true", help="continue from OUT/state's latest checkpoint")
+    p.add_argument("--json", metavar="FILE", help="write the run's report as JSON")
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--horizon", type=int, default=8, help="actions per predicted chunk (H)")
+    p.add_argument(
+        "--execution",
+        choices=("first", "ensemble"),
+        default="first",
+        help="execute each chunk's first action, or a temporal ensemble of the last H chunks",
+    )
+    p.add_argument("--grid", type=int, default=4, help="patch tokens pooled to GRID x GRID")
+    p.add_argument("--tower-size", type=int, default=224, help="DINOv2 input side (multiple of 14)")
+    p.add_argument("--camera", default="agentview")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--save-every", type=int, default=500)
+    p.add_argument("--bf16", action="store_true", help="towers in bfloat16 for the feature extraction")
+    p.set_defaults(func=_train_policy)
+
+
+def _train_policy(args: argparse.Namespace) -> int:
+    from sedino_jax.home import fill_defaults
+    from train.policy import PolicyTrainConfig, train_policy
+
+    fill_defaults(args, required=("clip",))  # installed checkpoints for unset --dinov2/--clip/--aligner
+    config = PolicyTrainConfig(
+        demos=args.demos,
+        out=args.out,
+        encoder=args.encoder,
+        dinov2=args.dinov2,
+        clip=args.clip,
+        aligner=args.aligner,
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        horizon=args.horizon,
+        execution=args.execution,
+        grid=args.grid,
+        tower_size=args.tower_size,
+        camera=args.camera,
+        seed=args.seed,
+        save_every=args.save_every,
+        bf16=args.bf16,
+    )
+    report = train_policy(config, resume=args.resume)
+    print(
+        f"{report['steps']} steps ({report['start_step']} resumed) in {report['seconds']:.1f} s: loss "
+        f"{report['first_loss']:.4f} -> {report['final_loss']:.4f}; policy written to {report['checkpoint']}"
+    )
+    if args.json:
+        Path(args.json).write_text(
+            json.dumps({k: v for k, v in report.items() if k != "losses"}, indent=2) + "\n"
+        )
     return 0

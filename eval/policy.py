@@ -18,7 +18,6 @@ per policy (with 95% CI whiskers) and of mean TCP paths per policy, and rollout 
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import time
@@ -495,87 +494,3 @@ def write_outputs(
         plot_success(results, plots / "success.png")
         plot_paths(results, plots / "trajectories.png")
     return results
-
-
-# ------------------------------------------------------------------------------------------------ CLI
-def add_parser(evaluators: argparse._SubParsersAction) -> None:
-    """Adds `sedino eval policy` (registered in eval/cli.py)."""
-    p = evaluators.add_parser(
-        "policy",
-        help="closed-loop success, episode length and smoothness of a policy in parallel worlds",
-        description="Evaluate a trained policy (or the scripted expert / random actions) on the MJX suites.",
-    )
-    who = p.add_mutually_exclusive_group(required=True)
-    who.add_argument("--checkpoint", metavar="CKPT", help="`sedino train policy` output (OUT or OUT/policy)")
-    who.add_argument("--policy", choices=("expert", "random"))
-    p.add_argument("--suite", choices=SUITE_CHOICES, required=True)
-    p.add_argument("--episodes", type=int, required=True, metavar="K", help="episodes per task")
-    p.add_argument("--num-envs", type=int, default=64, metavar="N", help="worlds in parallel (default 64)")
-    p.add_argument(
-        "--seed",
-        type=int,
-        default=DEFAULT_SEED,
-        help=f"episode e uses PRNGKey(seed + e) (default {DEFAULT_SEED}, held out from collect's)",
-    )
-    p.add_argument("--json", metavar="OUT", help="results JSON; per-episode rows go to OUT.episodes.jsonl")
-    p.add_argument("--video", metavar="OUT.gif", help="GIF of the first worlds of each suite (agentview)")
-    p.add_argument("--video-worlds", type=int, default=4)
-    p.add_argument("--max-steps", type=int, default=None, help="cap on every task's step budget")
-    p.add_argument("--plots", metavar="DIR", help="write results.md, success.png and trajectories.png here")
-    p.add_argument(
-        "--compare",
-        nargs="*",
-        default=[],
-        metavar="JSON",
-        help="earlier results files shown beside this one in --plots (e.g. other encoders)",
-    )
-    p.add_argument("--label", help="name of this policy in tables and plots (default: policy-<encoder>)")
-    p.add_argument("--dinov2", metavar="CKPT", help="replace the DINOv2 checkpoint recorded in CKPT")
-    p.add_argument("--clip", metavar="CKPT", help="replace the CLIP checkpoint recorded in CKPT")
-    p.add_argument("--aligner", metavar="CKPT", help="replace the aligner checkpoint recorded in CKPT")
-    p.set_defaults(func=_eval_policy)
-
-
-def _eval_policy(args: argparse.Namespace) -> int:
-    for path in (args.json, args.video):
-        if path and not Path(path).absolute().parent.is_dir():
-            raise SedinoError(f"output folder {Path(path).parent} does not exist")
-    if args.checkpoint:
-        from sedino_jax.policies.model import PolicyModel
-
-        policy = PolicyModel.load(args.checkpoint, dinov2=args.dinov2, clip=args.clip, aligner=args.aligner)
-    else:
-        policy = args.policy
-    result = evaluate_policy(
-        policy,
-        args.suite,
-        episodes=args.episodes,
-        num_envs=args.num_envs,
-        seed=args.seed,
-        max_steps=args.max_steps,
-        record=args.video_worlds if args.video else 0,
-    )
-    frames = result.pop("_frames", None)
-    for suite, b in result["suites"].items():
-        for t, row in b["per_task"].items():
-            print(
-                f"{suite:8s} task {t:>2}: {row['success_rate']:.3f} over {row['episodes']:4d}  "
-                f"{row['instruction']}"
-            )
-        lo, hi = b["ci95"]
-        print(
-            f"{suite}: success {b['success_rate']:.3f} [{lo:.3f}, {hi:.3f}] over {b['episodes']} episodes, "
-            f"mean length {b['mean_length']:.1f}, jerk {_fmt(b['jerk'], '.1f')}, "
-            f"path {_fmt(b['path_length'])} m"
-        )
-    print(
-        f"{result['policy']}: {result['episodes']} episodes, {result['steps_per_second']:.0f} env steps/s on "
-        f"{result['device']}"
-    )
-    write_outputs(result, args.json, compare=args.compare, plots=args.plots, label=args.label)
-    if args.json:
-        print(f"wrote {args.json} and {Path(args.json).with_suffix('.episodes.jsonl')}")
-    if args.video and frames:
-        save_video(frames, args.video)
-        print(f"wrote {args.video}")
-    return 0

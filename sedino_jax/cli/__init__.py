@@ -19,7 +19,7 @@ SUBCOMMAND_MODULES = [
     "sedino_jax.sim.cli",  # env
     "sedino_jax.cli.encode",  # tags, encode, segment
     "sedino_jax.cli.demo",  # demo
-    "eval.cli",  # eval seg
+    "sedino_jax.cli.eval",  # eval seg, eval policy
     "sedino_jax.policies.cli",  # collect
     "sedino_jax.cli.train",  # train aligner, train policy
 ]

@@ -44,6 +44,24 @@ class Mutant:
 SEG = ("tests/test_segment.py", "tests/test_segment_reference.py")
 SUCCESS = ("tests/test_success_boundaries.py",)
 MUTANTS = [
+    # ------------------------------------------------------------------ ownership and verified checkpoints
+    Mutant("stale-sibling-without-marker-removed", "sedino_jax/checkpoint.py",
+           "if pid_text.isdigit() and not _pid_alive(int(pid_text)) and _removable(sibling):",
+           "if pid_text.isdigit() and not _pid_alive(int(pid_text)):",
+           "a user's look-alike .OUT.old-<pid>-x folder beside a checkpoint is deleted",
+           ("tests/test_reliability.py",)),
+    Mutant("overwrite-ignores-owner-marker", "sedino_jax/checkpoint.py",
+           "            if not owned(out, CHECKPOINT_KIND):", "            if False:",
+           "--overwrite replaces a checkpoint folder that carries no owner marker",
+           ("tests/test_reliability.py",)),
+    Mutant("manifest-digest-unchecked", "sedino_jax/checkpoint.py",
+           'if manifest["format"] >= 2 and manifest.get("digest") != _manifest_digest(manifest):',
+           'if manifest["format"] > 2 and manifest.get("digest") != _manifest_digest(manifest):',
+           "a config edited in both config.json and manifest.json loads silently",
+           ("tests/test_reliability.py",)),
+    Mutant("claim-deletes-unlisted", "sedino_jax/io.py",
+           "            for name in outputs:", "            for name in os.listdir(path):",
+           "--overwrite deletes the user's files inside a run folder", ("tests/test_reliability.py",)),
     # ------------------------------------------------------------------ the examples
     Mutant("pamr-dilation-16", "sedino_jax/encoder/segmentation.py",
            "PAMR_DILATIONS = (1, 2, 4, 8, 12, 24)", "PAMR_DILATIONS = (1, 2, 4, 8, 12, 16)",

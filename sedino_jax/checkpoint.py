@@ -4,21 +4,27 @@ atomically, replaced only when they are ours, and verified when read.
 Layout of a checkpoint directory OUT:
     OUT/config.json     what the params are (model family, sizes, numerics rules of the source)
     OUT/params/         the Orbax (OCDBT) pytree of numpy arrays
-    OUT/manifest.json   sha256 and size of every file under params/, shape and dtype of every array, and the
-                        config as written (so an edited config.json is caught, naming the edited field)
+    OUT/manifest.json   sha256 and size of every file under params/, shape and dtype of every array, the
+                        config as written (so an edited config.json is caught, naming the edited field), and
+                        a digest of all of that (so an edit of the manifest itself is caught too)
+    OUT/.sedino-owner.json  the owner marker (`sedino_jax.io`): this directory is a checkpoint we wrote
 
-Writing: everything goes to a hidden sibling `.OUT.tmp-<pid>-<random>` first; an existing OUT is replaced
-only with `overwrite=True` and only if it is a checkpoint of this project (a config.json with a "family",
-params/, and nothing else beside them but manifest.json) or an empty folder. The old OUT is renamed aside
-(`.OUT.old-<pid>-<random>`), the new one renamed into place, then the old one deleted, so a crash leaves
-either the old or the new checkpoint at OUT, never a half-written one. Leftover siblings of killed writers
-(their process gone) are removed by the next write to the same OUT. Folders get the permissions the umask
-gives (not the 0700 of a temporary directory).
+Writing: everything goes to a hidden sibling `.OUT.tmp-<pid>-<random>` first, its owner marker before
+anything else; an existing OUT is replaced only with `overwrite=True` and only if it is a checkpoint this
+project wrote (the owner marker of a checkpoint, a config.json with a "family", params/, and nothing else
+beside them but manifest.json) or an empty folder. The old OUT is renamed aside (`.OUT.old-<pid>-<random>`),
+the new one renamed into place, then the old one deleted, so a crash leaves either the old or the new
+checkpoint at OUT, never a half-written one. Leftover siblings of killed writers (their process gone) are
+removed by the next write to the same OUT, but only when they carry the checkpoint owner marker (or are
+empty): a user's `.OUT.old-backup` is never touched. Folders get the permissions the umask gives (not the
+0700 of a temporary directory).
 
 Reading (`load_checkpoint(path, verify=True)`): the manifest's hashes and config are checked before the
 params are restored, then the array shapes and dtypes against the manifest, and every parameter must be
 finite. `verify=False` skips the hashes, the config comparison and the finiteness scan. A checkpoint
-without a manifest (written by an older version) loads with an `UnverifiedCheckpointWarning`.
+without a manifest (written by an older version) is refused with `strict=True`; otherwise its config is
+checked against the parameter shapes and it loads with an `UnverifiedCheckpointWarning` saying what could
+not be verified.
 
 Model configs (DINOv2, CLIP, the aligner) derive from `ModelConfig`: a frozen dataclass that writes itself
 as `{"family": ..., fields...}` and reads that back, checking the family and the field values here.
@@ -41,11 +47,13 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 
 from sedino_jax.errors import CheckpointError, SedinoError, UnverifiedCheckpointWarning
+from sedino_jax.io import OWNER_FILE, check_writable, owned, read_owner, write_owner
 
 CONFIG_FILE = "config.json"
 PARAMS_DIR = "params"
 MANIFEST_FILE = "manifest.json"
-MANIFEST_FORMAT = 1
+MANIFEST_FORMAT = 2  # 2 adds "digest"; format 1 manifests are still read
+CHECKPOINT_KIND = "checkpoint"  # the owner marker's kind of a checkpoint directory
 # config.json keys that describe a checkpoint's provenance, not the model: kept on disk, ignored on read
 METADATA_KEYS = ("source",)
 # integer config fields that must be > 0 (the others must be >= 0)
@@ -162,7 +170,7 @@ def checkpoint_family(path: str | os.PathLike) -> str | None:
         return None
     if not isinstance(config, dict) or not isinstance(config.get("family"), str):
         return None
-    if entries - {CONFIG_FILE, PARAMS_DIR, MANIFEST_FILE}:
+    if entries - {CONFIG_FILE, PARAMS_DIR, MANIFEST_FILE, OWNER_FILE}:
         return None
     return config["family"]
 
@@ -192,8 +200,17 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+def _removable(directory: Path) -> bool:
+    """A left-over sibling we may delete: it carries the checkpoint owner marker, or holds nothing."""
+    try:
+        return owned(directory, CHECKPOINT_KIND) or not any(directory.iterdir())
+    except OSError:
+        return False
+
+
 def _stale_siblings(out: Path) -> list[Path]:
-    """`.OUT.tmp-<pid>-*` / `.OUT.old-<pid>-*` directories beside `out` whose writer is gone."""
+    """`.OUT.tmp-<pid>-*` / `.OUT.old-<pid>-*` directories beside `out` whose writer is gone and that we
+    wrote (the owner marker) or that are empty: never a folder of the user's that happens to match."""
     stale = []
     try:
         siblings = list(out.parent.iterdir())
@@ -205,8 +222,7 @@ def _stale_siblings(out: Path) -> list[Path]:
             if not sibling.name.startswith(prefix) or sibling.is_symlink() or not sibling.is_dir():
                 continue
             pid_text = sibling.name[len(prefix):].split("-", 1)[0]
-            # names without a pid come from older versions: their writer is long gone
-            if not pid_text.isdigit() or not _pid_alive(int(pid_text)):
+            if pid_text.isdigit() and not _pid_alive(int(pid_text)) and _removable(sibling):
                 stale.append(sibling)
     return stale
 
@@ -223,8 +239,6 @@ def check_checkpoint_target(out: str | os.PathLike, *, overwrite: bool = False) 
     """Raise (deleting nothing) unless `out` can receive a checkpoint: absent, or with `overwrite` a
     checkpoint of this project; its parent must be a writable directory (or creatable). Returns the
     absolute path. Cheap: call it before a long conversion."""
-    from sedino_jax.io import check_writable
-
     out = Path(os.path.abspath(out))
     if out.name in ("", ".", ".."):
         raise CheckpointError(f"{out} cannot be a checkpoint directory: expected a new directory name")
@@ -238,12 +252,22 @@ def check_checkpoint_target(out: str | os.PathLike, *, overwrite: bool = False) 
             raise CheckpointError(f"{out} is a file, not a checkpoint directory; nothing was written to it")
         if not overwrite:
             raise CheckpointError(f"{out} already exists; pass --overwrite (overwrite=True) to replace it")
-        if checkpoint_family(out) is None and any(out.iterdir()):  # an empty folder holds nothing to lose
-            raise CheckpointError(
-                f"{out} is not a sedino-jax checkpoint (expected only {CONFIG_FILE} with a \"family\", "
-                f"{PARAMS_DIR}/ and {MANIFEST_FILE} inside it): --overwrite replaces checkpoints only, so "
-                "nothing was deleted; pass a new or checkpoint directory"
-            )
+        if any(out.iterdir()):  # an empty folder holds nothing to lose
+            if checkpoint_family(out) is None:
+                raise CheckpointError(
+                    f"{out} is not a sedino-jax checkpoint (expected only {CONFIG_FILE} with a \"family\", "
+                    f"{PARAMS_DIR}/, {MANIFEST_FILE} and {OWNER_FILE} inside it): --overwrite replaces "
+                    "checkpoints only, so nothing was deleted; pass a new or checkpoint directory"
+                )
+            if not owned(out, CHECKPOINT_KIND):
+                record = read_owner(out)
+                why = (f"its {OWNER_FILE} names a {record['kind']!r} output" if record else
+                       f"it has no {OWNER_FILE} marker (an older version, or a copy, wrote it)")
+                raise CheckpointError(
+                    f"{out} is not a checkpoint this project wrote ({why}): --overwrite replaces only "
+                    "checkpoints carrying the marker, so nothing was deleted; remove it yourself or pass a "
+                    "new directory"
+                )
     check_writable(out.parent, f"the parent of checkpoint {out.name}", directory=True)
     return out
 
@@ -287,7 +311,14 @@ def _make_manifest(root: Path, params: Any, config: dict) -> dict:
     digests = _sha256_all(list(paths.values()))
     files = {name: {"sha256": digest, "size": p.stat().st_size}
              for (name, p), digest in zip(paths.items(), digests, strict=True)}
-    return {"format": MANIFEST_FORMAT, "config": config, "files": files, "arrays": _array_table(params)}
+    manifest = {"format": MANIFEST_FORMAT, "config": config, "files": files, "arrays": _array_table(params)}
+    return {**manifest, "digest": _manifest_digest(manifest)}
+
+
+def _manifest_digest(manifest: dict) -> str:
+    """sha256 of the manifest's content (config, files, arrays) in canonical JSON."""
+    body = {k: manifest[k] for k in ("format", "config", "files", "arrays")}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 def _chmod_tree(root: Path, mode: int) -> None:
@@ -312,6 +343,7 @@ def save_checkpoint(out: str | os.PathLike, params: Any, config: dict, *, overwr
         out.parent.mkdir(parents=True, exist_ok=True)
         remove_stale_siblings(out)
         staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-{os.getpid()}-", dir=out.parent))
+        write_owner(staging, CHECKPOINT_KIND)  # first: a stale staging folder is then known to be ours
     except OSError as error:
         raise CheckpointError(f"cannot write checkpoint {out}: {error.strerror or error}") from None
     try:
@@ -378,9 +410,12 @@ def read_manifest(path: str | os.PathLike) -> dict | None:
           and isinstance(manifest.get("arrays"), dict) and isinstance(manifest.get("config"), dict))
     if not ok:
         raise CheckpointError(f"{file} is corrupt: expected an object with 'files', 'arrays' and 'config'")
-    if manifest.get("format") != MANIFEST_FORMAT:
-        raise CheckpointError(f"{file} has format {manifest.get('format')!r}; this version reads "
+    if manifest.get("format") not in (1, MANIFEST_FORMAT):
+        raise CheckpointError(f"{file} has format {manifest.get('format')!r}; this version reads 1 to "
                               f"{MANIFEST_FORMAT} (a newer sedino-jax wrote it?)")
+    if manifest["format"] >= 2 and manifest.get("digest") != _manifest_digest(manifest):
+        raise CheckpointError(f"{file} was edited after the checkpoint was written (its digest does not "
+                              "match its content); convert or copy the checkpoint again")
     return manifest
 
 
@@ -472,19 +507,35 @@ def check_finite(params: Any, *, where: str) -> None:
                 )
 
 
-def load_checkpoint(path: str | os.PathLike, *, verify: bool = True) -> tuple[Any, dict]:
+UNVERIFIED = ("the sha256 of its files (flipped bytes in the weights go unnoticed) and that config.json "
+              "is the config the weights were made with (edited fields of the same shapes go unnoticed)")
+
+
+def load_checkpoint(path: str | os.PathLike, *, verify: bool = True, strict: bool = False,
+                    shapes_checked: bool = False) -> tuple[Any, dict]:
     """Read a checkpoint written by `save_checkpoint`: (params as numpy pytree, config dict).
 
     `verify=True` (the default) checks the manifest's hashes and config and that every param is finite;
-    `verify=False` skips that. A checkpoint without a manifest loads with an UnverifiedCheckpointWarning.
-    Anything damaged is a one-line CheckpointError (a SedinoError)."""
+    `verify=False` skips that. A checkpoint without a manifest is refused with `strict=True`; otherwise
+    it loads with an UnverifiedCheckpointWarning naming what could not be verified (`shapes_checked`: the
+    caller compares the params with its config's shapes, which the warning then says). Anything damaged is
+    a one-line CheckpointError (a SedinoError)."""
     path = Path(path)
     config = load_config(path)
     manifest = read_manifest(path)
     if manifest is None:
+        if strict:
+            raise CheckpointError(
+                f"{path} has no {MANIFEST_FILE} (an older checkpoint format, or it was deleted), so "
+                f"{UNVERIFIED} cannot be verified; refused under --strict (strict=True): convert or save it "
+                "again"
+            )
+        checked = "its config was checked against the parameter shapes" if shapes_checked else (
+            "only its parameter names were read")
         warnings.warn(
-            f"{path} has no {MANIFEST_FILE} (an older checkpoint format): its contents are not verified; "
-            "save or convert it again to add one",
+            f"{path} has no {MANIFEST_FILE} (an older checkpoint format, or it was deleted): {checked}; not "
+            f"verified: {UNVERIFIED}; save or convert it again to add one (--strict refuses such "
+            "checkpoints)",
             UnverifiedCheckpointWarning,
             stacklevel=2,
         )
@@ -539,14 +590,16 @@ def read_model_checkpoint(
     config_class: type[C],
     *,
     verify: bool = True,
+    strict: bool = False,
     param_shapes: Callable[[C], Any] | None = None,
 ) -> tuple[Any, C]:
     """(params as numpy pytree, config) of a checkpoint holding a `config_class.family` model.
 
     The family and field values are checked before the params are read; `param_shapes(config)` (the
-    model's param shapes, e.g. from `jax.eval_shape`) is compared with the params read."""
+    model's param shapes, e.g. from `jax.eval_shape`) is compared with the params read. `strict=True`
+    refuses a checkpoint without a manifest."""
     config = config_class.from_dict(load_config(path), where=str(path))  # the family, before the params
-    params, _ = load_checkpoint(path, verify=verify)
+    params, _ = load_checkpoint(path, verify=verify, strict=strict, shapes_checked=param_shapes is not None)
     if param_shapes is not None:
         check_param_shapes(params, param_shapes(config), config, where=str(path))
     return params, config

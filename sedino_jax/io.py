@@ -3,19 +3,31 @@
     check_writable(args.json, "--json")            # before a long run: a clear OutputError, not a late crash
     atomic_write_text(args.json, json.dumps(report))  # readers never see half a file
     name = safe_filename(tag, suffix=".npy")          # any text as a file name of at most 120 bytes
+    out = claim_output_dir(args.out, "train-aligner", overwrite=args.overwrite)  # ours, or refused
+
+Ownership: every directory a command creates holds an owner marker (`OWNER_FILE`, a small JSON with the
+kind of output, the command, the version, the time and the writer's process id), written before anything
+else. A command replaces or deletes only directories whose marker names its own kind (and empty ones); a
+folder without the marker is the user's and is never touched.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import re
+import shutil
+import sys
 import tempfile
+import time
 from pathlib import Path
 
 from sedino_jax.errors import OutputError
 
 MAX_NAME_BYTES = 120  # well under the 255 bytes of common file systems, leaving room for temp suffixes
+OWNER_FILE = ".sedino-owner.json"  # the marker of a directory a sedino-jax command made
+_command = "python"  # what writes markers: the CLI sets "sedino <command>" (set_command)
 
 
 def _nearest_existing(path: Path) -> Path:
@@ -123,3 +135,92 @@ def safe_filename(name: str, *, suffix: str = "", max_bytes: int = MAX_NAME_BYTE
     budget = max_bytes - len((digest + suffix).encode())
     encoded = clean.encode("utf-8")[:budget].decode("utf-8", "ignore")  # never split a character
     return encoded + digest + suffix
+
+
+# ------------------------------------------------------------------------------------------ ownership
+def set_command(command: str) -> None:
+    """Name the command that writes owner markers from now on (the CLI: "sedino train aligner")."""
+    global _command
+    _command = command
+
+
+def owner_record(kind: str) -> dict:
+    from sedino_jax import __version__
+
+    return {"kind": kind, "command": _command or " ".join(sys.argv[:2]), "version": __version__,
+            "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "pid": os.getpid()}
+
+
+def write_owner(directory: str | os.PathLike, kind: str) -> Path:
+    """Mark `directory` (which must exist) as an output of kind `kind` made by this process."""
+    return atomic_write_text(Path(directory) / OWNER_FILE, json.dumps(owner_record(kind), indent=1) + "\n",
+                             what="owner marker")
+
+
+def read_owner(directory: str | os.PathLike) -> dict | None:
+    """The owner marker of `directory`, or None where it has none (or an unreadable one): not ours."""
+    path = Path(directory)
+    if path.is_symlink() or not path.is_dir():
+        return None
+    try:
+        record = json.loads((path / OWNER_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(record, dict) or not isinstance(record.get("kind"), str):
+        return None
+    return record
+
+
+def owned(directory: str | os.PathLike, kind: str) -> bool:
+    """True when `directory` carries the owner marker of `kind`."""
+    record = read_owner(directory)
+    return record is not None and record["kind"] == kind
+
+
+def _is_empty_dir(path: Path) -> bool:
+    try:
+        return path.is_dir() and not path.is_symlink() and not any(path.iterdir())
+    except OSError:
+        return False
+
+
+def check_replaceable(path: str | os.PathLike, kind: str, *, what: str) -> None:
+    """Raise OutputError unless `path` is absent, an empty folder, or a folder of kind `kind` (its marker):
+    what a command may delete or replace. Deletes nothing."""
+    path = Path(os.path.abspath(os.fspath(path)))
+    if not os.path.lexists(path) or _is_empty_dir(path) or owned(path, kind):
+        return
+    if path.is_symlink() or not path.is_dir():
+        raise OutputError(f"{what} {path} is not a directory this command made; nothing was deleted")
+    record = read_owner(path)
+    made = f"it was made by {record['command']!r} (a {record['kind']!r} output)" if record else (
+        f"it has no {OWNER_FILE} marker, so it is not a folder sedino-jax made")
+    raise OutputError(f"{what} {path} cannot be replaced: {made}; nothing was deleted. Pass a new directory, "
+                      "or remove it yourself")
+
+
+def claim_output_dir(path: str | os.PathLike, kind: str, *, overwrite: bool = False, resume: bool = False,
+                     outputs: tuple[str, ...] = (), what: str = "--out") -> Path:
+    """Make `path` an output directory of kind `kind` and return its absolute path.
+
+    Absent or empty: created and marked. Marked with `kind`: with `resume` kept as it is; with `overwrite`
+    the entries named in `outputs` (what the command writes there) are deleted and anything else a user put
+    inside is left; without either, refused. Anything else (a user's folder, another command's output, a
+    file) is refused, naming it, and nothing is deleted. The marker is written before any other file."""
+    path = check_writable(path, what, directory=True)
+    if path.exists() and not _is_empty_dir(path):
+        check_replaceable(path, kind, what=what)
+        if not (overwrite or resume):
+            again = " or --resume to continue it" if kind.startswith("train") else ""
+            raise OutputError(f"{what} {path} already holds the output of an earlier run; pass --overwrite "
+                              f"to replace it{again}, or a new directory")
+        if overwrite and not resume:
+            for name in outputs:
+                child = path / name
+                if child.is_dir() and not child.is_symlink():
+                    shutil.rmtree(child)
+                elif os.path.lexists(child):
+                    child.unlink()
+    path.mkdir(parents=True, exist_ok=True)
+    write_owner(path, kind)
+    return path

@@ -20,6 +20,7 @@ import pytest
 from PIL import Image
 
 from sedino_jax.checkpoint import (
+    CHECKPOINT_KIND,
     MANIFEST_FILE,
     load_checkpoint,
     read_model_checkpoint,
@@ -30,9 +31,11 @@ from sedino_jax.errors import (
     CheckpointError,
     ConversionError,
     ImageError,
+    OutputError,
     SedinoError,
     UnverifiedCheckpointWarning,
 )
+from sedino_jax.io import OWNER_FILE, claim_output_dir, read_owner, write_owner
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -237,11 +240,18 @@ def test_overwrite_replaces_a_checkpoint_atomically_with_umask_permissions(tmp_p
     out = tmp_path / "phi"
     save_checkpoint(out, {"w": np.ones(3, np.float32)}, {"family": "aligner"})
     # leftovers of killed writers (their pid gone) are removed by the next write to the same OUT
+    # (only those carrying the checkpoint owner marker, or empty: a user's look-alike folder stays)
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
     for kind in ("tmp", "old"):
         (tmp_path / f".phi.{kind}-{dead.pid}-abc").mkdir()
         (tmp_path / f".phi.{kind}-{dead.pid}-abc" / "junk").write_text("x")
+        write_owner(tmp_path / f".phi.{kind}-{dead.pid}-abc", CHECKPOINT_KIND)
+    (tmp_path / f".phi.old-{dead.pid}-empty").mkdir()
+    (tmp_path / f".phi.old-{dead.pid}-mine").mkdir()  # the user's: no marker
+    (tmp_path / f".phi.old-{dead.pid}-mine" / "notes.txt").write_text("keep")
+    (tmp_path / ".phi.old-backup").mkdir()  # the user's backup
+    (tmp_path / ".phi.old-backup" / "notes.txt").write_text("keep")
     (tmp_path / ".other.tmp-1-x").mkdir()  # another OUT's: not ours to touch
     old_umask = os.umask(0o027)
     try:
@@ -249,8 +259,9 @@ def test_overwrite_replaces_a_checkpoint_atomically_with_umask_permissions(tmp_p
     finally:
         os.umask(old_umask)
     assert rc == 0, err
-    assert sorted(os.listdir(tmp_path)) == [".other.tmp-1-x", "phi", "t2d.safetensors"]
-    assert sorted(os.listdir(out)) == ["config.json", MANIFEST_FILE, "params"]
+    assert sorted(os.listdir(tmp_path)) == [".other.tmp-1-x", f".phi.old-{dead.pid}-mine", ".phi.old-backup",
+                                            "phi", "t2d.safetensors"]
+    assert sorted(os.listdir(out)) == [OWNER_FILE, "config.json", MANIFEST_FILE, "params"]
     assert (out.stat().st_mode & 0o777) == 0o750 and ((out / "params").stat().st_mode & 0o777) == 0o750
     from sedino_jax.encoder.aligner import Aligner
 
@@ -410,6 +421,62 @@ def test_an_older_checkpoint_loads_with_a_warning(towers, tmp_path, capsys, phot
     reference = Aligner.from_checkpoint(towers / "phi")
     np.testing.assert_array_equal(np.asarray(phi.params["dense_0"]["kernel"]),
                                   np.asarray(reference.params["dense_0"]["kernel"]))
+    # the warning says what was checked and what could not be; strict refuses such a checkpoint
+    with pytest.warns(UnverifiedCheckpointWarning, match="checked against the parameter shapes.*sha256"):
+        Aligner.from_checkpoint(tmp_path / "phi")
+    with pytest.raises(CheckpointError, match="no manifest.json.*strict"):
+        Aligner.from_checkpoint(tmp_path / "phi", strict=True)
+    # without a manifest the shapes are still compared with the config
+    config = json.loads((tmp_path / "phi" / "config.json").read_text())
+    config["vision_dim"] += 1
+    (tmp_path / "phi" / "config.json").write_text(json.dumps(config))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UnverifiedCheckpointWarning)
+        with pytest.raises(CheckpointError, match="does not fit the params"):
+            Aligner.from_checkpoint(tmp_path / "phi")
+
+
+def test_a_config_edited_in_both_config_and_manifest_is_caught(towers, tmp_path):
+    import shutil
+
+    from sedino_jax.towers.dinov2 import Dinov2Model
+
+    shutil.copytree(towers / "dino", tmp_path / "dino")
+    for name in ("config.json", MANIFEST_FILE):
+        data = json.loads((tmp_path / "dino" / name).read_text())
+        (data["config"] if name == MANIFEST_FILE else data)["num_heads"] = 8  # divides the width 32: same shapes
+        (tmp_path / "dino" / name).write_text(json.dumps(data))
+    with pytest.raises(CheckpointError, match="manifest.json was edited"):
+        Dinov2Model.from_checkpoint(tmp_path / "dino")
+
+
+def test_overwrite_refuses_a_checkpoint_without_the_owner_marker(tmp_path):
+    out = tmp_path / "ckpt"
+    save_checkpoint(out, {"w": np.ones(3, np.float32)}, {"family": "aligner", "run": "old"})
+    (out / OWNER_FILE).unlink()  # a copy, or an older version's: not known to be ours
+    with pytest.raises(CheckpointError, match="no .sedino-owner.json marker.*nothing was deleted"):
+        save_checkpoint(out, {"w": np.zeros(3, np.float32)}, {"family": "aligner"}, overwrite=True)
+    assert load_checkpoint(out)[1]["run"] == "old"
+
+
+def test_claimed_output_dirs_replace_only_what_the_command_wrote(tmp_path):
+    user = tmp_path / "user"
+    user.mkdir()
+    (user / "thesis.tex").write_text("mine")
+    for flags in ({}, {"overwrite": True}, {"resume": True}):
+        with pytest.raises(OutputError, match="no .sedino-owner.json marker.*nothing was deleted"):
+            claim_output_dir(user, "train-aligner", **flags)
+    assert sorted(os.listdir(user)) == ["thesis.tex"]
+    run = claim_output_dir(tmp_path / "run", "train-aligner")
+    assert read_owner(run)["kind"] == "train-aligner" and read_owner(run)["pid"] == os.getpid()
+    (run / "metrics.jsonl").write_text("{}")
+    (run / "notes.txt").write_text("the user's")
+    with pytest.raises(OutputError, match="--overwrite"):
+        claim_output_dir(run, "train-aligner")
+    with pytest.raises(OutputError, match="'train-aligner' output"):
+        claim_output_dir(run, "collect", overwrite=True)  # another command's folder
+    claim_output_dir(run, "train-aligner", overwrite=True, outputs=("metrics.jsonl", "report.json"))
+    assert sorted(os.listdir(run)) == [OWNER_FILE, "notes.txt"]
 
 
 # ------------------------------------------------------------------------------------------ encode, segment

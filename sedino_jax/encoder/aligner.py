@@ -77,6 +77,11 @@ def init_aligner_params(config: AlignerConfig, seed: int = 0) -> Any:
     return _module(config).init(jax.random.PRNGKey(seed), dummy)["params"]
 
 
+def _param_shapes(config: AlignerConfig) -> Any:
+    """φ's params pytree for `config` as shapes only (traced, nothing computed)."""
+    return jax.eval_shape(lambda: init_aligner_params(config))
+
+
 def apply_aligner(params: Any, text: jax.Array, config: AlignerConfig) -> jax.Array:
     """φ(text): (..., P) -> (..., D), computed in float32 (tiny next to the towers). Pure; `config` is
     hashable, so it can be a static argument of `jax.jit`."""
@@ -137,11 +142,13 @@ class Aligner:
         return cls(config, init_aligner_params(config, seed))
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, *, verify: bool = True) -> Aligner:
+    def from_checkpoint(cls, path: str | os.PathLike, *, verify: bool = True,
+                        strict: bool = False) -> Aligner:
         """Read a checkpoint written by `Aligner.save` or `sedino convert aligner` (`verify=False` skips the
         manifest hashes and finiteness check). Talk2DINO's PyTorch weights go through
         `sedino_jax.load_aligner`."""
-        params, config = read_model_checkpoint(path, AlignerConfig, verify=verify)
+        params, config = read_model_checkpoint(path, AlignerConfig, verify=verify, strict=strict,
+                                               param_shapes=_param_shapes)
         return cls(config, jax.tree.map(jnp.asarray, params))
 
 

@@ -401,11 +401,12 @@ class ClipModel:
         return self.config.projection_dim
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, *, verify: bool = True, **kwargs: Any) -> ClipModel:
+    def from_checkpoint(cls, path: str | os.PathLike, *, verify: bool = True, strict: bool = False,
+                        **kwargs: Any) -> ClipModel:
         """From a converted checkpoint directory (`sedino convert clip`); kwargs as the constructor's;
         `verify=False` skips the manifest hashes and finiteness check (`checkpoint.load_checkpoint`).
         Raw sources (Hugging Face, OpenAI, open_clip, Hub ids) go through `sedino_jax.load_clip`."""
-        params, config = read_model_checkpoint(path, ClipConfig, verify=verify,
+        params, config = read_model_checkpoint(path, ClipConfig, verify=verify, strict=strict,
                                                param_shapes=lambda c: jax.eval_shape(lambda: init_params(c)))
         return cls(config, params, **kwargs)
 

@@ -544,9 +544,11 @@ class Dinov2Model:
         return cls(config, params["params"], **kwargs)
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, *, verify: bool = True, **kwargs: Any) -> Dinov2Model:
+    def from_checkpoint(cls, path: str | os.PathLike, *, verify: bool = True, strict: bool = False,
+                        **kwargs: Any) -> Dinov2Model:
         """From a converted checkpoint directory (`sedino convert dinov2`); kwargs as the constructor's;
         `verify=False` skips the manifest hashes and finiteness check (`checkpoint.load_checkpoint`).
         Raw sources (Hugging Face, facebookresearch, Hub ids) go through `sedino_jax.load_dinov2`."""
-        params, config = read_model_checkpoint(path, Dinov2Config, verify=verify, param_shapes=_param_shapes)
+        params, config = read_model_checkpoint(path, Dinov2Config, verify=verify, strict=strict,
+                                               param_shapes=_param_shapes)
         return cls(config, params, **kwargs)

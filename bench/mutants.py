@@ -155,7 +155,7 @@ MUTANTS = [
     Mutant("collect-seed-off-by-one", "sedino_jax/policies/collect.py",
            "seed=int(seed + ep[i]),", "seed=int(seed + ep[i] + 1),",
            "collected episodes record the next episode's seed", ("tests/test_collect.py",)),
-    Mutant("crop-offset-floor", "train/data.py",
+    Mutant("crop-offset-floor", "sedino_jax/towers/image.py",
            "return round((resized - size) / 2)", "return (resized - size) // 2",
            "the trainer's center crop (host and device) floors its offsets instead of rounding half to even",
            ("tests/test_train_aligner.py",)),

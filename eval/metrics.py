@@ -116,10 +116,9 @@ def markdown_table(results: Sequence[tuple[str, SegMetrics]], dataset: str, per_
 
 
 def write_json(path: str | os.PathLike, payload: dict | list) -> None:
-    tmp = f"{path}.tmp"
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(payload, f, indent=2)
-    os.replace(tmp, path)
+    from sedino_jax.io import atomic_write_text
+
+    atomic_write_text(path, json.dumps(payload, indent=2), what="results")
 
 
 # --------------------------------------------------------------------------------------------- panels

@@ -103,7 +103,7 @@ def test_loss_and_head_selection_match_numpy(act):
     import jax.numpy as jnp
 
     from sedino_jax.encoder.aligner import Aligner
-    from train.aligner import batch_loss, select_heads
+    from train.aligner import batch_loss, max_score_heads
     from train.config import AlignerTrainConfig
 
     rng = np.random.default_rng(0)
@@ -122,7 +122,7 @@ def test_loss_and_head_selection_match_numpy(act):
     z = np.array([[en[b, expected_head[b]] @ tau[c] for c in range(batch)] for b in range(batch)]) / 0.07
     ce = lambda m: np.mean([np.log(np.exp(m[i]).sum()) - m[i, i] for i in range(batch)])  # noqa: E731
     np.testing.assert_array_equal(np.asarray(head), expected_head)
-    np.testing.assert_array_equal(np.asarray(select_heads(jnp.asarray(e), jnp.asarray(tau, jnp.float32))),
+    np.testing.assert_array_equal(np.asarray(max_score_heads(jnp.asarray(e), jnp.asarray(tau, jnp.float32))),
                                   expected_head)
     assert abs(float(loss) - 0.5 * (ce(z) + ce(z.T))) < 1e-5
     assert len(set(expected_head)) > 1  # the batch really exercises per-pair selection
@@ -466,7 +466,8 @@ def test_device_resize_crop_is_pils_resize_and_crop_bit_for_bit(photos, size):
     keeps its size, one larger than the canvas (resized on the host) and an unreadable one (zeros)."""
     import jax
 
-    from train.data import CANVAS, _LoadAndPad, device_resize_crop, resize_crop
+    from sedino_jax.towers.image import device_resize_crop
+    from train.data import CANVAS, _LoadAndPad, resize_crop
 
     rng = np.random.default_rng(size)
     shapes = [(480, 640), (640, 427), (375, 500), (640, 640), (448, 448), (12, 30), (100, 7), (2, 3),

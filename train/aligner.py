@@ -28,25 +28,21 @@ import optax
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from sedino_jax.encoder.heads import head_cosines
+from sedino_jax.encoder.heads import l2_normalize as _normalize
 from train.config import AlignerTrainConfig
 
-_EPS = 1e-8
 
-
-def _normalize(x: jax.Array) -> jax.Array:
-    return x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), _EPS)
-
-
-def select_heads(heads: jax.Array, tau: jax.Array) -> jax.Array:
-    """heads (B, H, D) image embeddings, tau (B, D) its own captions' φ(t) -> (B,) int32 max-score head."""
-    scores = jnp.einsum("bhd,bd->bh", _normalize(heads), _normalize(tau))  # (B, H)
-    return jnp.argmax(scores, axis=-1).astype(jnp.int32)
+def max_score_heads(heads: jax.Array, tau: jax.Array) -> jax.Array:
+    """heads (B, H, D) image embeddings, tau (B, D) its own captions' φ(t) -> (B,) int32 max-score head:
+    the argmax of the encoder's head cosines (`encoder.heads.head_cosines`)."""
+    return jnp.argmax(head_cosines(heads, tau), axis=-1).astype(jnp.int32)  # over (B, H)
 
 
 def info_nce(heads: jax.Array, tau: jax.Array, scale: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Symmetric InfoNCE of a batch. heads (B, H, D), tau (B, D) = φ(t) -> (loss, selected head (B,))."""
     heads = heads.astype(jnp.float32)
-    head = jax.lax.stop_gradient(select_heads(heads, tau))
+    head = jax.lax.stop_gradient(max_score_heads(heads, tau))
     chosen = _normalize(jnp.take_along_axis(heads, head[:, None, None], axis=1)[:, 0])  # (B, D)
     logits = scale * chosen @ _normalize(tau).T  # (B images, B texts)
     labels = jnp.arange(logits.shape[0])

@@ -15,10 +15,10 @@ deterministic order, and the Talk2DINO resize (shortest edge to `size`, PIL bicu
 On a CPU the threads resize with PIL (`resize_crop`). With an accelerator the resize runs there
 (`device_resize=True`): on the host it costs twice the decoding, and decoding then bounds the extraction.
 Each decoded image is padded into a square canvas and comes with PIL's 8-bit coefficients for the crop's
-rows and columns (`resize_tables`), which `device_resize_crop` applies with PIL's integer arithmetic, so
-the result equals `resize_crop` bit for bit; images larger than the canvas are resized on the host. An
-image that cannot be read comes out as zeros with `ok = False`: the extraction counts and names it, and its
-pairs are dropped, rather than the run stopping.
+rows and columns (`towers.image.resize_tables`), which `towers.image.device_resize_crop` applies with PIL's
+integer arithmetic, so the result equals `resize_crop` bit for bit; images larger than the canvas are
+resized on the host. An image that cannot be read comes out as zeros with `ok = False`: the extraction
+counts and names it, and its pairs are dropped, rather than the run stopping.
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ import numpy as np
 from PIL import Image
 
 from sedino_jax.errors import SedinoError
+from sedino_jax.towers.image import band_taps, center_crop_offset, resize_tables, shortest_edge_size
 
 SOURCE_SYNTAX = "coco:ROOT[:split], jsonl:FILE or sim[:suite]"
 _SPLIT = re.compile(r"^(train|val|test|restval)\d{4}$")
@@ -87,18 +88,10 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         return np.asarray(image.convert("RGB"))
 
 
-def center_crop_offset(resized: int, size: int) -> int:
-    """Where a center crop of `size` starts in `resized`: torchvision's CenterCrop, int(round(margin / 2)),
-    which rounds half to even (an odd margin of 223 starts the crop at 112, not 111)."""
-    return round((resized - size) / 2)
-
-
 def resize_crop(image: np.ndarray, size: int) -> np.ndarray:
     """Talk2DINO's training transform on uint8 (torchvision `Resize(size, BICUBIC)` + `CenterCrop(size)` on a
     PIL image): shortest edge to `size` (PIL bicubic, the long side truncated), then a center crop at
-    torchvision's offsets (`center_crop_offset`)."""
-    from sedino_jax.towers.preprocessing import shortest_edge_size
-
+    torchvision's offsets (`towers.image.center_crop_offset`)."""
     height, width = image.shape[:2]
     new_h, new_w = shortest_edge_size(height, width, size)
     resized = np.asarray(Image.fromarray(image).resize((new_w, new_h), Image.BICUBIC))
@@ -107,7 +100,6 @@ def resize_crop(image: np.ndarray, size: int) -> np.ndarray:
 
 
 CANVAS = 640  # images up to this on a side (all of COCO) are resized on the device, larger ones on the host
-_PIL_BITS = 22  # PIL's fixed-point precision for 8-bit resampling
 
 
 def canvas_side(size: int) -> int:
@@ -115,58 +107,8 @@ def canvas_side(size: int) -> int:
 
 
 def resize_taps(size: int) -> int:
-    """Coefficients per output pixel that cover any image fitting the canvas (bicubic: 4 × the scale + 2)."""
-    return int(np.ceil(4 * max(canvas_side(size) / size, 1.0))) + 2
-
-
-@functools.lru_cache(maxsize=4096)
-def resize_tables(in_size: int, resized: int, size: int, taps: int) -> tuple[np.ndarray, np.ndarray] | None:
-    """PIL's 8-bit bicubic resize of one axis, in_size -> resized, then the center `size` of it, as a band:
-    start (size,) int32 and coefficients (size, taps) int32 in units of 2**-22, such that
-    output[o] = Σ_k coefficients[o, k] · input[start[o] + k]. An axis that keeps its size is PIL's skipped
-    pass (the identity). None when the band is wider than `taps`."""
-    from sedino_jax.towers.image import pil_fixed_point_matrix
-
-    if in_size == resized:
-        matrix = np.eye(in_size, dtype=np.int64) << _PIL_BITS
-    else:
-        matrix = pil_fixed_point_matrix(in_size, resized, "bicubic")
-    top = center_crop_offset(resized, size)
-    rows = matrix[top : top + size]  # (size, in_size)
-    nonzero = rows != 0
-    first = nonzero.argmax(axis=1)
-    last = in_size - 1 - nonzero[:, ::-1].argmax(axis=1)
-    if (last - first + 1).max() > taps:
-        return None
-    # the band may reach past the image into the canvas's zero padding, never past the canvas
-    start = np.minimum(first, max(canvas_side(size) - taps, 0))
-    columns = start[:, None] + np.arange(taps)  # (size, taps)
-    inside = columns < in_size
-    coefficients = np.where(inside, np.take_along_axis(rows, np.minimum(columns, in_size - 1), axis=1), 0)
-    start, coefficients = start.astype(np.int32), coefficients.astype(np.int32)
-    start.flags.writeable = coefficients.flags.writeable = False  # cached: shared by every image of the size
-    return start, coefficients
-
-
-def device_resize_crop(canvas, rows_start, rows_coef, cols_start, cols_coef):
-    """PIL's 8-bit two-pass resample (horizontal first, each pass rounded and clipped to 0..255) of a batch
-    of canvases, jittable. canvas (B, C, C, 3) uint8; *_start (B, S) int32; *_coef (B, S, K) int32 from
-    `resize_tables` -> (B, S, S, 3) uint8."""
-    import jax.numpy as jnp
-
-    half = 1 << (_PIL_BITS - 1)
-
-    def one_pass(x, start, coef, axis):  # x (B, R, C, 3) uint8; gathers along `axis` (1 rows, 2 columns)
-        total = None
-        for k in range(coef.shape[-1]):  # PIL's int32 sum over the band
-            index = (start + k)[:, :, None, None] if axis == 1 else (start + k)[:, None, :, None]
-            weight = coef[:, :, k, None, None] if axis == 1 else coef[:, None, :, k, None]
-            term = weight * jnp.take_along_axis(x, index, axis=axis).astype(jnp.int32)
-            total = term if total is None else total + term
-        return jnp.clip(jnp.right_shift(total + half, _PIL_BITS), 0, 255).astype(jnp.uint8)  # PIL's clip8
-
-    x = one_pass(canvas, cols_start, cols_coef, axis=2)  # (B, C, S, 3)
-    return one_pass(x, rows_start, rows_coef, axis=1)  # (B, S, S, 3)
+    """Coefficients per output pixel that cover any image fitting the canvas."""
+    return band_taps(canvas_side(size), size)
 
 
 # ------------------------------------------------------------------------------------------- sources
@@ -378,14 +320,12 @@ class _LoadAndPad:
         self.side, self.taps = canvas_side(size), resize_taps(size)
 
     def _item(self, image: np.ndarray, ok: bool) -> dict:
-        from sedino_jax.towers.preprocessing import shortest_edge_size
-
         height, width = image.shape[:2]
         if max(height, width) > self.side:  # (S, S) after the host resize: identity tables, within the band
             return self._item(resize_crop(image, self.size), ok)
         new_h, new_w = shortest_edge_size(height, width, self.size)
-        rows = resize_tables(height, new_h, self.size, self.taps)
-        cols = resize_tables(width, new_w, self.size, self.taps)
+        rows = resize_tables(height, new_h, self.size, self.taps, self.side)
+        cols = resize_tables(width, new_w, self.size, self.taps, self.side)
         if rows is None or cols is None:
             return self._item(resize_crop(image, self.size), ok)
         canvas = np.zeros((self.side, self.side, 3), np.uint8)
@@ -407,8 +347,8 @@ def image_batches(
     """Batches of `indices`, in order, decoded by `workers` threads ahead of the consumer (grain):
     {"image": (b, S, S, 3) uint8, "ok": (b,) bool}, resized on the host; with `device_resize`,
     {"image": (b, C, C, 3) uint8 canvases, "rows_start"/"cols_start": (b, S) int32,
-    "rows_coef"/"cols_coef": (b, S, K) int32, "ok"}, of which `device_resize_crop` of the first five gives
-    the same (b, S, S, 3) images."""
+    "rows_coef"/"cols_coef": (b, S, K) int32, "ok"}, of which `towers.image.device_resize_crop` of the
+    first five gives the same (b, S, S, 3) images."""
     import grain
 
     transform = (_LoadAndPad if device_resize else _LoadAndResize)(load, size)

@@ -10,19 +10,19 @@ and per unique caption its CLIP text feature (the projected, un-normalised `enco
 
 Both are extracted in jitted batches sharded over every device (`shard_map` on a "data" mesh axis; params
 replicated), while grain threads decode (and on a CPU resize) the next images; with an accelerator the
-Talk2DINO resize runs in the same jitted function (`train.data`). Results are written as numpy shards
-(`images-00000.npz`, ... of `shard_size` images, then `text.npz`) under CACHE/<key>/ with an `index.json`;
-the key hashes the checkpoint identities (paths, file sizes and times), the image size, the data source's
-identity, the preset and the storage dtype, so a second run with the same inputs reuses them, and an
-interrupted extraction resumes at the first missing shard (each shard is written to a temporary name and
-renamed, so a shard on disk is complete).
+Talk2DINO resize runs in the same jitted function (`train.data`, `towers.image.device_resize_crop`).
+Results are written as numpy shards (`images-00000.npz`, ... of `shard_size` images, then `text.npz`) under
+CACHE/<key>/ with an `index.json`; the key hashes the checkpoint identities (paths, file sizes and times),
+the image size, the data source's identity, the preset and the storage dtype, so a second run with the same
+inputs reuses them, and an interrupted extraction resumes at the first missing shard (each shard is written
+to a temporary name and renamed, so a shard on disk is complete).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
-import inspect
+import io
 import json
 import os
 from pathlib import Path
@@ -33,27 +33,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from sedino_jax.errors import SedinoError
+from sedino_jax.io import atomic_write_bytes, atomic_write_text
+from sedino_jax.towers.image import IMAGENET_MEAN, IMAGENET_STD, device_resize_crop, normalize
 from train.data import CaptionSet, canvas_side, image_batches, resize_taps
 
 CACHE_VERSION = 2  # 2: center-crop offsets round half to even, as torchvision's (caches of 1 are not reused)
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 def make_mesh() -> jax.sharding.Mesh:
     """A one-axis ("data") mesh over every visible device; one GPU is a mesh of one."""
     return jax.sharding.Mesh(np.asarray(jax.devices()), ("data",))
-
-
-def _normalize(images_uint8: jax.Array) -> jax.Array:
-    """uint8 (B, S, S, 3) -> ImageNet-normalised float32, on device."""
-    try:  # the shared on-device image path, where it exists
-        from sedino_jax.towers import image as image_ops
-
-        return image_ops.normalize(images_uint8, image_ops.IMAGENET_MEAN, image_ops.IMAGENET_STD)
-    except (ImportError, AttributeError):
-        x = images_uint8.astype(jnp.float32) / 255.0
-        return (x - jnp.asarray(IMAGENET_MEAN, jnp.float32)) / jnp.asarray(IMAGENET_STD, jnp.float32)
 
 
 # ----------------------------------------------------------------------------------------- checkpoints
@@ -86,31 +75,24 @@ def load_towers(dinov2: str, clip: str, preset: str, bf16: bool) -> tuple[Any, A
     import sedino_jax
 
     dtype = jnp.bfloat16 if bf16 or preset == "throughput" else jnp.float32
-    if "preset" in inspect.signature(sedino_jax.load_dinov2).parameters:
-        dino = sedino_jax.load_dinov2(dinov2, preset=preset, dtype=dtype)
-    elif preset == "throughput":  # loaders without presets take the options themselves
-        dino = sedino_jax.load_dinov2(dinov2, dtype=dtype, split_qkv=True, residual_dtype=jnp.bfloat16)
-    else:
-        dino = sedino_jax.load_dinov2(dinov2, dtype=dtype)
-    return dino, sedino_jax.load_clip(clip, dtype=dtype)
+    return sedino_jax.load_dinov2(dinov2, preset=preset, dtype=dtype), sedino_jax.load_clip(clip, dtype=dtype)
 
 
 # -------------------------------------------------------------------------------------- extraction fns
 def image_feature_fn(dinov2: Any, mesh: jax.sharding.Mesh, out_dtype: Any, resize: bool = False):
     """jitted (params, images uint8 (B, S, S, 3)) -> heads (B, H, D), cls (B, D), mean (B, D), sharded.
     resize=True: (params, canvases, rows_start, rows_coef, cols_start, cols_coef) as `image_batches` gives
-    them, resized and cropped on the device first (`train.data.device_resize_crop`)."""
+    them, resized and cropped on the device first (`towers.image.device_resize_crop`)."""
     from jax.sharding import PartitionSpec as P
 
     from sedino_jax.encoder.heads import cls_patch_logits
-    from train.data import device_resize_crop
 
     module, registers = dinov2.module, dinov2.config.num_register_tokens
 
     def per_shard(params, images, *tables):
         if resize:
             images = device_resize_crop(images, *tables)  # (b, S, S, 3) uint8
-        out = module.apply({"params": params}, _normalize(images))
+        out = module.apply({"params": params}, normalize(images, IMAGENET_MEAN, IMAGENET_STD))
         logits = cls_patch_logits(out.attn_logits, registers).astype(jnp.float32)  # (b, H, P)
         attention = jax.nn.softmax(logits, axis=-1)
         b, h, w, d = out.patch_tokens.shape
@@ -182,15 +164,13 @@ def cache_key(data: CaptionSet, *, dinov2: str, clip: str, image_size: int, pres
 
 
 def _save_atomic(path: Path, **arrays: np.ndarray) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    atomic_write_bytes(path, buffer.getvalue(), what="feature shard")
 
 
 def _write_json_atomic(path: Path, value: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(value, indent=2) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(value, indent=2) + "\n", what="feature index")
 
 
 def extract_features(

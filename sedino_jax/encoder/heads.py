@@ -54,18 +54,23 @@ class TagSelection:
     dense_similarity: jax.Array  # (P,) cos(v_p, τ)
 
 
+def head_cosines(embeddings: jax.Array, tags: jax.Array) -> jax.Array:
+    """s_i = cos(e_i, τ), the "embedding" similarity: embeddings (..., H, D), tags (..., D) -> (..., H).
+    The aligner's trainer picks its max-score head by the argmax of the same cosines."""
+    return jnp.einsum("...hd,...d->...h", l2_normalize(embeddings), l2_normalize(tags))
+
+
 def head_similarities(
     patches: jax.Array, logits: jax.Array, tag: jax.Array, mode: str = "embedding"
 ) -> jax.Array:
     """s_i for every head. patches (P, D), logits (H, P), tag (D,) -> (H,), all in float32."""
     patches = patches.astype(jnp.float32)
     attention = jax.nn.softmax(logits.astype(jnp.float32), axis=-1)  # (H, P)
-    tag = l2_normalize(tag.astype(jnp.float32))
+    tag = tag.astype(jnp.float32)
     if mode == "embedding":
-        embeddings = attention @ patches  # (H, D)
-        return l2_normalize(embeddings) @ tag
+        return head_cosines(attention @ patches, tag)  # e_i: (H, D)
     if mode == "patch":
-        patch_cosines = l2_normalize(patches) @ tag  # (P,)
+        patch_cosines = l2_normalize(patches) @ l2_normalize(tag)  # (P,)
         return attention @ patch_cosines
     raise ValueError(f"unknown head-similarity mode {mode!r}; expected one of {MODES}")
 

@@ -21,6 +21,12 @@ sum is an exact integer), giving the same uint8 pixels as `Image.resize(..., BIC
 `preprocess` chains shortest-edge resize, center crop (transformers' integer offsets, zero padding when the
 image is smaller than the crop) and normalisation; with `round_uint8=True` it equals the Hugging Face
 processors' PIL path (`towers.preprocessing.preprocess`), which stays the host reference.
+
+For batches of images of different sizes (one compiled program for all), `resize_tables` gives per image
+and axis PIL's 8-bit coefficients as a band (a start and `taps` coefficients per output pixel, crop
+included) and `device_resize_crop` applies them to images padded into a common canvas with PIL's integer
+arithmetic: the same uint8 pixels as PIL's bicubic resize followed by a center crop at torchvision's
+offsets (`center_crop_offset`).
 """
 
 from __future__ import annotations
@@ -218,6 +224,68 @@ def pil_fixed_point_matrix(in_size: int, out_size: int, method: str = "bicubic")
         matrix[i, lo:hi] = [int(w * unit - 0.5) if w < 0 else int(w * unit + 0.5) for w in weights]
     matrix.flags.writeable = False
     return matrix
+
+
+# ------------------------------------------------------------------- PIL's weights as gathered bands
+def center_crop_offset(resized: int, size: int) -> int:
+    """Where a center crop of `size` starts in `resized`: torchvision's CenterCrop, int(round(margin / 2)),
+    which rounds half to even (an odd margin of 223 starts the crop at 112, not 111)."""
+    return round((resized - size) / 2)
+
+
+def band_taps(canvas: int, size: int) -> int:
+    """Coefficients per output pixel that cover a bicubic resize of any image fitting a `canvas` square to
+    a shortest edge of `size` (4 × the scale + 2)."""
+    return int(np.ceil(4 * max(canvas / size, 1.0))) + 2
+
+
+@functools.lru_cache(maxsize=4096)
+def resize_tables(in_size: int, resized: int, size: int, taps: int, canvas: int
+                  ) -> tuple[np.ndarray, np.ndarray] | None:
+    """PIL's 8-bit bicubic resize of one axis, in_size -> resized, then the center `size` of it
+    (`center_crop_offset`), as a band: start (size,) int32 and coefficients (size, taps) int32 in units of
+    2**-22, such that output[o] = Σ_k coefficients[o, k] · input[start[o] + k] for an input zero-padded to
+    `canvas` pixels. An axis that keeps its size is PIL's skipped pass (the identity). None when the band is
+    wider than `taps`. Cached and read-only."""
+    if in_size == resized:
+        matrix = np.eye(in_size, dtype=np.int64) << _PIL_PRECISION_BITS
+    else:
+        matrix = pil_fixed_point_matrix(in_size, resized, "bicubic")
+    top = center_crop_offset(resized, size)
+    rows = matrix[top : top + size]  # (size, in_size)
+    nonzero = rows != 0
+    first = nonzero.argmax(axis=1)
+    last = in_size - 1 - nonzero[:, ::-1].argmax(axis=1)
+    if (last - first + 1).max() > taps:
+        return None
+    # the band may reach past the image into the canvas's zero padding, never past the canvas
+    start = np.minimum(first, max(canvas - taps, 0))
+    columns = start[:, None] + np.arange(taps)  # (size, taps)
+    inside = columns < in_size
+    coefficients = np.where(inside, np.take_along_axis(rows, np.minimum(columns, in_size - 1), axis=1), 0)
+    start, coefficients = start.astype(np.int32), coefficients.astype(np.int32)
+    start.flags.writeable = coefficients.flags.writeable = False  # cached: shared by every image of the size
+    return start, coefficients
+
+
+def device_resize_crop(canvas: jax.Array, rows_start: jax.Array, rows_coef: jax.Array, cols_start: jax.Array,
+                       cols_coef: jax.Array) -> jax.Array:
+    """PIL's 8-bit two-pass resample (horizontal first, each pass rounded and clipped to 0..255) of a batch
+    of canvases, jittable. canvas (B, C, C, 3) uint8; *_start (B, S) int32; *_coef (B, S, K) int32 from
+    `resize_tables` -> (B, S, S, 3) uint8."""
+    half = 1 << (_PIL_PRECISION_BITS - 1)
+
+    def one_pass(x, start, coef, axis):  # x (B, R, C, 3) uint8; gathers along `axis` (1 rows, 2 columns)
+        total = None
+        for k in range(coef.shape[-1]):  # PIL's int32 sum over the band
+            index = (start + k)[:, :, None, None] if axis == 1 else (start + k)[:, None, :, None]
+            weight = coef[:, :, k, None, None] if axis == 1 else coef[:, None, :, k, None]
+            term = weight * jnp.take_along_axis(x, index, axis=axis).astype(jnp.int32)
+            total = term if total is None else total + term
+        return jnp.clip(jnp.right_shift(total + half, _PIL_PRECISION_BITS), 0, 255).astype(jnp.uint8)  # clip8
+
+    x = one_pass(canvas, cols_start, cols_coef, axis=2)  # (B, C, S, 3)
+    return one_pass(x, rows_start, rows_coef, axis=1)  # (B, S, S, 3)
 
 
 # ------------------------------------------------------------------------------------------ applying

@@ -44,6 +44,17 @@ class Mutant:
 SEG = ("tests/test_segment.py", "tests/test_segment_reference.py")
 SUCCESS = ("tests/test_success_boundaries.py",)
 MUTANTS = [
+    # ------------------------------------------------------------------ the BDDL reader
+    Mutant("bddl-scene-prefix-kept", "sedino_jax/sim/bddl.py",
+           'match = re.match(r"^[A-Z][A-Z_]*SCENE\\d+_", stem)',
+           'match = re.match(r"^[A-Z][A-Z_]*SCENE\\d_", stem)',
+           "the instruction keeps a SCENE10_ prefix (one digit only)", ("tests/test_bddl.py",)),
+    Mutant("bddl-arity-unchecked", "sedino_jax/sim/bddl.py",
+           "    if len(args) != PREDICATES[name]:", "    if len(args) > PREDICATES[name]:",
+           "a predicate with too few arguments passes", ("tests/test_bddl.py",)),
+    Mutant("bddl-line-of-list-end", "sedino_jax/sim/bddl.py",
+           "node = _List(tuple(items), start)", "node = _List(tuple(items), line_no)",
+           "a list's line is where it closes, not where it opens", ("tests/test_bddl.py",)),
     # ------------------------------------------------------------------ ownership and verified checkpoints
     Mutant("stale-sibling-without-marker-removed", "sedino_jax/checkpoint.py",
            "if pid_text.isdigit() and not _pid_alive(int(pid_text)) and _removable(sibling):",

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from sedino_jax.errors import SedinoError
+from sedino_jax.towers.prompts import load_class_names
 
 IGNORE_INDEX = 255
 CLASSNAMES_DIR = Path(__file__).parent / "classnames"
@@ -55,26 +56,10 @@ class Sample:
     label: np.ndarray  # (H, W) uint8 after label handling; 255 = ignore
 
 
-def parse_class_names(text_or_list) -> list[list[str]]:
-    """The one class-name syntax (';' between synonyms, ',' or newline between classes)."""
-    from sedino_jax.towers import prompts
-
-    parser = getattr(prompts, "parse_class_names", None)
-    if parser is not None:
-        return parser(text_or_list)
-    # until the shared parser lands: the same syntax, without its extra checks
-    text = text_or_list if isinstance(text_or_list, str) else "\n".join(text_or_list)
-    classes = [[s.strip() for s in entry.split(";")] for line in text.splitlines()
-               for entry in line.split(",") if entry.strip()]
-    if not classes or any(not s for names in classes for s in names):
-        raise SedinoError(f"bad class names {text_or_list!r:.80}: expected 'a;synonym,b,c'")
-    return classes
-
-
-def load_class_names(name: str) -> list[list[str]]:
-    """Synonyms per class of a benchmark, index = label value."""
-    path = CLASSNAMES_DIR / f"{name}.txt"
-    return parse_class_names(path.read_text(encoding="utf-8"))
+def dataset_class_names(name: str) -> list[list[str]]:
+    """Synonyms per class of a benchmark, index = label value (`eval/classnames/<name>.txt`, read by
+    `towers.prompts.load_class_names`)."""
+    return load_class_names(CLASSNAMES_DIR / f"{name}.txt")
 
 
 def reduce_zero_label(label: np.ndarray) -> np.ndarray:
@@ -224,7 +209,7 @@ def voc(root: str | None, background: bool) -> FileDataset:
     path = _check_root(name, "voc", root)
     ids, images, labels = _listed(name, "voc", path, "ImageSets/Segmentation/val.txt", "JPEGImages",
                                   "SegmentationClass")
-    return FileDataset(name, ids, images, labels, load_class_names(name), reduce_zero=not background,
+    return FileDataset(name, ids, images, labels, dataset_class_names(name), reduce_zero=not background,
                        has_background=background)
 
 
@@ -233,7 +218,7 @@ def context(root: str | None, background: bool) -> FileDataset:
     path = _check_root(name, "context", root)
     ids, images, labels = _listed(name, "context", path, "ImageSets/SegmentationContext/val.txt",
                                   "JPEGImages", "SegmentationClassContext")
-    return FileDataset(name, ids, images, labels, load_class_names(name), reduce_zero=not background,
+    return FileDataset(name, ids, images, labels, dataset_class_names(name), reduce_zero=not background,
                        has_background=background)
 
 
@@ -243,7 +228,7 @@ def stuff(root: str | None) -> FileDataset:
     ids, images, labels = _globbed(
         "stuff", "stuff", path, "images/val2017/*.jpg", ".jpg",
         lambda p: str(ann / (os.path.basename(p)[:-4] + "_labelTrainIds.png")))
-    return FileDataset("stuff", ids, images, labels, load_class_names("stuff"), reduce_zero=False,
+    return FileDataset("stuff", ids, images, labels, dataset_class_names("stuff"), reduce_zero=False,
                        has_background=False)
 
 
@@ -258,7 +243,7 @@ def cityscapes(root: str | None) -> FileDataset:
 
     ids, images, labels = _globbed("cityscapes", "cityscapes", path, f"leftImg8bit/val/*/*{suffix}", suffix,
                                    to_label)
-    return FileDataset("cityscapes", ids, images, labels, load_class_names("cityscapes"),
+    return FileDataset("cityscapes", ids, images, labels, dataset_class_names("cityscapes"),
                        reduce_zero=False, has_background=False)
 
 
@@ -267,7 +252,7 @@ def ade20k(root: str | None) -> FileDataset:
     ann = path / "annotations" / "validation"
     ids, images, labels = _globbed("ade20k", "ade20k", path, "images/validation/*.jpg", ".jpg",
                                    lambda p: str(ann / (os.path.basename(p)[:-4] + ".png")))
-    return FileDataset("ade20k", ids, images, labels, load_class_names("ade20k"), reduce_zero=True,
+    return FileDataset("ade20k", ids, images, labels, dataset_class_names("ade20k"), reduce_zero=True,
                        has_background=False)
 
 
@@ -282,7 +267,7 @@ def sim_object_lut() -> np.ndarray:
     """(len(OBJECT_NAMES),) uint8: renderer object id -> sim class label."""
     from sedino_jax.sim import scene
 
-    names = [n[0] for n in load_class_names("sim")]
+    names = [n[0] for n in dataset_class_names("sim")]
     unknown = [o for o in scene.OBJECT_NAMES if o not in SIM_CLASS_OF_OBJECT]
     if unknown:
         raise SedinoError(f"sim: scene objects {unknown} have no class in eval/datasets.SIM_CLASS_OF_OBJECT")
@@ -304,7 +289,7 @@ class SimDataset(SegDataset):
             raise SedinoError(f"sim: count must be at least 1, got {count}")
         self.size_px, self.count, self.seed = int(size), int(count), int(seed)
         self.suite, self.camera, self.chunk = suite, camera, chunk
-        self.class_names = load_class_names("sim")
+        self.class_names = dataset_class_names("sim")
         self.lut = sim_object_lut()
         self.ids = [f"{suite}_{seed + i:08d}" for i in range(count)]
         self._rendered: dict[int, tuple[np.ndarray, np.ndarray]] = {}

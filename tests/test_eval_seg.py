@@ -190,9 +190,9 @@ def test_missing_files_show_the_expected_layout(name, expect, tmp_path):
 def test_class_files_parse_with_the_shared_syntax():
     for name, count in [("voc20", 20), ("voc21", 21), ("context59", 59), ("context60", 60), ("stuff", 171),
                         ("cityscapes", 19), ("ade20k", 150), ("sim", 9)]:
-        names = ds.load_class_names(name)
+        names = ds.dataset_class_names(name)
         assert len(names) == count and all(names)
-    assert ds.load_class_names("voc20")[0] == ["aeroplane", "airplane", "aircraft"]
+    assert ds.dataset_class_names("voc20")[0] == ["aeroplane", "airplane", "aircraft"]
 
 
 def test_window_grid_matches_segmenter():

@@ -16,11 +16,10 @@ from sedino_jax.errors import SedinoError
 # Modules that register subcommands, in the order `sedino --help` lists them.
 SUBCOMMAND_MODULES = [
     "weights_conversion.cli",  # convert
-    "sedino_jax.sim.cli",  # env
+    "sedino_jax.cli.env",  # env, collect
     "sedino_jax.cli.encode",  # tags, encode, segment
     "sedino_jax.cli.demo",  # demo
     "sedino_jax.cli.eval",  # eval seg, eval policy
-    "sedino_jax.policies.cli",  # collect
     "sedino_jax.cli.train",  # train aligner, train policy
 ]
 

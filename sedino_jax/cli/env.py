@@ -1,4 +1,5 @@
-"""`sedino env rollout` (a policy, N parallel worlds), `sedino env tasks`, `sedino env picture`."""
+"""`sedino env rollout` (a policy, N parallel worlds), `sedino env tasks`, `sedino env picture`, and
+`sedino collect` (expert demonstrations in the episode format of policies/data.py)."""
 
 from __future__ import annotations
 
@@ -6,8 +7,15 @@ import argparse
 import json
 import os
 
+from sedino_jax.policies.collect import SUITE_CHOICES
 
-def register(subparsers) -> None:
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    _register_env(subparsers)
+    _register_collect(subparsers)
+
+
+def _register_env(subparsers: argparse._SubParsersAction) -> None:
     env_parser = subparsers.add_parser("env", help="the MJX tabletop manipulation environment")
     env_sub = env_parser.add_subparsers(dest="env_command", metavar="ENV_COMMAND", required=True)
 
@@ -66,50 +74,14 @@ def _tasks(args: argparse.Namespace) -> int:
 
 
 def _picture(args: argparse.Namespace) -> int:
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
     from PIL import Image
 
-    from sedino_jax.sim import render, scene, xla
-    from sedino_jax.sim.env import EnvConfig, TabletopEnv
+    from sedino_jax.sim.picture import world_grid
 
-    env = TabletopEnv(EnvConfig(suite=args.suite))
-    n, size = args.worlds, (args.size, args.size)
-    task_ids = (jnp.arange(n) * max(1, env.num_tasks // n)) % env.num_tasks
-    states = xla.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(args.seed), n), task_ids)
-    agent, wrist = env.mj_model.camera("agentview").id, env.mj_model.camera("wrist").id
-    draw = xla.jit(
-        jax.vmap(lambda d, c: (render.render(env, d, agent, size, c), render.render(env, d, wrist, size, c)))
-    )
-    views, wrists = jax.device_get(draw(states.data, states.info["geom_rgb"]))
-    palette = (np.random.default_rng(0).uniform(0.2, 1.0, (len(scene.OBJECT_NAMES), 3)) * 255).astype(
-        np.uint8
-    )
-    palette[0] = 0
-    rows = []
-    for i in range(n):
-        depth = views["depth"][i]  # near = bright, over the table's range of depths
-        depth = np.where(depth > 0, 1.0 - np.clip((depth - 0.5) / 0.8, 0.0, 1.0), 0.0)
-        rows.append(
-            np.concatenate(
-                [
-                    views["rgb"][i],
-                    wrists["rgb"][i],
-                    palette[views["segmentation"][i]],
-                    np.repeat((depth[..., None] * 255).astype(np.uint8), 3, -1),
-                ],
-                axis=1,
-            )
-        )
-    cols = 2
-    rows += [np.zeros_like(rows[0])] * (-len(rows) % cols)
-    grid = np.concatenate(
-        [np.concatenate(rows[r : r + cols], axis=1) for r in range(0, len(rows), cols)], axis=0
-    )
+    grid, lines = world_grid(args.suite, args.worlds, args.size, args.seed)
     Image.fromarray(grid).save(args.out)
-    for i, t in enumerate(np.asarray(task_ids)):
-        print(f"world {i}: task {t}: {env.instructions[t]}")
+    for line in lines:
+        print(line)
     print(f"wrote {args.out} (per world: agentview RGB, wrist RGB, segmentation, depth)")
     return 0
 
@@ -170,4 +142,62 @@ def _rollout(args: argparse.Namespace) -> int:
     if args.demos and result.demos is not None:
         rollout.save_demos(result.demos, args.demos)
         print(f"wrote {args.demos}")
+    return 0
+
+
+def _register_collect(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("collect", help="collect expert demonstrations (images, proprio, actions)")
+    p.add_argument("--suite", choices=SUITE_CHOICES, required=True)
+    p.add_argument("--episodes-per-task", type=int, default=10, metavar="K")
+    p.add_argument("--cameras", default="agentview,wrist", help="comma-separated (default agentview,wrist)")
+    p.add_argument("--image-size", type=int, default=224, help="square image side, <= 224 (default 224)")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--num-envs", type=int, default=32, help="worlds in parallel (default 32)")
+    p.add_argument("--seed", type=int, default=0, help="episode e uses PRNGKey(seed + e) (default 0)")
+    p.add_argument("--tasks", default=None, help="comma-separated task ids per suite (default: all ten)")
+    p.add_argument("--max-steps", type=int, default=None, help="cap on every task's step budget")
+    p.add_argument("--shard-steps", type=int, default=1000, help="steps per episodes-NNNNN.npz shard")
+    p.add_argument("--overwrite", action="store_true", help="replace demonstrations already in DIR")
+    p.set_defaults(func=_collect)
+
+
+def _ints(text: str | None, what: str) -> list[int] | None:
+    from sedino_jax.errors import SedinoError
+
+    if text is None:
+        return None
+    try:
+        return [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise SedinoError(f"{what} must be comma-separated integers, got {text!r}") from None
+
+
+def _collect(args: argparse.Namespace) -> int:
+    from sedino_jax.policies.collect import collect
+
+    cameras = [c.strip() for c in args.cameras.split(",") if c.strip()]
+    summary = collect(
+        args.out,
+        suite=args.suite,
+        episodes_per_task=args.episodes_per_task,
+        cameras=cameras,
+        image_size=args.image_size,
+        num_envs=args.num_envs,
+        seed=args.seed,
+        max_steps=args.max_steps,
+        tasks_subset=_ints(args.tasks, "--tasks"),
+        shard_steps=args.shard_steps,
+        overwrite=args.overwrite,
+    )
+    for suite, per_task in summary["per_suite"].items():
+        for t, row in per_task.items():
+            print(
+                f"{suite:8s} task {t:>2}: kept {row['kept']:4d} / {row['collected']:4d}  {row['instruction']}"
+            )
+    print(
+        f"kept {summary['kept']} of {summary['collected']} episodes ({summary['failed']} failed) "
+        f"in {args.out}; "
+        f"{summary['steps_per_second']:.0f} env steps/s on {summary['device']}"
+    )
+    print(json.dumps({k: summary[k] for k in ("collected", "kept", "failed")}))
     return 0

@@ -70,7 +70,7 @@ def checkpoint_identity(path: str | os.PathLike) -> str:
     return hashlib.sha256(json.dumps([str(path), entries]).encode()).hexdigest()
 
 
-def load_towers(dinov2: str, clip: str, preset: str, bf16: bool) -> tuple[Any, Any]:
+def _extraction_towers(dinov2: str, clip: str, preset: str, bf16: bool) -> tuple[Any, Any]:
     """(DINOv2 model, CLIP model) for extraction; preset "throughput": bf16, split q/k/v, bf16 residual."""
     import sedino_jax
 
@@ -219,7 +219,7 @@ def extract_features(
     devices = mesh.devices.size
     out_dtype = jnp.dtype(cache_dtype)
     if not reused:
-        dino_model, clip_model = towers or load_towers(dinov2, clip, preset, bf16)
+        dino_model, clip_model = towers or _extraction_towers(dinov2, clip, preset, bf16)
     if missing:
         patch = dino_model.config.patch_size
         if image_size % patch:

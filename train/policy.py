@@ -80,7 +80,7 @@ def _fingerprint(config: PolicyTrainConfig, towers, num_steps: int) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def extract_features(
+def frame_features(
     towers, frames: np.ndarray, rows: np.ndarray, batch: int = 64, progress: bool = True
 ) -> np.ndarray:
     """frames (S, H, W, 3) uint8, packed instruction rows (S, F) -> pooled tokens (S, N, D) float16, in
@@ -176,7 +176,7 @@ def train_policy(
             tokens = np.load(cache)
         else:
             frames = ds.arrays(f"image_{config.camera}")[f"image_{config.camera}"]
-            tokens = extract_features(towers, frames, instr_rows[step_instr], config.feature_batch, progress)
+            tokens = frame_features(towers, frames, instr_rows[step_instr], config.feature_batch, progress)
             np.save(cache, tokens)
             meta.write_text(json.dumps({"fingerprint": fp, "shape": list(tokens.shape)}) + "\n")
     proprio = base["proprio"].astype(np.float32)

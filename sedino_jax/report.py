@@ -149,8 +149,20 @@ def _per_task_rows(policy: dict) -> list[list[str]]:
 
 def render(summary: dict, figures: dict[str, bytes]) -> str:
     """The report's HTML."""
-    random_weights = summary["weights"] == "random"
-    seg, policy = summary["segmentation"], summary["policy"]
+    parts = [
+        *_header(summary),
+        *_summary_section(summary),
+        *_worlds_section(summary, figures),
+        *_segmentation_section(summary, figures),
+        *_heatmaps_section(summary, figures),
+        *_policies_section(summary, figures),
+        *_appendix(summary),
+    ]
+    return "\n".join(p for p in parts if p)
+
+
+def _header(summary: dict) -> list[str]:
+    """The page head, the run's line and the weights banner (random weights in red)."""
     parts = [
         f'<!doctype html><html lang="en"><head><meta charset="utf-8"><title>sedino demo report</title>'
         f"<style>{CSS}</style></head><body>",
@@ -159,14 +171,18 @@ def render(summary: dict, figures: dict[str, bytes]) -> str:
         f"{'--quick' if summary['quick'] else 'full'} settings, {summary['seconds']} s in all "
         f"on {_esc(', '.join(summary['environment']['devices']))}</p>",
     ]
-    if random_weights:
+    if summary["weights"] == "random":
         parts.append(f'<div class="banner random">{_esc(summary["weights_note"])}.</div>')
     else:
         parts.append(
             f'<div class="banner converted">Converted weights: {_esc(summary["weights_note"])}.</div>'
         )
+    return parts
 
-    # headline numbers
+
+def _summary_section(summary: dict) -> list[str]:
+    """The headline numbers: sedino mIoU per φ and vocabulary, and each policy's success."""
+    seg, policy = summary["segmentation"], summary["policy"]
     head_rows = []
     for phi in ("random_aligner", "trained_aligner"):
         for vocab, title in (("class_names", "class names"), ("captions", "training captions")):
@@ -179,11 +195,13 @@ def render(summary: dict, figures: dict[str, bytes]) -> str:
         head_rows.append(
             [f"policy success, {name}", f"{b['success_rate']:.3f} [{b['ci95'][0]:.3f}, {b['ci95'][1]:.3f}]"]
         )
-    parts += ["<h2>Summary</h2>", table(["what", "value"], head_rows, [False, True])]
+    return ["<h2>Summary</h2>", table(["what", "value"], head_rows, [False, True])]
 
-    # 1. worlds
+
+def _worlds_section(summary: dict, figures: dict[str, bytes]) -> list[str]:
+    """1. The held-out renders, every task's instruction and tags."""
     worlds = summary["worlds"]
-    parts += [
+    return [
         "<h2>1. Worlds, instructions and tags</h2>",
         f"<p>{worlds['renders']} held-out worlds of the <b>{_esc(summary['suite'])}</b> suite rendered at "
         f"{worlds['size']}×{worlds['size']} (seeds from {worlds['first_seed']}); render i runs task i mod "
@@ -196,13 +214,16 @@ def render(summary: dict, figures: dict[str, bytes]) -> str:
         commands(summary["commands"]["worlds"]),
     ]
 
-    # 2. aligner and segmentation
-    tr = summary["aligner_training"]
-    cfg = tr["config"]
+
+VOCABULARY_TITLES = {"class_names": "class names (standard)", "captions": "training captions"}
+
+
+def _segmentation_tables(seg: dict) -> list[str]:
+    """The vocabularies, every (vocabulary, method, φ) row of metrics, and the per-class IoU."""
+    titles = VOCABULARY_TITLES
     methods = list(seg["random_aligner"]["methods"])
     phis = [k for k in seg if k.endswith("_aligner")]
     vocabs = list(seg["random_aligner"]["vocabularies"])
-    titles = {"class_names": "class names (standard)", "captions": "training captions"}
     seg_rows = []
     for vocab in vocabs:
         for m in methods:
@@ -234,7 +255,28 @@ def render(summary: dict, figures: dict[str, bytes]) -> str:
         ]
         for v in vocabs
     ]
-    parts += [
+    return [
+        table(["vocabulary", "classes (label order; synonyms by ;)", "templates"], vocab_rows),
+        table(
+            ["vocabulary", "method", "aligner", "mIoU (%)", "aAcc (%)", "mAcc (%)", "images"],
+            seg_rows,
+            [False, False, False, True, True, True, True],
+        ),
+        '<p class="muted">Per-class IoU (%), sedino method:</p>',
+        table(
+            ["class"] + [f"{p.replace('_aligner', ' φ')}, {titles.get(v, v)}" for v, p in columns],
+            class_rows,
+            [False] + [True] * len(columns),
+        ),
+    ]
+
+
+def _segmentation_section(summary: dict, figures: dict[str, bytes]) -> list[str]:
+    """2. φ's training and the segmentation of the held-out renders with each φ."""
+    seg = summary["segmentation"]
+    tr = summary["aligner_training"]
+    cfg = tr["config"]
+    return [
         "<h2>2. Aligner φ: training and segmentation</h2>",
         f"<p>φ ({_esc(cfg['act'])} MLP) trained for {tr['steps']} steps of symmetric InfoNCE (batch "
         f"{cfg['batch_size']}, lr {cfg['lr']}) on <code>{_esc(cfg['data'])}</code> captions: object crops "
@@ -253,26 +295,17 @@ def render(summary: dict, figures: dict[str, bytes]) -> str:
         "benchmark's class names with Talk2DINO's templates (the standard protocol, the headline number), "
         "and per class the captions φ was trained on. The first needs a text tower that carries what φ "
         "learned to new words; with random towers only the second can show it.</p>",
-        table(["vocabulary", "classes (label order; synonyms by ;)", "templates"], vocab_rows),
-        table(
-            ["vocabulary", "method", "aligner", "mIoU (%)", "aAcc (%)", "mAcc (%)", "images"],
-            seg_rows,
-            [False, False, False, True, True, True, True],
-        ),
-        '<p class="muted">Per-class IoU (%), sedino method:</p>',
-        table(
-            ["class"] + [f"{p.replace('_aligner', ' φ')}, {titles.get(v, v)}" for v, p in columns],
-            class_rows,
-            [False] + [True] * len(columns),
-        ),
+        *_segmentation_tables(seg),
         image(figures.get("miou"), "mIoU per vocabulary, method and aligner."),
         image(figures.get("segmentation"), "Held-out renders: ground truth and the sedino method's labels."),
         commands(summary["commands"]["aligner"]),
     ]
 
-    # 3. heat maps
+
+def _heatmaps_section(summary: dict, figures: dict[str, bytes]) -> list[str]:
+    """3. The encoder on one frame: per tag the selected head and the dense similarity."""
     hm = summary["heatmaps"]
-    parts += [
+    return [
         "<h2>3. SeDINO encoder: per-tag head selection</h2>",
         f"<p>Render {_esc(hm['render'])}, instruction “{_esc(hm['instruction'])}”, the trained φ. For each "
         "tag t: the dense similarity cos(v_p, φ(t)) over the patches, and the attention weights of the head "
@@ -295,9 +328,12 @@ def render(summary: dict, figures: dict[str, bytes]) -> str:
         commands(summary["commands"]["encoder"]),
     ]
 
-    # 4. policies
+
+def _policies_section(summary: dict, figures: dict[str, bytes]) -> list[str]:
+    """4. Demonstrations, behaviour cloning and the three policies on the same held-out episodes."""
+    policy = summary["policy"]
     demos, training = policy["demonstrations"], policy["training"]
-    parts += [
+    return [
         "<h2>4. Demonstrations, behaviour cloning and closed-loop evaluation</h2>",
         f"<p>The scripted expert ran {demos['collected']} episodes ({demos['per_task']} per task) and kept "
         f"{demos['kept']} successful ones ({demos['steps']} steps, agentview {policy['image_size']} px). A "
@@ -324,9 +360,11 @@ def render(summary: dict, figures: dict[str, bytes]) -> str:
         commands(summary["commands"]["policies"]),
     ]
 
-    # timings and environment
+
+def _appendix(summary: dict) -> list[str]:
+    """Timings, the environment and the weights, then the page's end."""
     env = summary["environment"]
-    parts += [
+    return [
         "<h2>Timings</h2>",
         table(
             ["part", "seconds"],
@@ -358,7 +396,6 @@ def render(summary: dict, figures: dict[str, bytes]) -> str:
         '<p class="muted">Every number on this page is in summary.json beside it.</p>',
         "</body></html>",
     ]
-    return "\n".join(p for p in parts if p)
 
 
 def write_report(path: str | Path, summary: dict, figures: dict[str, bytes]) -> Path:

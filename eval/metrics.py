@@ -97,22 +97,22 @@ def compute_metrics(areas: Areas, class_names: Sequence[str], images: int = 0) -
 
 
 # --------------------------------------------------------------------------------------------- tables
-def _fmt(x: float) -> str:
-    return "nan" if x is None or np.isnan(x) else f"{100 * x:.2f}"
-
-
 def markdown_table(results: Sequence[tuple[str, SegMetrics]], dataset: str, per_class: bool = True) -> str:
-    """One summary row per method (mIoU, aAcc, mAcc), then a per-class IoU table with a column per method."""
-    lines = [f"### {dataset}", "", "| method | images | mIoU | aAcc | mAcc |", "|---|---:|---:|---:|---:|"]
-    for method, m in results:
-        lines.append(f"| {method} | {m.images} | {_fmt(m.miou)} | {_fmt(m.aacc)} | {_fmt(m.macc)} |")
+    """One summary row per method (mIoU, aAcc, mAcc), then a per-class IoU table with a column per method;
+    percentages with two decimals, "nan" for a class absent from both maps."""
+    from eval.tables import fmt, markdown
+
+    percent = lambda x: fmt(x, ".2f", scale=100, missing="nan")  # noqa: E731
+    parts = [f"### {dataset}", "", markdown(
+        ["method", "images", "mIoU", "aAcc", "mAcc"],
+        [[method, m.images, percent(m.miou), percent(m.aacc), percent(m.macc)] for method, m in results],
+        [False, True, True, True, True])]
     if per_class and results:
         names = results[0][1].class_names
-        lines += ["", "| class | " + " | ".join(f"{method} IoU" for method, _ in results) + " |",
-                  "|---|" + "---:|" * len(results)]
-        for c, name in enumerate(names):
-            lines.append(f"| {name} | " + " | ".join(_fmt(m.iou[c]) for _, m in results) + " |")
-    return "\n".join(lines) + "\n"
+        rows = [[name, *(percent(m.iou[c]) for _, m in results)] for c, name in enumerate(names)]
+        parts += ["", markdown(["class", *(f"{method} IoU" for method, _ in results)], rows,
+                               [False, *[True] * len(results)])]
+    return "\n".join(parts) + "\n"
 
 
 def write_json(path: str | os.PathLike, payload: dict | list) -> None:

@@ -347,38 +347,27 @@ def recompute(episodes_file: str | Path) -> dict:
     return metrics.summarise(rows)
 
 
-def _fmt(x: Any, spec: str = ".3f") -> str:
-    return "n/a" if x is None else format(x, spec)
+def policy_table(results: dict[str, dict]) -> str:
+    """Markdown: one row per policy and suite, then one per policy, suite and task."""
+    from eval.tables import fmt, markdown
 
-
-def markdown_table(results: dict[str, dict]) -> str:
-    """One row per policy and suite, then one per policy, suite and task."""
-    lines = [
-        "| policy | suite | success | 95% CI | episodes | mean length | jerk (m²/s⁶) | path length (m) |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
+    suite_rows, task_rows = [], []
     for name, res in results.items():
         for suite, b in res["suites"].items():
             lo, hi = b["ci95"]
-            lines.append(
-                f"| {name} | {suite} | {b['success_rate']:.3f} | [{lo:.3f}, {hi:.3f}] | {b['episodes']} | "
-                f"{b['mean_length']:.1f} | {_fmt(b['jerk'], '.1f')} | {_fmt(b['path_length'])} |"
-            )
-    lines += [
-        "",
-        "| policy | suite | task | instruction | success | 95% CI | mean length | jerk | path length |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for name, res in results.items():
-        for suite, b in res["suites"].items():
+            suite_rows.append([name, suite, fmt(b["success_rate"]), f"[{lo:.3f}, {hi:.3f}]", b["episodes"],
+                               fmt(b["mean_length"], ".1f"), fmt(b["jerk"], ".1f"), fmt(b["path_length"])])
             for t, row in b["per_task"].items():
                 lo, hi = row["ci95"]
-                lines.append(
-                    f"| {name} | {suite} | {t} | {row['instruction']} | {row['success_rate']:.3f} | "
-                    f"[{lo:.3f}, {hi:.3f}] | {row['mean_length']:.1f} | {_fmt(row['jerk'], '.1f')} | "
-                    f"{_fmt(row['path_length'])} |"
-                )
-    return "\n".join(lines) + "\n"
+                task_rows.append([name, suite, t, row["instruction"], fmt(row["success_rate"]),
+                                  f"[{lo:.3f}, {hi:.3f}]", fmt(row["mean_length"], ".1f"),
+                                  fmt(row["jerk"], ".1f"), fmt(row["path_length"])])
+    return "\n\n".join([
+        markdown(["policy", "suite", "success", "95% CI", "episodes", "mean length", "jerk (m²/s⁶)",
+                  "path length (m)"], suite_rows),
+        markdown(["policy", "suite", "task", "instruction", "success", "95% CI", "mean length", "jerk",
+                  "path length"], task_rows),
+    ]) + "\n"
 
 
 def plot_success(results: dict[str, dict], path: str | Path) -> None:
@@ -490,7 +479,7 @@ def write_outputs(
     if plots:
         plots = Path(plots)
         plots.mkdir(parents=True, exist_ok=True)
-        (plots / "results.md").write_text(markdown_table(results))
+        (plots / "results.md").write_text(policy_table(results))
         plot_success(results, plots / "success.png")
         plot_paths(results, plots / "trajectories.png")
     return results

@@ -177,7 +177,8 @@ def _register_policy(evaluators: argparse._SubParsersAction) -> None:
 
 
 def _eval_policy(args: argparse.Namespace) -> int:
-    from eval.policy import _fmt, evaluate_policy, save_video, write_outputs
+    from eval.policy import evaluate_policy, save_video, write_outputs
+    from eval.tables import fmt as _fmt
     from sedino_jax.errors import SedinoError
 
     for path in (args.json, args.video):

@@ -156,6 +156,17 @@ def is_checkpoint(path: str | os.PathLike) -> bool:
     return (path / CONFIG_FILE).is_file() and (path / PARAMS_DIR).is_dir()
 
 
+def require_family(path: str | os.PathLike, expected: str, where: str, fix: str = "") -> bool:
+    """Whether `path` is a checkpoint directory (`is_checkpoint`); a SedinoError if it is one of another
+    family than `expected`: "{where} holds a 'clip' checkpoint, expected a 'dinov2' one{fix}"."""
+    if not is_checkpoint(path):
+        return False
+    found = load_config(path).get("family")
+    if found != expected:
+        raise SedinoError(f"{where} holds a {found!r} checkpoint, expected a {expected!r} one{fix}")
+    return True
+
+
 def checkpoint_family(path: str | os.PathLike) -> str | None:
     """The "family" of a checkpoint directory of this project, or None if `path` is not one (the test
     `--overwrite` applies before deleting anything: config.json naming a family, params/, nothing else

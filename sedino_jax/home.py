@@ -38,16 +38,11 @@ def checkpoint_path(family: str) -> Path:
 def default_checkpoint(family: str) -> str | None:
     """The installed checkpoint of `family` under `$SEDINO_HOME` (as a string), or None when there is none.
     A folder there that holds another family's checkpoint is an error (it would load the wrong model)."""
-    from sedino_jax.checkpoint import is_checkpoint, load_config
+    from sedino_jax.checkpoint import require_family
 
     path = checkpoint_path(family)
-    if not is_checkpoint(path):
-        return None
-    found = load_config(path).get("family")
-    if found != family:
-        raise SedinoError(f"{path} holds a {found!r} checkpoint, expected a {family!r} one; move it away or "
-                          f"install the right one with sedino convert {family} SRC --install")
-    return str(path)
+    fix = f"; move it away or install the right one with sedino convert {family} SRC --install"
+    return str(path) if require_family(path, family, str(path), fix) else None
 
 
 def resolve(value: str | None, family: str) -> str | None:

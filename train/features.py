@@ -25,6 +25,7 @@ import hashlib
 import io
 import json
 import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -48,15 +49,11 @@ def make_mesh() -> jax.sharding.Mesh:
 # ----------------------------------------------------------------------------------------- checkpoints
 def checkpoint_family(path: str | os.PathLike, expected: str, flag: str) -> None:
     """SedinoError unless `path` is a converted checkpoint of family `expected` (or a file/dir to convert)."""
-    from sedino_jax.checkpoint import is_checkpoint, load_config
+    from sedino_jax.checkpoint import require_family
 
     path = Path(path)
-    if is_checkpoint(path):
-        family = load_config(path).get("family")
-        if family != expected:
-            raise SedinoError(f"{flag} {path} holds a {family!r} checkpoint, expected a {expected!r} one "
-                              f"(sedino convert {expected})")
-    elif not path.exists():
+    converted = require_family(path, expected, f"{flag} {path}", f" (sedino convert {expected})")
+    if not converted and not path.exists():
         raise SedinoError(f"{flag} {path}: no such checkpoint; expected a {expected} checkpoint directory "
                           f"(sedino convert {expected})")
 
@@ -189,19 +186,45 @@ def extract_features(
     "images_end", "text_start", "text_end", "first_batch_images", and "batches": (stamp, images
     received) as each batch leaves the decode threads, then (images_end, all images) once every result is
     on the host."""
-    import time
-
     timings = {} if timings is None else timings
-    from tqdm import tqdm
-
     key, fields = cache_key(data, dinov2=dinov2, clip=clip, image_size=image_size, preset=preset, bf16=bf16,
                             cache_dtype=cache_dtype)
     directory = Path(cache_dir or default_cache_dir()) / key
+    index_path = directory / "index.json"
+    index = _open_cache(directory, index_path, fields, data, shard_size)
+    missing = [s for s in range(index["num_shards"]) if not _shard_path(directory, s).is_file()]
+    text_path = directory / "text.npz"
+    reused = not missing and text_path.is_file()
+    mesh = mesh or make_mesh()
+    out_dtype = jnp.dtype(cache_dtype)
+    if not reused:
+        dino_model, clip_model = towers or _extraction_towers(dinov2, clip, preset, bf16)
+    if missing:
+        if device_resize is None:  # XLA's CPU gathers are slower than PIL; elsewhere it unburdens the host
+            device_resize = jax.default_backend() != "cpu"
+        _extract_images(data, dino_model, missing, directory, image_size=image_size, batch=extract_batch,
+                        shard_size=shard_size, workers=workers, mesh=mesh, out_dtype=out_dtype,
+                        device_resize=device_resize, progress=progress, timings=timings)
+    if not text_path.is_file():
+        timings["text_start"] = time.perf_counter()
+        _extract_text(clip_model, list(dict.fromkeys(data.captions)), text_path, batch=text_batch, mesh=mesh,
+                      out_dtype=out_dtype, progress=progress)
+        timings["text_end"] = time.perf_counter()
+    _write_json_atomic(index_path, {**index, "complete": True})
+    return load_features(directory, data, reused=reused)
+
+
+def _shard_path(directory: Path, shard: int) -> Path:
+    return directory / f"images-{shard:05d}.npz"
+
+
+def _open_cache(directory: Path, index_path: Path, fields: dict, data: CaptionSet, shard_size: int) -> dict:
+    """The cache directory made, its index (written, not yet complete, when new); a cache of another shard
+    size is refused."""
     directory.mkdir(parents=True, exist_ok=True)
     num_shards = -(-data.num_images // shard_size)
     index = {**fields, "source": data.source, "num_images": data.num_images, "shard_size": shard_size,
              "num_shards": num_shards}
-    index_path = directory / "index.json"
     if index_path.is_file():
         old = json.loads(index_path.read_text())
         if old.get("shard_size") != shard_size or old.get("num_images") != data.num_images:
@@ -210,106 +233,113 @@ def extract_features(
                               "the same shard_size")
     else:
         _write_json_atomic(index_path, {**index, "complete": False})
-    shard_path = lambda s: directory / f"images-{s:05d}.npz"  # noqa: E731
-    missing = [s for s in range(num_shards) if not shard_path(s).is_file()]
-    text_path = directory / "text.npz"
-    unique = list(dict.fromkeys(data.captions))
-    reused = not missing and text_path.is_file()
-    mesh = mesh or make_mesh()
-    devices = mesh.devices.size
-    out_dtype = jnp.dtype(cache_dtype)
-    if not reused:
-        dino_model, clip_model = towers or _extraction_towers(dinov2, clip, preset, bf16)
-    if missing:
-        patch = dino_model.config.patch_size
-        if image_size % patch:
-            raise SedinoError(f"image_size {image_size} is not a multiple of the patch size {patch}")
-        batch = -(-extract_batch // devices) * devices  # a multiple of the device count
-        if device_resize is None:  # XLA's CPU gathers are slower than PIL; elsewhere it unburdens the host
-            device_resize = jax.default_backend() != "cpu"
-        fn = image_feature_fn(dino_model, mesh, out_dtype, resize=device_resize)
-        replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-        batch_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
-        params = jax.device_put(dino_model.params, replicated)
-        # what image_batches yields, by name: canvases and resize tables, or the resized images
-        if device_resize:
-            side, taps = canvas_side(image_size), resize_taps(image_size)
-            shapes = {"image": ((batch, side, side, 3), jnp.uint8),
-                      "rows_start": ((batch, image_size), jnp.int32),
-                      "rows_coef": ((batch, image_size, taps), jnp.int32),
-                      "cols_start": ((batch, image_size), jnp.int32),
-                      "cols_coef": ((batch, image_size, taps), jnp.int32)}
-        else:
-            shapes = {"image": ((batch, image_size, image_size, 3), jnp.uint8)}
-        # compiled before the decode threads start, so that no images pile up in their buffer meanwhile
-        # (the steady rate is then what the pipeline sustains from its first batch)
-        timings["images_start"] = time.perf_counter()
-        fn = fn.lower(params, *(jax.ShapeDtypeStruct(shape, dtype, sharding=batch_sharding)
-                                for shape, dtype in shapes.values())).compile()
-        timings["compiled"] = time.perf_counter()
-        indices = [i for s in missing
-                   for i in range(s * shard_size, min((s + 1) * shard_size, data.num_images))]
-        buffers: dict[int, list] = {s: [] for s in missing}
-        bar = tqdm(total=data.num_images, initial=data.num_images - len(indices), unit="img",
-                   desc="image features", disable=not progress, dynamic_ncols=True)
-        pending = None  # (position, count, ok, device results): fetched one batch later (async dispatch)
+    return index
 
-        def finish(item):
-            position, count, ok, results = item
-            heads, cls, mean = (np.asarray(r)[:count] for r in results)
-            for k in range(count):
-                image = indices[position + k]
-                buffers[image // shard_size].append((heads[k], cls[k], mean[k], ok[k]))
-            for s in list(buffers):
-                size = min(shard_size, data.num_images - s * shard_size)
-                if len(buffers[s]) == size:
-                    rows = buffers.pop(s)
-                    _save_atomic(shard_path(s), heads=np.stack([r[0] for r in rows]),
-                                 cls=np.stack([r[1] for r in rows]), mean=np.stack([r[2] for r in rows]),
-                                 ok=np.asarray([r[3] for r in rows], bool))
-            bar.update(count)
-            if "first_batch" not in timings:
-                timings["first_batch"], timings["first_batch_images"] = time.perf_counter(), count
 
-        position = 0
-        for item in image_batches(data.load, indices, size=image_size, batch_size=batch, workers=workers,
-                                  device_resize=device_resize):
-            ok = np.asarray(item["ok"], bool)
-            count = len(ok)
-            timings.setdefault("batches", []).append((time.perf_counter(), position + count))
-            arrays = [np.asarray(item[name]) for name in shapes]
-            if count < batch:  # pad the last batch to the compiled size (zero coefficients: black images)
-                arrays = [np.concatenate([a, np.zeros((batch - count, *a.shape[1:]), a.dtype)])
-                          for a in arrays]
-            results = fn(params, *jax.device_put(arrays, batch_sharding))
-            if pending is not None:
-                finish(pending)
-            pending = (position, count, ok, results)
-            position += count
+def _compiled_image_fn(dino_model, mesh, out_dtype, image_size: int, batch: int, device_resize: bool,
+                       timings: dict):
+    """The image feature function compiled for batches of `batch`, its parameters on the mesh, the inputs
+    it takes by name (canvases and resize tables, or the resized images) with their shapes, and the batch
+    sharding. `timings` gets "images_start" and "compiled" around the compilation."""
+    fn = image_feature_fn(dino_model, mesh, out_dtype, resize=device_resize)
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    batch_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+    params = jax.device_put(dino_model.params, replicated)
+    if device_resize:
+        side, taps = canvas_side(image_size), resize_taps(image_size)
+        shapes = {"image": ((batch, side, side, 3), jnp.uint8),
+                  "rows_start": ((batch, image_size), jnp.int32),
+                  "rows_coef": ((batch, image_size, taps), jnp.int32),
+                  "cols_start": ((batch, image_size), jnp.int32),
+                  "cols_coef": ((batch, image_size, taps), jnp.int32)}
+    else:
+        shapes = {"image": ((batch, image_size, image_size, 3), jnp.uint8)}
+    # compiled before the decode threads start, so that no images pile up in their buffer meanwhile
+    # (the steady rate is then what the pipeline sustains from its first batch)
+    timings["images_start"] = time.perf_counter()
+    fn = fn.lower(params, *(jax.ShapeDtypeStruct(shape, dtype, sharding=batch_sharding)
+                            for shape, dtype in shapes.values())).compile()
+    timings["compiled"] = time.perf_counter()
+    return fn, params, shapes, batch_sharding
+
+
+def _extract_images(data: CaptionSet, dino_model, missing: list[int], directory: Path, *, image_size: int,
+                    batch: int, shard_size: int, workers: int, mesh, out_dtype, device_resize: bool,
+                    progress: bool, timings: dict) -> None:
+    """The image features of the `missing` shards, written shard by shard as they fill."""
+    from tqdm import tqdm
+
+    patch = dino_model.config.patch_size
+    if image_size % patch:
+        raise SedinoError(f"image_size {image_size} is not a multiple of the patch size {patch}")
+    batch = -(-batch // mesh.devices.size) * mesh.devices.size  # a multiple of the device count
+    fn, params, shapes, batch_sharding = _compiled_image_fn(dino_model, mesh, out_dtype, image_size, batch,
+                                                            device_resize, timings)
+    indices = [i for s in missing
+               for i in range(s * shard_size, min((s + 1) * shard_size, data.num_images))]
+    buffers: dict[int, list] = {s: [] for s in missing}
+    bar = tqdm(total=data.num_images, initial=data.num_images - len(indices), unit="img",
+               desc="image features", disable=not progress, dynamic_ncols=True)
+    pending = None  # (position, count, ok, device results): fetched one batch later (async dispatch)
+
+    def finish(item):
+        position, count, ok, results = item
+        heads, cls, mean = (np.asarray(r)[:count] for r in results)
+        for k in range(count):
+            image = indices[position + k]
+            buffers[image // shard_size].append((heads[k], cls[k], mean[k], ok[k]))
+        for s in list(buffers):
+            size = min(shard_size, data.num_images - s * shard_size)
+            if len(buffers[s]) == size:
+                rows = buffers.pop(s)
+                _save_atomic(_shard_path(directory, s), heads=np.stack([r[0] for r in rows]),
+                             cls=np.stack([r[1] for r in rows]), mean=np.stack([r[2] for r in rows]),
+                             ok=np.asarray([r[3] for r in rows], bool))
+        bar.update(count)
+        if "first_batch" not in timings:
+            timings["first_batch"], timings["first_batch_images"] = time.perf_counter(), count
+
+    position = 0
+    for item in image_batches(data.load, indices, size=image_size, batch_size=batch, workers=workers,
+                              device_resize=device_resize):
+        ok = np.asarray(item["ok"], bool)
+        count = len(ok)
+        timings.setdefault("batches", []).append((time.perf_counter(), position + count))
+        arrays = [np.asarray(item[name]) for name in shapes]
+        if count < batch:  # pad the last batch to the compiled size (zero coefficients: black images)
+            arrays = [np.concatenate([a, np.zeros((batch - count, *a.shape[1:]), a.dtype)])
+                      for a in arrays]
+        results = fn(params, *jax.device_put(arrays, batch_sharding))
         if pending is not None:
             finish(pending)
-        bar.close()
-        timings["images_end"] = time.perf_counter()
-        timings["batches"].append((timings["images_end"], position))
-    if not text_path.is_file():
-        timings["text_start"] = time.perf_counter()
-        batch = -(-text_batch // devices) * devices
-        fn = text_feature_fn(clip_model, mesh, out_dtype)
-        replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-        batch_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
-        params = jax.device_put(clip_model.params, replicated)
-        rows = []
-        for start in tqdm(range(0, len(unique), batch), desc="text features", unit="batch",
-                          disable=not progress, dynamic_ncols=True):
-            ids = np.asarray(clip_model.tokenize(unique[start : start + batch]))
-            count = len(ids)
-            if count < batch:
-                ids = np.concatenate([ids, np.repeat(ids[:1], batch - count, axis=0)])
-            rows.append(np.asarray(fn(params, jax.device_put(ids, batch_sharding)))[:count])
-        _save_atomic(text_path, features=np.concatenate(rows))
-        timings["text_end"] = time.perf_counter()
-    _write_json_atomic(index_path, {**index, "complete": True})
-    return load_features(directory, data, reused=reused)
+        pending = (position, count, ok, results)
+        position += count
+    if pending is not None:
+        finish(pending)
+    bar.close()
+    timings["images_end"] = time.perf_counter()
+    timings["batches"].append((timings["images_end"], position))
+
+
+def _extract_text(clip_model, unique: list[str], text_path: Path, *, batch: int, mesh, out_dtype,
+                  progress: bool) -> None:
+    """The text features of every distinct caption, in order, to text.npz."""
+    from tqdm import tqdm
+
+    batch = -(-batch // mesh.devices.size) * mesh.devices.size
+    fn = text_feature_fn(clip_model, mesh, out_dtype)
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    batch_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+    params = jax.device_put(clip_model.params, replicated)
+    rows = []
+    for start in tqdm(range(0, len(unique), batch), desc="text features", unit="batch",
+                      disable=not progress, dynamic_ncols=True):
+        ids = np.asarray(clip_model.tokenize(unique[start : start + batch]))
+        count = len(ids)
+        if count < batch:
+            ids = np.concatenate([ids, np.repeat(ids[:1], batch - count, axis=0)])
+        rows.append(np.asarray(fn(params, jax.device_put(ids, batch_sharding)))[:count])
+    _save_atomic(text_path, features=np.concatenate(rows))
 
 
 def load_features(directory: Path, data: CaptionSet, reused: bool = False) -> Features:

@@ -134,8 +134,9 @@ def main(argv: list[str] | None = None) -> int:
     proprio = states.obs["proprio"]
     apply = jax.jit(model.apply)
     params = model.rollout_params
-    jax.block_until_ready(apply(params, frames, proprio, rows))
-    enc_s = _median(lambda: jax.block_until_ready(apply(params, frames, proprio, rows)), args.repeats)
+    obs = {"images": {model.config.camera: frames}, "proprio": proprio}
+    jax.block_until_ready(apply(params, obs, rows))
+    enc_s = _median(lambda: jax.block_until_ready(apply(params, obs, rows)), args.repeats)
     print(f"{stamp()} encoder + head alone: {n / enc_s:,.0f} frames/s")
 
     step_full = n / full_sps

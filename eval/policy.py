@@ -123,7 +123,7 @@ def evaluate_policy(
     for s in suites_of(suite):
         if isinstance(kind, PolicyModel):
             env = TabletopEnv(EnvConfig(suite=s, **kind.env_config_kwargs()))
-            pol, params = kind.policy(), kind.rollout_params
+            pol, params = kind.policy(env), kind.rollout_params
             features = kind.instruction_table(env.instructions)
         else:
             env = TabletopEnv(EnvConfig(suite=s))

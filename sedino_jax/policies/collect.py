@@ -54,9 +54,8 @@ def collect(
 
     if episodes_per_task < 1:
         raise SedinoError(f"--episodes-per-task must be >= 1, got {episodes_per_task}")
+    # no camera at all is allowed: the privileged state (for `--encoder state`) is always stored
     cameras, image_size = rollout.check_cameras(cameras, image_size)
-    if not cameras:
-        raise SedinoError("give at least one camera (--cameras agentview,wrist)")
     writer = None
     counts: dict[str, dict] = {}
     total_steps, elapsed = 0, 0.0
@@ -120,6 +119,7 @@ def collect(
                 steps = {
                     "proprio": res["proprio"][:length, i].astype(np.float32),
                     "action": res["action"][:length, i].astype(np.float32),
+                    "state": res["state"][:length, i].astype(np.float32),
                 }
                 for cam in cameras:
                     steps[f"image_{cam}"] = res[f"image_{cam}"][:length, i]

@@ -29,7 +29,9 @@ import numpy as np
 from flax import struct
 
 from sedino_jax.errors import SedinoError
-from sedino_jax.policies.features import ENCODERS, Towers
+from sedino_jax.policies import encoders
+from sedino_jax.policies.encoders import NAMES as ENCODERS
+from sedino_jax.policies.features import Towers
 
 EXECUTIONS = ("first", "ensemble")
 POLICY_DIR = "policy"  # inside a `sedino train policy` output directory
@@ -49,14 +51,25 @@ class PolicyConfig:
     execution: str = "first"  # "first" or "ensemble"
     ensemble_decay: float = 0.01  # m in exp(-m i)
     camera: str = "agentview"
+    cameras: tuple = ()  # every camera a trainable encoder reads (() = (camera,) for image encoders)
     image_size: int = 224  # rendered frame side (the demonstrations' image size)
     tower_size: int = 224
     grid: int = 4
     max_tags: int = 8
     dim: int = 0  # D of the tokens (0 for "none")
+    num_tokens: int = 0  # N of the tokens (0: grid * grid for the frozen towers)
     text_dim: int = 512
     proprio_mean: tuple = ()
     proprio_std: tuple = ()
+    # the instruction embedding standardised over the training instructions, so that instructions whose
+    # (unit) CLIP embeddings lie close together stay apart for the head; () = unchanged
+    text_mean: tuple = ()
+    text_std: tuple = ()
+    action_mean: tuple = ()  # the head predicts (action - mean) / std; () = raw actions
+    action_std: tuple = ()
+    encoder_options: dict = dataclasses.field(default_factory=dict)  # JSON-able options of the encoder
+    encoder_lr: float = 0.0  # learning rate of a trainable encoder's params (0: the head's)
+    demos_per_task: int = 0  # what the policy was trained on (reported with its results)
     dinov2: str | None = None  # tower checkpoints (absolute paths) the policy was trained on
     clip: str | None = None
     aligner: str | None = None
@@ -72,9 +85,19 @@ class PolicyConfig:
         if self.horizon < 1:
             raise SedinoError(f"horizon must be >= 1, got {self.horizon}")
 
+    @property
+    def all_cameras(self) -> tuple[str, ...]:
+        """The cameras the policy reads every step."""
+        return tuple(self.cameras) or tuple(encoders.get(self.encoder, self).cameras(self))
+
+    @property
+    def privileged(self) -> bool:
+        return encoders.get(self.encoder, self).privileged
+
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
-        d["proprio_mean"], d["proprio_std"] = list(self.proprio_mean), list(self.proprio_std)
+        for k in _TUPLES:
+            d[k] = list(getattr(self, k))
         return d
 
     @classmethod
@@ -86,11 +109,17 @@ class PolicyConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise SedinoError(f"unknown policy config fields {unknown}")
-        d["proprio_mean"], d["proprio_std"] = (
-            tuple(d.get("proprio_mean", ())),
-            tuple(d.get("proprio_std", ())),
-        )
+        for k in _TUPLES:
+            d[k] = tuple(d.get(k, ()))
         return cls(**d)
+
+
+_TUPLES = ("cameras", "proprio_mean", "proprio_std", "text_mean", "text_std", "action_mean", "action_std")
+
+
+def denormalise(chunks: jax.Array, norm: dict) -> jax.Array:
+    """Normalised head outputs (..., A) -> actions."""
+    return chunks * norm["action_std"] + norm["action_mean"]
 
 
 class PolicyHead(nn.Module):
@@ -125,12 +154,32 @@ def make_head(config: PolicyConfig) -> PolicyHead:
     return PolicyHead(config.horizon, config.action_size, config.width, config.num_heads, config.mlp_dim)
 
 
+def token_shape(config: PolicyConfig) -> tuple[int, int]:
+    """(N, D) of the tokens the head reads."""
+    enc = encoders.get(config.encoder, config)
+    if enc.frozen:
+        return config.grid * config.grid, config.dim
+    if config.num_tokens:
+        return config.num_tokens, config.dim
+    return enc.token_shape(config)
+
+
 def init_head_params(config: PolicyConfig, seed: int = 0) -> Any:
-    n = 0 if config.encoder == "none" else config.grid * config.grid
-    tokens = jnp.zeros((1, n, max(config.dim, 1) if n else 0), jnp.float32)
+    n, d = token_shape(config)
+    tokens = jnp.zeros((1, n, max(d, 1) if n else 0), jnp.float32)
     proprio = jnp.zeros((1, config.proprio_size), jnp.float32)
     text = jnp.zeros((1, config.text_dim), jnp.float32)
     return make_head(config).init(jax.random.PRNGKey(seed), tokens, proprio, text)["params"]
+
+
+def init_params(config: PolicyConfig, seed: int = 0) -> dict:
+    """{"head": ..., "encoder": ...} of a fresh policy (the encoder's are {} for the frozen towers)."""
+    enc = encoders.get(config.encoder, config)
+    k_head, k_enc = jax.random.split(jax.random.PRNGKey(seed))
+    return {
+        "head": init_head_params(config, seed),
+        "encoder": enc.init(k_enc, config),
+    }
 
 
 @struct.dataclass
@@ -141,19 +190,52 @@ class EnsembleState:
     count: jax.Array  # () int32
 
 
+def ensemble(state: EnsembleState, chunk: jax.Array, decay: float) -> tuple[jax.Array, EnsembleState]:
+    """ACT's temporal ensemble: this step's action from the chunks predicted over the last H steps,
+    weights exp(-decay i), i = 0 for the oldest held chunk."""
+    h = chunk.shape[0]
+    chunks = jnp.concatenate([chunk[None], state.chunks[:-1]])  # (H, H, A), age k at row k
+    count = jnp.minimum(state.count + 1, h)  # chunks held, newest included
+    ages = jnp.arange(h)
+    valid = ages < count
+    order = (count - 1) - ages  # 0 for the oldest held chunk (ACT weights it most)
+    w = jnp.where(valid, jnp.exp(-decay * order.astype(jnp.float32)), 0.0)  # (H,)
+    now = chunks[ages, ages]  # (H, A): what the chunk of age k predicted for this step
+    action = jnp.sum(w[:, None] * now, 0) / jnp.sum(w)
+    return action, EnsembleState(chunks, state.count + 1)
+
+
 class LearnedPolicy:
-    """`sim.policy.Policy` of a PolicyModel: params = `model.rollout_params` (head, normalisation, towers),
-    instruction_features = the packed instruction row of the world's task (`model.instruction_table`)."""
+    """`sim.policy.Policy` of a PolicyModel: params = `model.rollout_params` (head, normalisation, towers,
+    encoder), instruction_features = the packed instruction row of the world's task
+    (`model.instruction_table`). With `env`, it reads what the env itself does not observe from the env
+    State: the privileged object state ("state") and the images of cameras other than the env's."""
 
-    privileged = False
-
-    def __init__(self, model: PolicyModel):
-        self.model = model
-        self.name = f"policy-{model.config.encoder}"
+    def __init__(self, model: PolicyModel, env: Any = None):
+        self.model, self.env = model, env
+        cfg = model.config
+        self.name = f"policy-{cfg.encoder}"
+        self.cameras = cfg.all_cameras
+        self.extra_cameras = tuple(c for c in self.cameras if env is None or c != env.config.camera)
+        self.needs_state = cfg.privileged
+        # the rollout hands the env State to privileged policies: the state encoder and extra cameras read it
+        self.privileged = bool(self.needs_state or self.extra_cameras)
+        if self.privileged and env is None:
+            raise SedinoError(
+                f"the {cfg.encoder!r} policy reads the env State: build it with model.policy(env)"
+            )
+        if env is not None:
+            scene_cameras = [env.mj_model.camera(i).name for i in range(env.mj_model.ncam)]
+            missing = [c for c in self.cameras if c not in scene_cameras]
+            if missing:
+                raise SedinoError(
+                    f"the {cfg.encoder!r} policy needs camera {missing[0]!r}, which the env lacks "
+                    f"(it has {', '.join(scene_cameras)})"
+                )
 
     def init(self, rng: jax.Array, obs_spec: dict) -> EnsembleState:
         cfg = self.model.config
-        if cfg.encoder != "none" and "rgb" not in obs_spec:
+        if self.cameras and not self.extra_cameras and "rgb" not in obs_spec:
             raise SedinoError(
                 f"the {cfg.encoder!r} policy needs camera images: make the env with "
                 f"EnvConfig(camera={cfg.camera!r}, image_size=({cfg.image_size}, {cfg.image_size}))"
@@ -161,41 +243,74 @@ class LearnedPolicy:
         h, a = cfg.horizon, cfg.action_size
         return EnsembleState(jnp.zeros((h, h, a), jnp.float32), jnp.zeros((), jnp.int32))
 
+    def observe(self, obs: dict) -> dict:
+        """One world's env observation -> the encoder's batch of one (see policies.encoders)."""
+        from sedino_jax.sim import render
+        from sedino_jax.sim.policy import PRIVILEGED
+
+        cfg = self.model.config
+        out = {"proprio": obs["proprio"][None]}
+        images = {}
+        for cam in self.cameras:
+            if cam in self.extra_cameras:
+                st, env = obs[PRIVILEGED], self.env
+                cid = env.mj_model.camera(cam).id
+                size = (cfg.image_size, cfg.image_size)
+                images[cam] = render.render(
+                    env, st.data, cid, size, st.info["geom_rgb"], env.config.ray_caster
+                )["rgb"][None]
+            else:
+                images[cam] = obs["rgb"][None]
+        out["images"] = images
+        if self.needs_state:
+            out["state"] = encoders.state_tokens(self.env, obs[PRIVILEGED])[None]
+        return out
+
     def act(self, params, state: EnsembleState, obs: dict, instruction_features, rng):
         cfg = self.model.config
-        frames = obs["rgb"][None] if "rgb" in obs else jnp.zeros((1, 1, 1, 3), jnp.uint8)
-        chunk = self.model.apply(params, frames, obs["proprio"][None], instruction_features[None])[
-            0
-        ]  # (H, A)
+        chunk = self.model.apply(params, self.observe(obs), instruction_features[None])[0]  # (H, A)
         if cfg.execution == "first":
             return chunk[0], state
-        h = cfg.horizon
-        chunks = jnp.concatenate([chunk[None], state.chunks[:-1]])  # (H, H, A), age k at row k
-        count = jnp.minimum(state.count + 1, h)  # chunks held, newest included
-        ages = jnp.arange(h)
-        valid = ages < count
-        order = (count - 1) - ages  # 0 for the oldest held chunk (ACT weights it most)
-        w = jnp.where(valid, jnp.exp(-cfg.ensemble_decay * order.astype(jnp.float32)), 0.0)  # (H,)
-        now = chunks[ages, ages]  # (H, A): what the chunk of age k predicted for this step
-        action = jnp.sum(w[:, None] * now, 0) / jnp.sum(w)
-        return action, EnsembleState(chunks, state.count + 1)
+        return ensemble(state, chunk, cfg.ensemble_decay)
+
+
+def _vec(values: tuple, size: int, fill: float) -> jax.Array:
+    return jnp.asarray(values if len(values) else np.full(size, fill), jnp.float32)
 
 
 class PolicyModel:
-    """Module + params + config + frozen towers. `apply` is pure; `sample_actions` is its jitted form."""
+    """Module + params {"head", "encoder"} + config + towers. `apply` is pure; `sample_actions` is its
+    jitted form. The towers give the instruction rows (and the tokens of the frozen encoders)."""
 
     def __init__(self, config: PolicyConfig, params: Any, towers: Towers):
-        if towers.encoder != config.encoder:
-            raise SedinoError(f"towers for {towers.encoder!r} given to a {config.encoder!r} policy")
-        if config.encoder != "none" and towers.dim != config.dim:
+        self.encoder = encoders.get(config.encoder, config)
+        if self.encoder.frozen or config.encoder == "none":
+            if towers.encoder != config.encoder:
+                raise SedinoError(f"towers for {towers.encoder!r} given to a {config.encoder!r} policy")
+        elif towers.encoder != "none":
+            raise SedinoError(f"the {config.encoder!r} policy takes text-only towers (encoder 'none')")
+        if self.encoder.frozen and towers.dim != config.dim:
             raise SedinoError(
                 f"the towers give {towers.dim}-d tokens but the policy was built for {config.dim}"
             )
+        if not (isinstance(params, dict) and "head" in params):
+            params = {"head": params, "encoder": {}}  # a head-only checkpoint (frozen towers)
         self.config, self.params, self.towers = config, params, towers
         self.module = make_head(config)
-        self._mean = jnp.asarray(config.proprio_mean or np.zeros(config.proprio_size), jnp.float32)
-        self._std = jnp.asarray(config.proprio_std or np.ones(config.proprio_size), jnp.float32)
+        p, t, a = config.proprio_size, config.text_dim, config.action_size
+        self._norm = {
+            "mean": _vec(config.proprio_mean, p, 0.0),
+            "std": _vec(config.proprio_std, p, 1.0),
+            "text_mean": _vec(config.text_mean, t, 0.0),
+            "text_std": _vec(config.text_std, t, 1.0),
+            "action_mean": _vec(config.action_mean, a, 0.0),
+            "action_std": _vec(config.action_std, a, 1.0),
+        }
         self._sample = jax.jit(self.apply)
+
+    @property
+    def privileged(self) -> bool:
+        return bool(self.encoder.privileged)
 
     # ------------------------------------------------------------------------------------------ pure
     def head(
@@ -206,61 +321,85 @@ class PolicyModel:
         text: jax.Array,
         norm: dict | None = None,
     ) -> jax.Array:
-        """tokens (B, N, D), raw proprio (B, 12), text (B, P) -> (B, H, A). `norm` {"mean", "std"} of the
-        proprioception (default: this model's)."""
+        """tokens (B, N, D), raw proprio (B, 12), raw text (B, P) -> NORMALISED action chunks (B, H, A)
+        (`denormalise` gives actions). `norm`: this model's normalisation (default) or the rollout's."""
         norm = self.norm if norm is None else norm
         proprio = (proprio - norm["mean"]) / norm["std"]
+        text = (text - norm["text_mean"]) / norm["text_std"]
         return self.module.apply({"params": head_params}, tokens, proprio, text)
 
-    def apply(self, params: dict, frames: jax.Array, proprio: jax.Array, rows: jax.Array) -> jax.Array:
-        """params {"head", "norm", "towers"} (`rollout_params`); frames (B, S, S, 3) uint8; proprio (B, 12);
-        packed instruction rows (B, F) -> action chunks (B, H, A). Everything a trained policy changes is in
-        params, so one compiled rollout serves every checkpoint of the same shapes."""
-        tokens = self.towers.features(params["towers"], frames, rows)  # (B, N, D)
+    def tokens(self, params: dict, obs: dict, rows: jax.Array, train: bool = False, rng=None) -> jax.Array:
+        """The encoder's tokens (B, N, D) of an observation batch (see policies.encoders)."""
+        if self.encoder.frozen or self.config.encoder == "none":
+            frames = obs.get("images", {}).get(self.config.camera)
+            if frames is None:
+                frames = jnp.zeros((rows.shape[0], 1, 1, 3), jnp.uint8)
+            return self.towers.features(params["towers"], frames, rows)
+        return self.encoder.apply(params["encoder"], obs, train, rng)
+
+    def apply(self, params: dict, obs: dict, rows: jax.Array) -> jax.Array:
+        """params (`rollout_params`: head, norm, towers, encoder); obs {"images": {camera: (B, S, S, 3)
+        uint8}, "proprio" (B, 12), "state" (B, 10, 6) when privileged}; packed instruction rows (B, F) ->
+        action chunks (B, H, A). Everything a trained policy changes is in params, so one compiled rollout
+        serves every checkpoint of the same shapes."""
+        tokens = self.tokens(params, obs, rows)  # (B, N, D)
         text, _, _ = self.towers.unpack(rows)
-        return self.head(params["head"], tokens, proprio, text, params["norm"])
+        out = self.head(params["head"], tokens, obs["proprio"], text, params["norm"])
+        return denormalise(out, params["norm"])
 
     # ------------------------------------------------------------------------------------------ use
     @property
     def norm(self) -> dict:
-        return {"mean": self._mean, "std": self._std}
+        return self._norm
 
     @property
     def rollout_params(self) -> dict:
-        return {"head": self.params, "norm": self.norm, "towers": self.towers.params}
+        return {
+            "head": self.params["head"],
+            "encoder": self.params["encoder"],
+            "norm": self.norm,
+            "towers": self.towers.params if self.encoder.frozen else {},
+        }
 
     def instruction_table(self, instructions: list[str]) -> np.ndarray:
         return self.towers.instruction_table(instructions)
 
     def sample_actions(self, obs: dict, instructions: list[str] | np.ndarray) -> jax.Array:
-        """obs {"rgb" (B, S, S, 3) uint8, "proprio" (B, 12)}; one instruction per row (strings, or packed
-        rows (B, F)) -> (B, H, A) action chunks."""
+        """obs {"rgb" (B, S, S, 3) uint8 or "images" {camera: ...}, "proprio" (B, 12), "state" (B, 10, 6)
+        for "state"}; one instruction per row (strings, or packed rows (B, F)) -> (B, H, A) action chunks."""
         rows = (
             instructions
             if isinstance(instructions, np.ndarray | jax.Array)
             else self.instruction_table(list(instructions))
         )
-        proprio = jnp.asarray(obs["proprio"], jnp.float32)
-        frames = obs.get("rgb")
-        if frames is None:
-            frames = jnp.zeros((proprio.shape[0], 1, 1, 3), jnp.uint8)
-        return self._sample(self.rollout_params, jnp.asarray(frames), proprio, jnp.asarray(rows))
+        batch = {"proprio": jnp.asarray(obs["proprio"], jnp.float32)}
+        images = dict(obs.get("images", {}))
+        if "rgb" in obs:
+            images[self.config.camera] = obs["rgb"]
+        batch["images"] = {k: jnp.asarray(v) for k, v in images.items()}
+        if "state" in obs:
+            batch["state"] = jnp.asarray(obs["state"], jnp.float32)
+        return self._sample(self.rollout_params, batch, jnp.asarray(rows))
 
-    def policy(self) -> LearnedPolicy:
-        return LearnedPolicy(self)
+    def policy(self, env: Any = None) -> LearnedPolicy:
+        """The rollout's Policy; `env` is needed when the policy reads the env State (privileged state,
+        cameras other than the env's)."""
+        return LearnedPolicy(self, env)
 
     def env_config_kwargs(self) -> dict:
-        """EnvConfig fields the policy needs: its camera at the demonstrations' image size."""
-        if self.config.encoder == "none":
+        """EnvConfig fields the policy needs: its first camera at the demonstrations' image size."""
+        cams = self.config.all_cameras
+        if not cams:
             return {"camera": None}
         s = self.config.image_size
-        return {"camera": self.config.camera, "image_size": (s, s)}
+        return {"camera": cams[0], "image_size": (s, s)}
 
     # ------------------------------------------------------------------------------------------ disk
     def save(self, out: str | os.PathLike, overwrite: bool = False) -> None:
         from sedino_jax.checkpoint import save_checkpoint
 
-        save_checkpoint(out, jax.device_get(self.params), self.config.to_dict(), overwrite=overwrite)
+        params = {k: v for k, v in self.params.items() if k == "head" or v}  # no empty subtrees on disk
+        save_checkpoint(out, jax.device_get(params), self.config.to_dict(), overwrite=overwrite)
 
     @classmethod
     def load(
@@ -291,8 +430,9 @@ class PolicyModel:
             clip = clip or config.clip
             if clip is None:
                 raise SedinoError(f"{path} records no CLIP checkpoint; pass clip=")
+            frozen = encoders.get(config.encoder, config).frozen
             towers = load_towers(
-                config.encoder,
+                config.encoder if frozen else "none",  # text-only towers for trainable encoders
                 clip=clip,
                 dinov2=dinov2 or config.dinov2,
                 aligner=aligner or config.aligner,
@@ -301,4 +441,7 @@ class PolicyModel:
                 grid=config.grid,
                 max_tags=config.max_tags,
             )
-        return cls(config, jax.tree.map(jnp.asarray, params), towers)
+        params = jax.tree.map(jnp.asarray, params)
+        if isinstance(params, dict) and "head" in params:
+            params.setdefault("encoder", {})
+        return cls(config, params, towers)

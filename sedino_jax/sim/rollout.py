@@ -21,6 +21,7 @@ import numpy as np
 from flax import struct
 
 from sedino_jax.errors import SedinoError
+from sedino_jax.policies.encoders import state_tokens
 from sedino_jax.sim import render, xla
 from sedino_jax.sim.env import CAMERAS, TabletopEnv
 from sedino_jax.sim.policy import PRIVILEGED, ExpertPolicy, Policy, RandomPolicy, is_privileged, policy_name
@@ -224,6 +225,7 @@ def episode_fn(
             out = {}
             if demos:
                 out.update(proprio=states.obs["proprio"], action=actions)
+                out["state"] = jax.vmap(lambda st: state_tokens(env, st))(states)  # (N, 10, 6) privileged
                 for cam, cid in camera_ids.items():
                     out[f"image_{cam}"] = draw(states, cid, image_size)  # (N, S, S, 3) uint8
             states = jax.vmap(env.step)(states, actions)
@@ -341,7 +343,7 @@ def evaluate(
         }
         if demos:  # (T, N, ...) per step -> (n, T, ...)
             for k, v in out.items():
-                if k in ("proprio", "action") or k.startswith("image_"):
+                if k in ("proprio", "action", "state") or k.startswith("image_"):
                     per_episode[k] = np.swapaxes(v, 0, 1)[keep]
         for k, v in per_episode.items():
             parts.setdefault(k, []).append(v)

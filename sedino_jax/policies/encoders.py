@@ -1,0 +1,212 @@
+"""What a policy sees: the encoder seam between observations and the policy head.
+
+Every `--encoder` of `sedino train policy` is an `Encoder` in the registry below. The head reads tokens
+(B, N, D) from it, whatever it is:
+
+    encoder.init(rng, config)                 -> params (a pytree; {} when it has none)
+    encoder.apply(params, obs, train, rng)    -> tokens (B, N, D) float32
+    encoder.token_shape(config)               -> (N, D)
+
+`obs` is a batch dict (the trainer's batches and the rollout's one-world observation with a batch of one):
+    "images":  {camera: (B, H, W, 3) uint8}  every camera of `encoder.cameras(config)`
+    "proprio": (B, 12) float32 raw (not normalised)
+    "state":   (B, STATE_TOKENS, STATE_FIELDS) float32 privileged object state (`state_tokens`)
+    "rows":    (B, F) packed instruction rows (`features.Towers.instruction_table`)
+An encoder only reads the keys it declares (`cameras`, `privileged`); the others may be absent.
+
+Flags of an encoder:
+- `trainable`: its params train with the head (a CNN from scratch, fine-tuned tower blocks). False for the
+  frozen towers ("clip", "dino", "sedino"): their tokens are extracted once and cached, and `apply` is
+  never called during training (the rollout calls `features.Towers.features` instead);
+- `privileged`: it reads the simulator's state, which a real robot does not have (reported as such in
+  results, tables and plots; the rollout hands such a policy the env State);
+- `frozen`: its tokens come from `features.Towers` (cached at training).
+
+A new encoder registers itself with `register(name, factory)` where `factory(config) -> Encoder`;
+`get(name, config)` builds one (modules listed in `LAZY` are imported on first use).
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from typing import Any, Protocol
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sedino_jax.errors import SedinoError
+
+# ------------------------------------------------------------------------------------------ the state
+# One token per object the tasks act on: the 5 movable slots (tasks.SLOTS), the 3 receptacles
+# (tasks.RECEPTACLES), the drawer handle, then the controller's end-effector target.
+# Fields per token: x, y, z, sin(yaw), cos(yaw), extra (the drawer's opening on the drawer token, the
+# gripper command's last value is not state and is not stored; 0 elsewhere).
+STATE_TOKENS = 10
+STATE_FIELDS = 6
+STATE_NAMES = (
+    "bowl_1",
+    "bowl_2",
+    "mug",
+    "box_1",
+    "box_2",
+    "plate",
+    "basket",
+    "cabinet",
+    "drawer_handle",
+    "tcp_target",
+)
+
+
+def state_tokens(env: Any, state: Any) -> jax.Array:
+    """(STATE_TOKENS, STATE_FIELDS) privileged state of one world, read from the env `State`: each movable
+    object's position and yaw, the receptacles' positions (z 0, yaw 0), the drawer handle's position and the
+    drawer's opening, and the controller's end-effector target (position, yaw)."""
+    data, info = state.data, state.info
+    pos, yaw, _ = env.slot_state(data)  # (5, 3), (5,)
+    rec = env.receptacle_xy(data)  # (3, 2)
+    handle = data.geom_xpos[env.handle_geom]  # (3,)
+    opening = env.drawer_opening(data)
+
+    def row(p, y, extra):
+        return jnp.concatenate([p, jnp.stack([jnp.sin(y), jnp.cos(y), extra])])
+
+    zero = jnp.zeros((), jnp.float32)
+    rows = [row(pos[k], yaw[k], zero) for k in range(pos.shape[0])]
+    rows += [row(jnp.concatenate([rec[k], zero[None]]), zero, zero) for k in range(rec.shape[0])]
+    rows.append(row(handle, zero, opening))
+    rows.append(row(info["target_pos"], info["target_yaw"], zero))
+    return jnp.stack(rows).astype(jnp.float32)  # (10, 6)
+
+
+# ------------------------------------------------------------------------------------------ protocol
+class Encoder(Protocol):
+    name: str
+    trainable: bool
+    privileged: bool
+    frozen: bool
+
+    def cameras(self, config: Any) -> tuple[str, ...]: ...
+
+    def token_shape(self, config: Any) -> tuple[int, int]: ...
+
+    def init(self, rng: jax.Array, config: Any) -> Any: ...
+
+    def apply(self, params: Any, obs: dict, train: bool, rng: jax.Array | None) -> jax.Array: ...
+
+
+class FrozenTowers:
+    """ "clip", "dino", "sedino": tokens of the frozen towers (`features.Towers`), cached at training."""
+
+    trainable, privileged, frozen = False, False, True
+
+    def __init__(self, name: str, config: Any):
+        self.name = name
+
+    def cameras(self, config: Any) -> tuple[str, ...]:
+        return (config.camera,)
+
+    def token_shape(self, config: Any) -> tuple[int, int]:
+        return config.grid * config.grid, config.dim
+
+    def init(self, rng: jax.Array, config: Any) -> dict:
+        return {}
+
+    def apply(self, params, obs, train, rng):
+        raise SedinoError(f"the {self.name!r} encoder's tokens come from its frozen towers (Towers.features)")
+
+
+class NoImage:
+    """ "none": no tokens; the head reads proprioception and the instruction only."""
+
+    name, trainable, privileged, frozen = "none", False, False, False
+
+    def __init__(self, config: Any = None):
+        pass
+
+    def cameras(self, config: Any) -> tuple[str, ...]:
+        return ()
+
+    def token_shape(self, config: Any) -> tuple[int, int]:
+        return 0, 0
+
+    def init(self, rng: jax.Array, config: Any) -> dict:
+        return {}
+
+    def apply(self, params, obs, train, rng):
+        return jnp.zeros((obs["proprio"].shape[0], 0, 0), jnp.float32)
+
+
+class StateEncoder:
+    """ "state": the privileged object state as tokens, one per object: its fields (position in the table
+    frame, sin/cos yaw, drawer opening; normalised by the demonstrations' mean and std, kept in the params'
+    "mean"/"std", not trained) concatenated with a one-hot of the object's identity. The head's attention
+    then reads the objects an instruction names."""
+
+    name, trainable, privileged, frozen = "state", True, True, False
+
+    def __init__(self, config: Any = None):
+        pass
+
+    def cameras(self, config: Any) -> tuple[str, ...]:
+        return ()
+
+    def token_shape(self, config: Any) -> tuple[int, int]:
+        return STATE_TOKENS, STATE_FIELDS + STATE_TOKENS
+
+    def init(self, rng: jax.Array, config: Any) -> dict:
+        return {
+            "mean": jnp.zeros((STATE_TOKENS, STATE_FIELDS), jnp.float32),
+            "std": jnp.ones((STATE_TOKENS, STATE_FIELDS), jnp.float32),
+        }
+
+    def apply(self, params, obs, train, rng):
+        x = obs["state"].astype(jnp.float32)  # (B, 10, 6)
+        x = (x - jax.lax.stop_gradient(params["mean"])) / jax.lax.stop_gradient(params["std"])
+        ident = jnp.broadcast_to(
+            jnp.eye(STATE_TOKENS, dtype=jnp.float32), (x.shape[0], STATE_TOKENS, STATE_TOKENS)
+        )
+        return jnp.concatenate([x, ident], -1)  # (B, 10, 16)
+
+
+# ------------------------------------------------------------------------------------------ registry
+_FACTORIES: dict[str, Callable[[Any], Encoder]] = {
+    "clip": lambda c: FrozenTowers("clip", c),
+    "dino": lambda c: FrozenTowers("dino", c),
+    "sedino": lambda c: FrozenTowers("sedino", c),
+    "none": NoImage,
+    "state": StateEncoder,
+}
+# encoders defined in modules of their own, imported (and so registered) on first use
+LAZY = {"cnn": "sedino_jax.policies.cnn"}
+NAMES = ("clip", "dino", "sedino", "none", "state", "cnn")
+
+
+def register(name: str, factory: Callable[[Any], Encoder]) -> None:
+    """Make `--encoder NAME` build `factory(policy_config)`."""
+    _FACTORIES[name] = factory
+
+
+def get(name: str, config: Any = None) -> Encoder:
+    """The encoder `name` for a `PolicyConfig` (SedinoError for an unknown or not yet available one)."""
+    if name not in _FACTORIES and name in LAZY:
+        try:
+            importlib.import_module(LAZY[name])
+        except ModuleNotFoundError as e:
+            raise SedinoError(f"encoder {name!r} is not available in this install ({e})") from None
+    if name not in _FACTORIES:
+        raise SedinoError(f"unknown encoder {name!r}; expected one of {', '.join(NAMES)}")
+    return _FACTORIES[name](config)
+
+
+def is_privileged(name: str) -> bool:
+    return name == "state" or bool(getattr(_FACTORIES.get(name), "privileged", False))
+
+
+def state_stats(state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per token and field mean and std (floored at 1e-3: constant fields such as a fixed cabinet stay 0)
+    of (S, STATE_TOKENS, STATE_FIELDS) demonstration states."""
+    mean = state.mean(0)
+    std = np.maximum(state.std(0), 1e-3)
+    return mean.astype(np.float32), std.astype(np.float32)

@@ -8,7 +8,6 @@ used by SeDINO and are skipped. PyTorch Linear weights are (out, in): transposed
 
 from __future__ import annotations
 
-import argparse
 import os
 import re
 from typing import TYPE_CHECKING
@@ -85,27 +84,12 @@ def _torch_reference(state: StateDict, act: str, text: np.ndarray) -> np.ndarray
     return x.numpy()
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--act", choices=("tanh", "gelu", "relu"), default="tanh",
-                        help="hidden activation of the weights (Talk2DINO: tanh; SeDINO: gelu)")
-
-
-def convert_cli(args: argparse.Namespace) -> int:
-    from sedino_jax.checkpoint import check_checkpoint_target, save_checkpoint
+def verify(state: StateDict, params: dict, config: AlignerConfig) -> float:
+    """The converted aligner against Talk2DINO's projection in PyTorch on 4 random text features: the max
+    absolute difference relative to the reference's max |value|."""
     from sedino_jax.encoder.aligner import Aligner
 
-    check_checkpoint_target(args.out, overwrite=args.overwrite)  # refuse before reading anything
-    state = read_state_dict(args.src)
-    params, config = convert_state_dict(state, act=args.act)
-    if args.verify:
-        text = np.random.default_rng(0).standard_normal((4, config.text_dim)).astype(np.float32)
-        ours = np.asarray(Aligner(config, params)(text))
-        ref = _torch_reference(state, args.act, text)
-        err = float(np.max(np.abs(ours - ref)) / (np.max(np.abs(ref)) + 1e-12))
-        print(f"verify: max relative difference to the PyTorch projection {err:.2e}")
-        if err > 1e-4:
-            raise ConversionError(f"converted aligner differs from PyTorch (relative error {err:.2e})")
-    save_checkpoint(args.out, params, {**config.to_dict(), "source": str(args.src)}, overwrite=args.overwrite)
-    print(f"wrote aligner {config.text_dim}->{config.vision_dim} ({config.act}, "
-          f"{config.hidden_layers} hidden layer(s)) to {args.out}")
-    return 0
+    text = np.random.default_rng(0).standard_normal((4, config.text_dim)).astype(np.float32)
+    ours = np.asarray(Aligner(config, params)(text))
+    ref = _torch_reference(state, config.act, text)
+    return float(np.max(np.abs(ours - ref)) / (np.max(np.abs(ref)) + 1e-12))

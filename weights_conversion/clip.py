@@ -18,7 +18,6 @@ HWIO; LayerNorm weight -> scale.
 
 from __future__ import annotations
 
-import argparse
 import re
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -118,7 +117,7 @@ def _encoder(state: StateDict, prefix: str, depth: int) -> dict:
 
 def hf_to_params(state: StateDict, config: ClipConfig, *, what: str = "a CLIPModel") -> dict:
     """A Hugging Face CLIPModel state dict (Hub names) -> the `ClipModule` params pytree (float32)."""
-    check_state_dict(state, hf_shapes(config), what=f"{what} ({_describe(config)})", ignored=_HF_IGNORED,
+    check_state_dict(state, hf_shapes(config), what=f"{what} ({describe(config)})", ignored=_HF_IGNORED,
                      optional=("logit_scale",))
     state = {k: np.asarray(v, np.float32) for k, v in state.items()}
     patch = state["vision_model.embeddings.patch_embedding.weight"]
@@ -143,7 +142,7 @@ def hf_to_params(state: StateDict, config: ClipConfig, *, what: str = "a CLIPMod
     }
 
 
-def _describe(config: ClipConfig) -> str:
+def describe(config: ClipConfig) -> str:
     t, v = config.text, config.vision
     return (f"text {t.depth}x{t.width} ({t.num_heads} heads), vision {v.depth}x{v.width} "
             f"({v.num_heads} heads, patch {v.patch_size}, {v.image_size}px), "
@@ -224,7 +223,7 @@ def openai_shapes(config: ClipConfig) -> dict[str, tuple[int, ...]]:
 
 def openai_to_hf(state: StateDict, config: ClipConfig) -> StateDict:
     """Rename an OpenAI/open_clip state dict to Hugging Face CLIPModel names (after checking its shapes)."""
-    check_state_dict(state, openai_shapes(config), what=f"an OpenAI-layout CLIP ({_describe(config)})",
+    check_state_dict(state, openai_shapes(config), what=f"an OpenAI-layout CLIP ({describe(config)})",
                      ignored=_OPENAI_IGNORED, optional=("logit_scale",))
     out = {
         "text_model.embeddings.token_embedding.weight": state["token_embedding.weight"],
@@ -378,29 +377,3 @@ def verify(params: dict, config: ClipConfig, state: StateDict) -> dict[str, tupl
         abs_err = float(np.max(np.abs(ours - ref)))
         errors[name] = (abs_err, abs_err / (float(np.max(np.abs(ref))) + 1e-12))
     return errors
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--hidden-act", choices=("quick_gelu", "gelu"), default=None,
-                        help="MLP activation of an OpenAI/open_clip file (default quick_gelu, as OpenAI's "
-                             "models; open_clip models without '-quickgelu' in their name use gelu)")
-
-
-def convert_cli(args: argparse.Namespace) -> int:
-    from sedino_jax.checkpoint import check_checkpoint_target, save_checkpoint
-
-    check_checkpoint_target(args.out, overwrite=args.overwrite)  # refuse before the (slow) conversion
-    state, config, kind = load_source(args.src, hidden_act=getattr(args, "hidden_act", None))
-    what = "a Hugging Face CLIPModel" if kind == "hf" else "an OpenAI-layout CLIP"
-    params = hf_to_params(state, config, what=what)
-    if args.verify:
-        errors = verify(params, config, state)
-        for name, (abs_err, rel_err) in errors.items():
-            print(f"verify {name:5s} features vs PyTorch: max abs error {abs_err:.2e}, "
-                  f"max relative {rel_err:.2e}")
-        worst = max(rel for _, rel in errors.values())
-        if worst > 1e-4:
-            raise ConversionError(f"converted CLIP differs from PyTorch (relative error {worst:.2e})")
-    save_checkpoint(args.out, params, {**config.to_dict(), "source": str(args.src)}, overwrite=args.overwrite)
-    print(f"wrote CLIP ({_describe(config)}) to {args.out}")
-    return 0

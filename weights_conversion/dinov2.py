@@ -14,7 +14,6 @@ The position-embedding interpolation rule of the source goes into the config (se
 
 from __future__ import annotations
 
-import argparse
 import os
 import re
 from pathlib import Path
@@ -417,7 +416,7 @@ def convert_state(
         check_state_dict(
             state,
             _facebookresearch_expected(config),
-            what=f"facebookresearch DINOv2 {_describe(config)}",
+            what=f"facebookresearch DINOv2 {describe(config)}",
             optional=["mask_token"],
         )
         return params_from_facebookresearch(state, config), config
@@ -432,14 +431,14 @@ def convert_state(
     check_state_dict(
         state,
         _hf_expected(config, qkv_bias),
-        what=f"Hugging Face {model_class} {_describe(config)}",
+        what=f"Hugging Face {model_class} {describe(config)}",
         optional=["embeddings.mask_token"],
         ignored=["embeddings.position_ids"],
     )
     return params_from_hf(state, config, qkv_bias=qkv_bias), config
 
 
-def _describe(config: Dinov2Config) -> str:
+def describe(config: Dinov2Config) -> str:
     regs = f", {config.num_register_tokens} registers" if config.num_register_tokens else ""
     return (
         f"(width {config.hidden_size}, {config.num_layers} blocks, {config.num_heads} heads, "
@@ -537,8 +536,9 @@ def facebookresearch_reference(state: StateDict, config: Dinov2Config):
 
 
 def verify(source: str | os.PathLike, params: dict, config: Dinov2Config, *, image: Any = None) -> dict:
-    """Run the PyTorch reference and the Flax model on a real photo (224×224 and 224×308); print and
-    return {size: {output: (max abs error, max relative error)}} (relative to the reference's max |value|)."""
+    """Run the PyTorch reference and the Flax model on a real photo (224×224 and 224×308); return
+    {size: {output: (max abs error, max relative error)}} (relative to the reference's max |value|). The
+    reference is facebookresearch's model for a facebookresearch `config.origin`, else transformers'."""
     import jax
     import torch
 
@@ -557,11 +557,6 @@ def verify(source: str | os.PathLike, params: dict, config: Dinov2Config, *, ima
     photo = _default_photo() if image is None else image
     model = Dinov2Model(config, params)
     results = {}
-    print(
-        f"verify: PyTorch {'facebookresearch reference' if kind == 'facebookresearch' else 'transformers'}"
-        " vs Flax, float32, highest matmul precision"
-    )
-    print(f"  {'size':>9}  {'output':<16} {'max abs err':>12} {'max rel err':>12}")
     for crop in ((224, 224), (224, 308)):
         images = preprocess(photo, shortest_edge=max(crop), crop_size=crop)  # (1, H, W, 3)
         ref = reference(torch.from_numpy(images.transpose(0, 3, 1, 2).copy()))
@@ -576,51 +571,7 @@ def verify(source: str | os.PathLike, params: dict, config: Dinov2Config, *, ima
             abs_err = float(np.abs(got - expected).max())
             rel_err = abs_err / max(float(np.abs(expected).max()), 1e-30)
             results[size][name] = (abs_err, rel_err)
-            print(f"  {size:>9}  {name:<16} {abs_err:12.3e} {rel_err:12.3e}")
     return results
 
 
 VERIFY_TOLERANCE = 1e-3  # float32 parity is ~1e-6; anything near 1e-3 means a wrong conversion
-
-
-# ---------------------------------------------------------------------------------------------- CLI
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--num-heads",
-        type=int,
-        default=None,
-        help="heads, for facebookresearch checkpoints of non-standard width (default: width / 64)",
-    )
-    parser.add_argument("--image", default=None, help="photo for --verify (default: a scikit-image photo)")
-
-
-def convert_cli(args: argparse.Namespace) -> int:
-    from sedino_jax.checkpoint import check_checkpoint_target, save_checkpoint
-
-    out = Path(args.out)
-    check_checkpoint_target(out, overwrite=args.overwrite)  # refuse before the (slow) conversion
-    if args.num_heads is not None and args.num_heads <= 0:
-        raise ConversionError(f"--num-heads {args.num_heads}: expected a positive number of heads")
-    params, config = convert(args.src, num_heads=args.num_heads)
-    print(f"converted {args.src}: DINOv2 {_describe(config)}, origin {config.origin}")
-    if args.verify:
-        image = None
-        if args.image:
-            from PIL import Image
-
-            try:
-                image = np.asarray(Image.open(args.image).convert("RGB"))
-            except OSError as error:
-                raise SedinoError(f"cannot read --image {args.image}: {error}") from None
-        results = verify(args.src, params, config, image=image)
-        worst = max(rel for per_size in results.values() for _, rel in per_size.values())
-        if worst > VERIFY_TOLERANCE:
-            raise SedinoError(
-                f"verification failed: max relative error {worst:.2e} > {VERIFY_TOLERANCE:g}; "
-                "nothing was written"
-            )
-    save_checkpoint(out, params, {**config.to_dict(), "source": str(args.src)}, overwrite=args.overwrite)
-    print(f"wrote {out}")
-    return 0

@@ -1,26 +1,32 @@
-"""The `sedino` command. Each concept registers its own subcommands; heavy imports happen inside them.
+"""The `sedino` command: one module per command group, each with a `register(subparsers)` that adds its
+parsers, whose `func(args) -> int | None` does the work; heavy imports happen inside the `func`s, so
+`sedino --help` stays fast.
 
-A subcommand module exposes `register(subparsers)`, which adds parsers whose `func(args) -> int | None`
-does the work. Errors a user can fix (`SedinoError`, `OSError`) print as one line and exit with status 2;
-anything else prints one line with a hint to set `SEDINO_DEBUG=1` for the traceback, and exits with 1.
+Errors a user can fix (`SedinoError`, `OSError`) print as one line and exit with status 2; anything else
+prints one line with a hint to set `SEDINO_DEBUG=1` for the traceback, and exits with 1. Every command takes
+`-q/--quiet` (warnings and errors only, no progress bars) and `-v/--verbose` (debug lines too), before or
+after the command's name.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
+import logging
 import sys
 
+from sedino_jax.cli import convert, demo, encode, env, eval, export, serve, train
 from sedino_jax.errors import SedinoError
 
-# Modules that register subcommands, in the order `sedino --help` lists them.
-SUBCOMMAND_MODULES = [
-    "weights_conversion.cli",  # convert
-    "sedino_jax.cli.env",  # env, collect
-    "sedino_jax.cli.encode",  # tags, encode, segment
-    "sedino_jax.cli.demo",  # demo
-    "sedino_jax.cli.eval",  # eval seg, eval policy
-    "sedino_jax.cli.train",  # train aligner, train policy
+# The command groups, in the order `sedino --help` lists them.
+COMMAND_MODULES = [
+    convert,  # convert dinov2 / clip / aligner
+    env,  # env rollout / tasks / picture, collect
+    encode,  # tags, encode, segment
+    demo,  # demo
+    eval,  # eval seg, eval policy
+    train,  # train aligner, train policy
+    export,  # export lerobot
+    serve,  # serve policy
 ]
 
 
@@ -30,9 +36,24 @@ def build_parser() -> argparse.ArgumentParser:
         description="SeDINO in JAX: convert weights, segment and encode images, train, evaluate, simulate.",
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for module_name in SUBCOMMAND_MODULES:
-        importlib.import_module(module_name).register(subparsers)
+    for module in COMMAND_MODULES:
+        module.register(subparsers)
+    _add_verbosity(parser, top=True)
     return parser
+
+
+def _add_verbosity(parser: argparse.ArgumentParser, top: bool = False) -> None:
+    """-q/-v on `parser` and on every parser below it. Below the top they default to SUPPRESS, so that
+    `sedino -q eval seg ...` is not undone by the subcommand's own default."""
+    default = False if top else argparse.SUPPRESS
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("-q", "--quiet", action="store_true", default=default,
+                       help="show warnings and errors only (no info lines, no progress bars)")
+    group.add_argument("-v", "--verbose", action="store_true", default=default, help="show debug lines too")
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in dict.fromkeys(action.choices.values()):  # each parser once (aliases share one)
+                _add_verbosity(sub)
 
 
 def _one_line(error: BaseException) -> str:
@@ -55,9 +76,15 @@ def main(argv: list[str] | None = None) -> int:
     import os
     import warnings
 
-    args = build_parser().parse_args(argv)
+    from sedino_jax.log import StreamsHandler, configured
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.quiet and args.verbose:
+        parser.error("give -q/--quiet or -v/--verbose, not both")
     name = " ".join(p for p in (args.command, getattr(args, "family", None)) if isinstance(p, str))
     debug = os.environ.get("SEDINO_DEBUG", "") not in ("", "0")
+    level = logging.WARNING if args.quiet else logging.DEBUG if args.verbose else logging.INFO
 
     def show_warning(message, category, filename, lineno, file=None, line=None):
         print(f"sedino {name}: warning: {message}", file=sys.stderr)
@@ -66,7 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     if not debug:
         warnings.showwarning = show_warning
     try:
-        return int(args.func(args) or 0)
+        with configured(level, StreamsHandler(prefix=f"sedino {name}: ")):
+            return int(args.func(args) or 0)
     except SedinoError as error:
         if debug:
             raise

@@ -124,6 +124,7 @@ def _rollout(args: argparse.Namespace) -> int:
         cameras=cameras,
         image_size=image_size,
         max_steps=args.max_steps,
+        progress=not args.quiet,
     )
     summary = result.summary()
     for t, row in summary["per_task"].items():
@@ -158,6 +159,11 @@ def _register_collect(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="cap on every task's step budget")
     p.add_argument("--shard-steps", type=int, default=1000, help="steps per episodes-NNNNN.npz shard")
     p.add_argument("--overwrite", action="store_true", help="replace demonstrations already in DIR")
+    p.add_argument("--format", choices=("npz", "lerobot"), default="npz",
+                   help="npz episode shards (default) or a LeRobot v3.0 dataset (the lerobot extra)")
+    from sedino_jax.cli.export import add_lerobot_options
+
+    add_lerobot_options(p)  # --images, --vcodec of --format lerobot
     p.set_defaults(func=_collect)
 
 
@@ -176,6 +182,8 @@ def _collect(args: argparse.Namespace) -> int:
     from sedino_jax.policies.collect import collect
 
     cameras = [c.strip() for c in args.cameras.split(",") if c.strip()]
+    if args.format == "lerobot":  # collect npz shards beside DIR, export them to DIR, drop the shards
+        return _collect_lerobot(args, cameras)
     summary = collect(
         args.out,
         suite=args.suite,
@@ -188,6 +196,7 @@ def _collect(args: argparse.Namespace) -> int:
         tasks_subset=_ints(args.tasks, "--tasks"),
         shard_steps=args.shard_steps,
         overwrite=args.overwrite,
+        progress=not args.quiet,
     )
     for suite, per_task in summary["per_suite"].items():
         for t, row in per_task.items():
@@ -201,3 +210,25 @@ def _collect(args: argparse.Namespace) -> int:
     )
     print(json.dumps({k: summary[k] for k in ("collected", "kept", "failed")}))
     return 0
+
+
+def _collect_lerobot(args: argparse.Namespace, cameras: list[str]) -> int:
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from sedino_jax.policies.lerobot import check_export_target
+
+    out = Path(args.out)
+    check_export_target(out, args.overwrite)  # before the collection, not after it
+    out.absolute().parent.mkdir(parents=True, exist_ok=True)
+    shards = tempfile.mkdtemp(prefix=f".{out.name}-npz-", dir=out.absolute().parent)
+    try:
+        npz = argparse.Namespace(**{**vars(args), "out": shards, "format": "npz", "overwrite": True})
+        _collect(npz)
+        from sedino_jax.cli.export import _export_lerobot
+
+        return _export_lerobot(argparse.Namespace(demos=shards, out=args.out, images=args.images,
+                                                  vcodec=args.vcodec, overwrite=args.overwrite))
+    finally:
+        shutil.rmtree(shards, ignore_errors=True)

@@ -95,15 +95,18 @@ def _eval_seg(args: argparse.Namespace) -> int:
 
     from eval.datasets import get_dataset
     from eval.metrics import markdown_table, write_json
-    from eval.segmentation import METHODS, EvalConfig, build_method, check_writable, evaluate, scored_classes
+    from eval.segmentation import METHODS, EvalConfig, build_method, evaluate, scored_classes
     from sedino_jax.errors import SedinoError
+    from sedino_jax.io import check_writable
 
     if args.limit is not None and args.limit < 1:
         raise SedinoError(f"--limit must be at least 1, got {args.limit}")
-    for path in (args.json, args.markdown):
-        check_writable(path, False)
-    for path in (args.save_predictions, args.panels):
-        check_writable(path, True)
+    outputs = (("--json", args.json, False), ("--markdown", args.markdown, False),
+               ("--save-predictions", args.save_predictions, True), ("--panels", args.panels, True))
+    for flag, path, folder in outputs:  # checked (and made) before any work
+        if path is not None:
+            checked = check_writable(path, flag, directory=folder)
+            (checked if folder else checked.parent).mkdir(parents=True, exist_ok=True)
     methods = list(METHODS) if args.method == "all" else [args.method]
     cfg = EvalConfig(size=args.size, slide=args.slide, crop=args.crop, stride=args.stride, pamr=args.pamr,
                      bg_clean=args.bg_clean, background=args.background, activation=args.activation,
@@ -118,7 +121,8 @@ def _eval_seg(args: argparse.Namespace) -> int:
         method = build_method(name, scored_classes(dataset, cfg), cfg, dinov2=dinov2, clip=clip,
                               aligner=aligner)
         out = evaluate(dataset, method, cfg, limit=args.limit, save_predictions=sub(args.save_predictions),
-                       panels=sub(args.panels), num_panels=args.num_panels)
+                       panels=sub(args.panels), num_panels=args.num_panels,
+                       progress=not args.quiet)
         results.append((name, out.metrics))
         payloads.append(out.metrics.to_json(
             dataset.name, name, images_per_second=round(out.images_per_second, 3),
@@ -198,6 +202,7 @@ def _eval_policy(args: argparse.Namespace) -> int:
         seed=args.seed,
         max_steps=args.max_steps,
         record=args.video_worlds if args.video else 0,
+        progress=not args.quiet,
     )
     frames = result.pop("_frames", None)
     for suite, b in result["suites"].items():

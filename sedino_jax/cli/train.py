@@ -69,7 +69,7 @@ def build_config(args: argparse.Namespace):
 def _train_aligner(args: argparse.Namespace) -> int:
     from train.run import train_aligner
 
-    report = train_aligner(build_config(args), resume=args.resume)
+    report = train_aligner(build_config(args), resume=args.resume, progress=not args.quiet)
     r1, r5 = report["recall@1"], report["recall@5"]
     fmt = lambda x: "n/a" if x is None else f"{x:.3f}"  # noqa: E731
     print(f"{report['steps']} steps in {report['seconds']:.1f} s: final loss {fmt(report['final_loss'])}, "
@@ -146,7 +146,7 @@ def _train_policy(args: argparse.Namespace) -> int:
         save_every=args.save_every,
         bf16=args.bf16,
     )
-    report = train_policy(config, resume=args.resume)
+    report = train_policy(config, resume=args.resume, progress=not args.quiet)
     print(
         f"{report['steps']} steps ({report['start_step']} resumed) in {report['seconds']:.1f} s: loss "
         f"{report['first_loss']:.4f} -> {report['final_loss']:.4f}; policy written to {report['checkpoint']}"

@@ -170,6 +170,10 @@ MUTANTS = [
            "return round((resized - size) / 2)", "return (resized - size) // 2",
            "the trainer's center crop (host and device) floors its offsets instead of rounding half to even",
            ("tests/test_train_aligner.py",)),
+    # ------------------------------------------------------------------ the wheel
+    Mutant("wheel-without-classnames", "pyproject.toml",
+           'eval = ["classnames/*.txt"]', "eval = []",
+           "the wheel leaves out the benchmarks' class-name files", ("tests/test_wheel.py",)),
 ]
 
 

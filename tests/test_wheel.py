@@ -2,9 +2,10 @@
 every data file of the tree, and `sedino eval seg --dataset sim` and `sedino tags` run from it.
 
 How the environment is made, and why (fast, offline, and never able to see the checkout):
-- the wheel is built with `pip wheel --no-deps --no-build-isolation --no-index` from a copy of the files git
-  knows (tracked, and untracked but not ignored), so nothing is written into the checkout and no network
-  is needed; the build uses this environment's setuptools (a test dependency for that reason);
+- the wheel is built with `pip wheel --no-deps --no-build-isolation --no-index` from a copy of the project
+  file, the README and the packages' files that git knows (tracked, and untracked but not ignored), so
+  nothing is written into the checkout and no network is needed; the build uses this environment's
+  setuptools (a test dependency for that reason);
 - `python -m venv --without-pip` makes the environment in a fraction of a second; this environment's pip
   installs the wheel into it (`pip --python`: a real install, with its `sedino` script and RECORD) BEFORE
   the dependencies are made visible, so pip cannot mistake this environment's editable install for the
@@ -35,10 +36,18 @@ INSTRUCTION = "pick up the red bowl and put it on the plate"
 
 
 def _tree_files() -> list[str]:
-    """The files of the working tree that git tracks or would track (not ignored), relative to REPO."""
-    out = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=REPO,
-                         capture_output=True, check=True).stdout.decode()
-    return sorted(name for name in out.split("\0") if name and (REPO / name).is_file())
+    """What the wheel is built from, relative to REPO: the project file, the README and the packages' files
+    that git tracks or would track (not ignored); without git (a copy of the tree), every file there but
+    bytecode."""
+    roots = ("pyproject.toml", "README.md", *PACKAGES)
+    if (REPO / ".git").exists():
+        out = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard", "--",
+                              *roots], cwd=REPO, capture_output=True, check=True).stdout.decode()
+        names = out.split("\0")
+    else:
+        names = [*roots[:2], *(str(p.relative_to(REPO)) for root in PACKAGES for p in (REPO / root).rglob("*")
+                               if "__pycache__" not in p.parts and p.suffix != ".pyc")]
+    return sorted(name for name in names if name and (REPO / name).is_file())
 
 
 def _build_wheel(work: Path) -> Path:

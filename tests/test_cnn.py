@@ -1,0 +1,172 @@
+"""The trainable visual encoders: the `cnn` encoder's GroupNorm and spatial softmax against numpy, the random
+shift against a numpy crop, the streamed image batches against the npz demonstrations read with numpy."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sedino_jax.errors import SedinoError
+from sedino_jax.policies import cnn
+from sedino_jax.policies.data import DemoDataset, EpisodeWriter
+
+
+# ------------------------------------------------------------------------------------------ the CNN
+def test_spatial_softmax_of_one_hot_maps_gives_the_hot_pixels_coordinates():
+    h, w, k = 5, 7, 3
+    hot = [(0, 0), (4, 6), (2, 3)]  # (row, column) per keypoint
+    maps = np.zeros((1, h, w, k), np.float32)
+    for i, (r, c) in enumerate(hot):
+        maps[0, r, c, i] = 1.0
+    # a small temperature makes the softmax one-hot: the keypoint is the hot pixel's centre on [-1, 1]
+    got = np.asarray(cnn.spatial_softmax(jnp.asarray(maps), jnp.asarray(1e-3)))  # (1, K, 2)
+    want = np.asarray([[-1 + 2 * c / (w - 1), -1 + 2 * r / (h - 1)] for r, c in hot])
+    np.testing.assert_allclose(got[0], want, atol=1e-5)
+    # at temperature 1: the softmax-weighted mean of the grid, written out with numpy
+    rng = np.random.default_rng(0)
+    maps = rng.normal(size=(2, h, w, k)).astype(np.float32)
+    got = np.asarray(cnn.spatial_softmax(jnp.asarray(maps), jnp.asarray(0.7)))
+    for b in range(2):
+        for i in range(k):
+            p = np.exp(maps[b, :, :, i] / 0.7)
+            p /= p.sum()
+            x = (p * np.linspace(-1, 1, w)[None, :]).sum()
+            y = (p * np.linspace(-1, 1, h)[:, None]).sum()
+            np.testing.assert_allclose(got[b, i], [x, y], atol=1e-5)
+
+
+def test_groupnorm_of_a_block_normalises_groups_of_sixteen_channels():
+    channels = 64
+    block = cnn.BasicBlock(channels)
+    x = jnp.asarray(np.random.default_rng(1).normal(2.0, 3.0, size=(2, 6, 6, channels)), jnp.float32)
+    params = block.init(jax.random.PRNGKey(0), x)["params"]
+    assert cnn.groups_for(channels) == 4 and cnn.groups_for(8) == 1
+    # the first GroupNorm's output, taken from the block's intermediates
+    _, state = block.apply({"params": params}, x, capture_intermediates=True, mutable=["intermediates"])
+    conv = state["intermediates"]["conv1"]["__call__"][0]
+    norm = np.asarray(state["intermediates"]["norm1"]["__call__"][0])
+    c = np.asarray(conv).reshape(2, 6 * 6, 4, channels // 4)  # (B, positions, groups, channels per group)
+    mean = c.mean(axis=(1, 3), keepdims=True)
+    var = c.var(axis=(1, 3), keepdims=True)
+    want = ((c - mean) / np.sqrt(var + 1e-6)).reshape(norm.shape)  # scale 1, bias 0 at init
+    np.testing.assert_allclose(norm, want, atol=1e-4)
+
+
+def test_encoder_gives_one_token_per_camera_and_uses_each_camera():
+    # 32 px without the max-pool: a 4 x 4 map at the spatial softmax (ResNet's strides would leave 1 x 1)
+    config = cnn.CnnConfig(width=0.125, keypoints=4, dim=8, stem_pool=False, strides=(1, 2, 2, 1))
+    params = cnn.init_cnn_params(config, 32)
+    rng = np.random.default_rng(2)
+    frames = {c: jnp.asarray(rng.integers(0, 255, (3, 32, 32, 3)), jnp.uint8) for c in config.cameras}
+    apply = jax.jit(lambda f: cnn.CnnEncoder(config).apply({"params": params}, f))
+    tokens = apply(frames)
+    assert tokens.shape == (3, 2, 8)
+    # changing the wrist images changes the wrist token only
+    other = dict(frames, wrist=jnp.asarray(rng.integers(0, 255, (3, 32, 32, 3)), jnp.uint8))
+    moved = apply(other)
+    np.testing.assert_array_equal(np.asarray(moved[:, 0]), np.asarray(tokens[:, 0]))
+    assert np.abs(np.asarray(moved[:, 1] - tokens[:, 1])).max() > 1e-3
+    with pytest.raises(SedinoError, match="wrist"):
+        cnn.CnnEncoder(config).apply({"params": params}, {"agentview": frames["agentview"]})
+
+
+# ------------------------------------------------------------------------------------------ augmentation
+def _numpy_shift(images: np.ndarray, offsets: np.ndarray, pad: int) -> np.ndarray:
+    b, h, w, _ = images.shape
+    out = np.empty_like(images)
+    for i in range(b):
+        padded = np.pad(images[i], ((pad, pad), (pad, pad), (0, 0)), mode="edge")
+        dy, dx = offsets[i]
+        out[i] = padded[dy : dy + h, dx : dx + w]
+    return out
+
+
+def test_random_shift_is_an_edge_padded_crop_per_image():
+    rng = np.random.default_rng(3)
+    images = rng.integers(0, 255, (6, 9, 11, 3)).astype(np.uint8)
+    offsets = np.asarray([[0, 0], [8, 8], [4, 4], [0, 8], [8, 0], [3, 6]])
+    got = np.asarray(cnn.shift_images(jnp.asarray(images), jnp.asarray(offsets), 4))
+    np.testing.assert_array_equal(got, _numpy_shift(images, offsets, 4))
+    np.testing.assert_array_equal(got[2], images[2])  # offset (pad, pad) is the identity
+    # a shift of (dy, dx) = (8, 8) moves the content up-left by 4 pixels and repeats the last row/column
+    np.testing.assert_array_equal(got[1, :5, :7], images[1, 4:, 4:])
+    np.testing.assert_array_equal(got[1, -1, -1], images[1, -1, -1])
+    # random_shift draws offsets in [0, 2 pad] per image from the key: equal to the numpy crop at those
+    key = jax.random.PRNGKey(5)
+    drawn = np.asarray(jax.random.randint(key, (6, 2), 0, 9))
+    np.testing.assert_array_equal(
+        np.asarray(cnn.random_shift(key, jnp.asarray(images), 4)), _numpy_shift(images, drawn, 4)
+    )
+    assert len({tuple(o) for o in drawn}) > 1  # per image, not one shift for the batch
+    assert cnn.parse_augment("shift:4") == 4 and cnn.parse_augment(None) == 0
+    with pytest.raises(SedinoError, match="shift:N"):
+        cnn.parse_augment("crop:4")
+
+
+# ------------------------------------------------------------------------------------------ streaming
+SIZE = 8
+
+
+def _demos(path, lengths=(7, 5, 9, 4, 6)):
+    """Episodes with two cameras whose every pixel encodes (camera, episode, step), sharded every 10 steps."""
+    writer = EpisodeWriter(path, ["agentview", "wrist"], SIZE, 0.05, shard_steps=10)
+    rng = np.random.default_rng(0)
+    for e, n in enumerate(lengths):
+        steps = {
+            "proprio": rng.normal(size=(n, 12)).astype(np.float32),
+            "action": rng.uniform(-1, 1, (n, 5)).astype(np.float32),
+            "image_agentview": rng.integers(0, 255, (n, SIZE, SIZE, 3)).astype(np.uint8),
+            "image_wrist": rng.integers(0, 255, (n, SIZE, SIZE, 3)).astype(np.uint8),
+        }
+        writer.add(steps, suite="spatial", task_id=e % 2, instruction=f"task {e % 2}", seed=e, success=True)
+    writer.close()
+    return DemoDataset(path)
+
+
+def _numpy_reference(path):
+    """Every shard read with numpy, concatenated in shard order."""
+    import json
+
+    index = json.loads((path / "index.json").read_text())
+    parts = [np.load(path / f"episodes-{i:05d}.npz") for i in range(index["num_shards"])]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0].files}
+
+
+def test_streamed_batches_are_the_npz_frames_in_the_order_of_the_step_rows(tmp_path):
+    from sedino_jax.policies.data import action_chunks
+    from sedino_jax.policies.stream import FrameCache, stream_batches
+
+    ds = _demos(tmp_path / "demos")
+    assert ds.index["num_shards"] > 2  # rows cross shard borders
+    ref = _numpy_reference(tmp_path / "demos")
+    cache = FrameCache(ds, ["agentview", "wrist"], tmp_path / "cache")
+    chunks, mask = action_chunks(ref["action"], ref["episode"], 3)
+    per_episode = np.asarray([e["instruction_id"] for e in ds.episodes])
+    batches = list(stream_batches(cache, start=2, end=9, batch_size=4, seed=7, horizon=3))
+    assert len(batches) == 7
+    for step, batch in zip(range(2, 9), batches, strict=True):
+        # the rows of a step: the epoch permutation of (seed, epoch), sliced, written out with numpy
+        per_epoch = len(ref["action"]) // 4
+        epoch, i = divmod(step, per_epoch)
+        rows = np.random.default_rng([7, epoch]).permutation(len(ref["action"]))[i * 4 : (i + 1) * 4]
+        np.testing.assert_array_equal(batch["rows"], rows)
+        for cam in ("agentview", "wrist"):
+            np.testing.assert_array_equal(batch["images"][cam], ref[f"image_{cam}"][rows])
+        np.testing.assert_array_equal(batch["proprio"], ref["proprio"][rows])
+        np.testing.assert_array_equal(batch["actions"], chunks[rows])
+        np.testing.assert_array_equal(batch["action_mask"], mask[rows])
+        np.testing.assert_array_equal(batch["instruction_id"], per_episode[ref["episode"][rows]])
+    # deterministic per (seed, step): a resumed stream from step 5 gives the same batches; another seed not
+    again = list(stream_batches(cache, start=5, end=9, batch_size=4, seed=7, horizon=3))
+    for a, b in zip(again, batches[3:], strict=True):
+        np.testing.assert_array_equal(a["images"]["wrist"], b["images"]["wrist"])
+    other = next(stream_batches(cache, start=2, end=3, batch_size=4, seed=8, horizon=3))
+    assert not np.array_equal(other["rows"], batches[0]["rows"])
+    # a second cache over the same directory reuses the files; a rewritten shard is decompressed again
+    stamp = (tmp_path / "cache" / "image_wrist-00000.npy").stat().st_mtime_ns
+    FrameCache(ds, ["wrist"], tmp_path / "cache")
+    assert (tmp_path / "cache" / "image_wrist-00000.npy").stat().st_mtime_ns == stamp
+    with pytest.raises(SedinoError, match="sideview"):
+        FrameCache(ds, ["sideview"], tmp_path / "cache")

@@ -6,25 +6,9 @@ from __future__ import annotations
 
 import base64
 import html
-import platform
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
-
-PACKAGES = (
-    "sedino-jax",
-    "jax",
-    "jaxlib",
-    "flax",
-    "optax",
-    "orbax-checkpoint",
-    "grain",
-    "mujoco",
-    "mujoco-mjx",
-    "numpy",
-    "matplotlib",
-    "pillow",
-)
 
 CSS = """
 body { font-family: system-ui, -apple-system, Segoe UI, Roboto, sans-serif; max-width: 1180px;
@@ -43,35 +27,6 @@ pre { background: #f6f8fa; padding: 0.7em; font-size: 0.85em; border-radius: 4px
 .converted { background: #e7f6ec; color: #135b2c; border: 1px solid #9fd9b0; }
 .muted { color: #666; font-size: 0.9em; }
 """
-
-
-def environment() -> dict:
-    """Devices and library versions of this run."""
-    from importlib import metadata
-
-    import jax
-
-    versions = {}
-    for name in PACKAGES:
-        try:
-            versions[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            versions[name] = None
-    devices = jax.devices()
-    return {
-        "python": platform.python_version(),
-        "platform": platform.platform(),
-        "backend": jax.default_backend(),
-        "devices": [
-            d.platform
-            if getattr(d, "device_kind", d.platform) == d.platform
-            else f"{d.platform}: {d.device_kind}"
-            for d in devices
-        ],
-        "device_count": len(devices),
-        "cpu_count": __import__("os").cpu_count(),
-        "versions": versions,
-    }
 
 
 def _esc(value: Any) -> str:

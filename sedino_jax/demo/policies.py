@@ -1,0 +1,321 @@
+"""Stage 4 of the demo: the scripted expert collects demonstrations, a SeDINO policy is cloned from them, and
+the expert, the cloned policy and uniform random actions run the same held-out episodes of every task, all
+through one compiled rollout program (`SwitchPolicy`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any
+
+from sedino_jax.demo.inputs import HELD_OUT_EPISODE_SEED, Settings
+
+
+class SwitchPolicy:
+    """The scripted expert (params["mode"] 0), the cloned policy (1) or uniform random actions (2), so one
+    compiled rollout program collects the demonstrations and evaluates all three. The branches are
+    `ExpertPolicy`'s, `LearnedPolicy`'s and `RandomPolicy`'s acts; the learned branch gets its proprio
+    normalised with params["mean"/"std"] (the trained policy's statistics) and runs a head built with the
+    identity normalisation, which is what the trained `PolicyModel` computes."""
+
+    name = "switch"
+    privileged = True
+
+    def __init__(self, env, learned):
+        from sedino_jax.sim.policy import ExpertPolicy, RandomPolicy
+
+        self.expert, self.random, self.learned = ExpertPolicy(env), RandomPolicy(env.action_size), learned
+
+    def init(self, rng, obs_spec):
+        return (
+            self.expert.init(rng, obs_spec),
+            self.learned.init(rng, obs_spec),
+            self.random.init(rng, obs_spec),
+        )
+
+    def act(self, params, state, obs, features, rng):
+        import jax
+
+        expert_state, learned_state, random_state = state
+
+        def expert(_):
+            action, s = self.expert.act(None, expert_state, obs, features, rng)
+            return action, (s, learned_state, random_state)
+
+        def learned(_):
+            seen = {k: v for k, v in obs.items() if k in ("rgb", "proprio")}
+            seen["proprio"] = (obs["proprio"] - params["mean"]) / params["std"]
+            action, s = self.learned.act(params["policy"], learned_state, seen, features, rng)
+            return action, (expert_state, s, random_state)
+
+        def random(_):
+            action, s = self.random.act(None, random_state, obs, features, rng)
+            return action, (expert_state, learned_state, s)
+
+        return jax.lax.switch(params["mode"], [expert, learned, random], None)
+
+
+MODES = {"expert": 0, "cloned": 1, "random": 2}
+
+
+def run_episodes(program, env, params, table, episodes, seed: int, worlds: int) -> dict:
+    """Episodes e (task e % tasks, PRNGKey(seed + e), as rollout.evaluate numbers them) in rounds of
+    `worlds` through the compiled program; the last round is padded with copies. Per-episode numpy arrays."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    parts: list[dict] = []
+    for r in range(0, len(episodes), worlds):
+        ep = np.asarray(episodes[r : r + worlds])
+        n = len(ep)
+        padded = np.concatenate([ep, np.repeat(ep[-1:], worlds - n)])
+        rngs = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seed + padded, jnp.int32))
+        task_ids = jnp.asarray(padded % env.num_tasks, jnp.int32)
+        out = jax.device_get(program(rngs, task_ids, params, jnp.asarray(table)[task_ids]))
+        parts.append(
+            {
+                "episode": ep,
+                "task_id": np.asarray(task_ids)[:n],
+                "seed": (seed + ep).astype(np.int64),
+                "success": np.asarray(out["success"])[:n].astype(bool),
+                "length": np.asarray(out["length"])[:n],
+                "tcp": np.swapaxes(out["tcp"], 0, 1)[:n],
+                "proprio": np.swapaxes(out["proprio"], 0, 1)[:n],
+                "action": np.swapaxes(out["action"], 0, 1)[:n],
+                "image": np.swapaxes(out["image_agentview"], 0, 1)[:n],
+            }
+        )
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def worlds_per_round(num_envs: int, backend: str) -> int:
+    """Worlds per compiled round: at most --num-envs (and rollout.CPU_MAX_WORLDS on the CPU), and a divisor
+    of 10 where possible, so that rounds of every task's episodes are not padded."""
+    from sedino_jax.sim.rollout import CPU_MAX_WORLDS
+
+    cap = min(num_envs, CPU_MAX_WORLDS) if backend == "cpu" else num_envs
+    if cap >= 10:
+        return cap - cap % 10
+    return max(d for d in (1, 2, 5) if d <= cap)
+
+
+@dataclasses.dataclass
+class _Rollouts:
+    """The compiled rollout program of the three policies and what it runs on."""
+
+    env: Any  # TabletopEnv, agentview at `size`
+    towers: Any  # policies.features.Towers (frozen, SeDINO)
+    head: dict  # the policy head's settings, shared by the model and the trainer
+    untrained: Any  # PolicyModel with the seed's initial head
+    program: Any  # jitted (rngs, task_ids, params, instruction features) -> episode arrays
+    table: Any  # (tasks, F) instruction features
+    num_steps: int
+    worlds: int  # per compiled round
+    size: int
+
+
+def stage_policies(
+    args, settings: Settings, out: Path, dino, clip, phi, summary: dict, figures: dict, random_label: bool
+) -> None:
+    """Expert demonstrations -> behaviour cloning of a SeDINO policy -> expert, cloned and random on the same
+    held-out episodes of every task, all through one compiled rollout program."""
+    rollouts = _rollout_program(args, settings, dino, clip, phi)
+    demonstrations, demos = _collect(args, settings, out, rollouts)
+    bc, trained = _clone(args, settings, out, rollouts)
+    results, runs = _evaluate(args, settings, rollouts, trained)
+    summary["policy"] = {
+        **results,
+        "demonstrations": demonstrations,
+        "training": {
+            k: bc[k]
+            for k in ("steps", "first_loss", "final_loss", "seconds", "demo_steps", "episodes", "checkpoint")
+        },
+        "encoder": "sedino",
+        "image_size": rollouts.size,
+        "episode_steps": rollouts.num_steps,
+        "worlds_per_round": rollouts.worlds,
+        "held_out_seed": HELD_OUT_EPISODE_SEED,
+        "episodes_per_task": settings.eval_per_task,
+        "max_steps": settings.max_steps,
+    }
+    from sedino_jax.demo import figures as figs
+
+    figures["success"] = figs.success_bars(results, random_label)
+    figures["bc_loss"] = figs.bc_curve(out / "policy" / "losses.jsonl", random_label)
+    gif = figs.rollout_gif({name: runs[name] for name in ("expert", "cloned", "random")}, random_label)
+    (out / "rollout.gif").write_bytes(gif)
+    figures["rollout_gif"] = gif
+
+
+def _rollout_program(args, settings: Settings, dino, clip, phi) -> _Rollouts:
+    """The agentview env, the frozen SeDINO towers, an untrained policy and one compiled rollout program
+    that runs the expert, a policy head or random actions (collecting demonstrations on the way)."""
+    import jax
+    import numpy as np
+
+    from sedino_jax.policies.features import Towers
+    from sedino_jax.policies.model import PolicyConfig, PolicyModel, init_head_params
+    from sedino_jax.sim import rollout, xla
+    from sedino_jax.sim.env import EnvConfig, TabletopEnv
+
+    s = settings.policy_image
+    env = TabletopEnv(EnvConfig(suite=args.suite, camera="agentview", image_size=(s, s)))
+    towers = Towers("sedino", clip=clip, dinov2=dino, aligner=phi, tower_size=s, grid=2)
+    head = dict(encoder="sedino", horizon=4, width=64, mlp_dim=128, grid=2, tower_size=s)
+    config = PolicyConfig(
+        **head, image_size=s, max_tags=towers.max_tags, dim=towers.dim, text_dim=towers.text_dim
+    )
+    untrained = PolicyModel(config, init_head_params(config, args.seed), towers)
+    limits = np.asarray(env.tables.max_steps)
+    num_steps = int(limits.max() if settings.max_steps is None else min(limits.max(), settings.max_steps))
+    worlds = worlds_per_round(args.num_envs, jax.default_backend())
+    program = xla.jit(
+        rollout.episode_fn(
+            env,
+            SwitchPolicy(env, untrained.policy()),
+            num_steps,
+            demos=True,
+            cameras=("agentview",),
+            image_size=(s, s),
+            max_steps=settings.max_steps,
+        )
+    )
+    table = towers.instruction_table(env.instructions)  # (tasks, F)
+    return _Rollouts(env, towers, head, untrained, program, table, num_steps, worlds, s)
+
+
+def _collect(args, settings: Settings, out: Path, r: _Rollouts) -> tuple[dict, dict]:
+    """The expert's demonstrations (episode e of the seed, as sedino collect numbers them); the successful
+    ones written to OUT/demos. Returns the summary's block and the episodes."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from sedino_jax.policies.data import EpisodeWriter
+
+    env, s = r.env, r.size
+    identity = {"mean": jnp.zeros(12, jnp.float32), "std": jnp.ones(12, jnp.float32)}
+    demo_ids = np.arange(settings.demos_per_task * env.num_tasks)
+    print(
+        f"[4/4] policies: the expert collects {len(demo_ids)} demonstrations ({settings.demos_per_task} per "
+        f"task, {r.num_steps}-step budget, {r.worlds} worlds per round, agentview {s}x{s}); compiling the "
+        "rollout program"
+    )
+    t0 = time.perf_counter()
+    params = {"mode": jnp.int32(MODES["expert"]), "policy": r.untrained.rollout_params, **identity}
+    demos = run_episodes(r.program, env, params, r.table, demo_ids, args.seed, r.worlds)
+    collect_seconds = time.perf_counter() - t0
+    writer = EpisodeWriter(out / "demos", ["agentview"], s, env.config.ctrl_dt, shard_steps=2000)
+    for i in np.flatnonzero(demos["success"]):
+        n = int(demos["length"][i])
+        t = int(demos["task_id"][i])
+        writer.add(
+            {
+                "proprio": demos["proprio"][i, :n],
+                "action": demos["action"][i, :n],
+                "image_agentview": demos["image"][i, :n],
+            },
+            suite=args.suite,
+            task_id=t,
+            instruction=env.instructions[t],
+            seed=int(demos["seed"][i]),
+            success=True,
+        )
+    kept = int(demos["success"].sum())
+    writer.close(
+        suite=args.suite, collected=len(demo_ids), kept=kept, failed=len(demo_ids) - kept, seed=args.seed
+    )
+    print(
+        f"      kept {kept} of {len(demo_ids)} expert runs ({time.perf_counter() - t0:.0f} s incl. compile)"
+    )
+    if kept == 0:
+        from sedino_jax.errors import SedinoError
+
+        raise SedinoError("the expert solved none of the demonstration episodes; nothing to clone")
+    block = {
+        "collected": len(demo_ids),
+        "kept": kept,
+        "per_task": settings.demos_per_task,
+        "seed": args.seed,
+        "seconds": round(collect_seconds, 1),
+        "folder": "demos",
+        "steps": int(sum(int(demos["length"][i]) for i in np.flatnonzero(demos["success"]))),
+    }
+    return block, demos
+
+
+def _clone(args, settings: Settings, out: Path, r: _Rollouts) -> tuple[dict, Any]:
+    """Behaviour cloning (train.policy.train_policy) on the frozen towers; its report and the trained
+    model."""
+    from sedino_jax.policies.model import PolicyModel
+    from train.policy import PolicyTrainConfig, train_policy
+
+    t0 = time.perf_counter()
+    bc = train_policy(
+        PolicyTrainConfig(
+            demos=str(out / "demos"),
+            out=str(out / "policy"),
+            steps=settings.bc_steps,
+            batch_size=64,
+            lr=1e-3,
+            warmup=20,
+            save_every=settings.bc_steps,
+            seed=args.seed,
+            **{k: v for k, v in r.head.items()},
+        ),
+        towers=r.towers,
+        progress=True,
+    )
+    trained = PolicyModel.load(out / "policy", towers=r.towers)
+    print(
+        f"      cloned a SeDINO policy: BC loss {bc['first_loss']:.4f} -> {bc['final_loss']:.4f} in "
+        f"{bc['steps']} steps ({time.perf_counter() - t0:.0f} s)"
+    )
+    return bc, trained
+
+
+def _evaluate(args, settings: Settings, r: _Rollouts, trained) -> tuple[dict[str, dict], dict[str, dict]]:
+    """The same held-out episodes for the expert, the cloned policy and random actions: per policy the
+    summary's block (success, Wilson interval, per task, per episode) and the episodes' arrays."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from sedino_jax.policies import metrics
+
+    env = r.env
+    eval_ids = np.arange(settings.eval_per_task * env.num_tasks)
+    cloned_params = {
+        "mode": jnp.int32(MODES["cloned"]),
+        "policy": trained.rollout_params,
+        "mean": jnp.asarray(trained.config.proprio_mean, jnp.float32),
+        "std": jnp.asarray(trained.config.proprio_std, jnp.float32),
+    }
+    results: dict[str, dict] = {}
+    runs: dict[str, dict] = {}
+    for name in ("expert", "cloned", "random"):
+        t0 = time.perf_counter()
+        p = dict(cloned_params, mode=jnp.int32(MODES[name]))
+        run = run_episodes(r.program, env, p, r.table, eval_ids, HELD_OUT_EPISODE_SEED, r.worlds)
+        records = metrics.episode_records(
+            args.suite,
+            run["task_id"],
+            run["seed"],
+            run["success"],
+            run["length"],
+            run["tcp"],
+            env.instructions,
+            env.config.ctrl_dt,
+        )
+        block = metrics.summarise(records)[args.suite]
+        block["seconds"] = round(time.perf_counter() - t0, 1)
+        block["episode_results"] = [
+            {k: rec[k] for k in ("task_id", "seed", "success", "length")} for rec in records
+        ]
+        results[name], runs[name] = block, run
+        lo, hi = block["ci95"]
+        print(
+            f"      {name:7s} success {block['success_rate']:.2f} [{lo:.2f}, {hi:.2f}] over "
+            f"{block['episodes']} held-out episodes ({block['seconds']:.0f} s)"
+        )
+    return results, runs

@@ -29,7 +29,10 @@ from typing import Any
 import numpy as np
 
 from sedino_jax.errors import SedinoError
+from sedino_jax.log import get_logger
 from sedino_jax.policies import metrics
+
+log = get_logger(__name__)
 
 SUITE_CHOICES = ("spatial", "object", "goal", "long", "all")
 DEFAULT_SEED = 10_000  # held out from `sedino collect`'s default seeds 0, 1, ...
@@ -271,7 +274,7 @@ def evaluate_host(
         worlds, _ = rollout.check_counts(num_envs, len(ids), seed + int(ids.max()) - len(ids) + 1)
         worlds, rounds, note = rollout.plan_rounds(worlds, len(ids), jax.default_backend())
         if note:
-            print(note)
+            log.info(note)
         limits = np.asarray(env_s.tables.max_steps)
         if max_steps is not None:
             limits = np.minimum(limits, max_steps)

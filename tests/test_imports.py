@@ -153,12 +153,34 @@ def test_no_import_cycle(graph):
     assert not cycles, cycles
 
 
+def _imports_argparse(path: Path) -> bool:
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import) and any(a.name.split(".")[0] == "argparse" for a in node.names):
+            return True
+        if isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "argparse":
+            return True
+    return False
+
+
+def test_only_the_commands_package_parses_arguments():
+    """Argument parsing lives in sedino_jax.cli; the modules that compute take typed arguments."""
+    modules = _modules()
+    parsing = sorted(name for name, path in modules.items() if _imports_argparse(path))
+    assert parsing and all(layer(name) == "cli" for name in parsing), parsing
+
+
 def test_a_cycle_and_an_upward_import_would_be_caught(tmp_path):
     """The checks above on a made-up graph: they can fail."""
     assert not _allowed("sedino_jax.towers.dinov2", "weights_conversion.dinov2")
     assert not _allowed("sedino_jax.encoder.encoder", "sedino_jax.loading")
     assert not _allowed("sedino_jax.sim.env", "sedino_jax.towers.dinov2")
     assert _allowed("sedino_jax.loading", "weights_conversion.dinov2")
+    assert _allowed("sedino_jax.cli.eval", "sedino_jax.demo.run")
+    assert not _allowed("sedino_jax.demo.run", "sedino_jax.cli.encode")  # the layer above the demo's
+    assert layer("sedino_jax.demo") == layer("sedino_jax.demo.figures") == "commands"
+    parser = tmp_path / "p.py"
+    parser.write_text("def f():\n    from argparse import Namespace\n")
+    assert _imports_argparse(parser)
     path = tmp_path / "m.py"
     path.write_text("from . import other\nimport weights_conversion.dinov2\n")
     modules = {"pkg.m": path, "pkg.other": path, "weights_conversion.dinov2": path}

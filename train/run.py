@@ -35,7 +35,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from sedino_jax.errors import SedinoError
+from sedino_jax.log import get_logger
 from train.config import AlignerTrainConfig, validate
+
+log = get_logger(__name__)
 
 # Test hook: kill the process (SIGKILL) right after the async save of this step has been started.
 _KILL_AFTER_SAVE_ENV = "SEDINO_TRAIN_KILL_AFTER_SAVE"
@@ -209,7 +212,7 @@ def train_aligner(config: AlignerTrainConfig, *, resume: bool = False, progress:
         shown = ", ".join(skipped[: config.max_skipped_names])
         extra = len(skipped) - config.max_skipped_names
         more = f" and {extra} more" if extra > 0 else ""
-        print(f"skipped {len(skipped)} unreadable image(s): {shown}{more} (all in {out / 'skipped.txt'})")
+        log.info(f"skipped {len(skipped)} unreadable image(s): {shown}{more} (all in {out / 'skipped.txt'})")
     if train.num_pairs < config.batch_size:
         raise SedinoError(f"{train.num_pairs} training pairs are fewer than the batch size "
                           f"{config.batch_size}")
@@ -240,7 +243,7 @@ def train_aligner(config: AlignerTrainConfig, *, resume: bool = False, progress:
         abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=replicated), state)
         state = manager.restore(restored_step, args=ocp.args.StandardRestore(abstract))
         _truncate_metrics(metrics_path, restored_step)
-        print(f"resumed from {ckpt_dir / str(restored_step)} (step {restored_step} of {total})")
+        log.info(f"resumed from {ckpt_dir / str(restored_step)} (step {restored_step} of {total})")
     else:  # a fresh run (or --resume with nothing saved yet)
         metrics_path.unlink(missing_ok=True)
 

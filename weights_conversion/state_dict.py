@@ -18,6 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from sedino_jax.errors import ConversionError
+from sedino_jax.log import get_logger
+
+log = get_logger(__name__)
 
 StateDict = dict[str, np.ndarray]
 
@@ -196,11 +199,11 @@ def read_hf_directory(directory: str | os.PathLike) -> StateDict:
 def read_state_dict(source: str | os.PathLike) -> StateDict:
     """Weights from a Hugging Face directory or a single checkpoint file."""
     source = Path(source)
-    if source.is_dir():
-        return read_hf_directory(source)
-    if source.is_file():
-        return read_file(source)
-    raise ConversionError(f"{source} does not exist")
+    if not (source.is_dir() or source.is_file()):
+        raise ConversionError(f"{source} does not exist")
+    state = read_hf_directory(source) if source.is_dir() else read_file(source)
+    log.debug(f"read {len(state)} tensors ({sum(v.size for v in state.values())} values) from {source}")
+    return state
 
 
 def strip_prefix(state: StateDict, prefixes: Iterable[str]) -> StateDict:

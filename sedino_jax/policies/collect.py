@@ -16,8 +16,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from sedino_jax.errors import SedinoError
+from sedino_jax.log import get_logger
 from sedino_jax.policies.data import EpisodeWriter
 from sedino_jax.sim import tasks
+
+log = get_logger(__name__)
 
 SUITE_CHOICES = (*tasks.SUITES, "all")
 
@@ -69,7 +72,7 @@ def collect(
         wanted = np.sort(np.asarray(wanted))
         worlds, rounds, note = rollout.plan_rounds(num_envs, len(wanted), jax.default_backend())
         if note:
-            print(note)
+            log.info(note)
         limits = np.asarray(env.tables.max_steps)
         num_steps = int(limits.max() if max_steps is None else min(limits.max(), max_steps))
         run = xla.jit(

@@ -6,6 +6,8 @@ import contextlib
 import io
 import sys
 
+from sedino_jax.log import get_logger
+
 _NOISE = ("Failed to import warp", "Failed to import mujoco_warp")
 
 
@@ -23,7 +25,7 @@ def _import_mjx_quietly() -> None:
     finally:
         for line in buffer.getvalue().splitlines():
             if not line.startswith(_NOISE):
-                print(line)
+                get_logger(__name__).info(line)
 
 
 _import_mjx_quietly()

@@ -21,10 +21,13 @@ import numpy as np
 from flax import struct
 
 from sedino_jax.errors import SedinoError
+from sedino_jax.log import get_logger
 from sedino_jax.policies.encoders import state_tokens
 from sedino_jax.sim import render, xla
 from sedino_jax.sim.env import CAMERAS, TabletopEnv
 from sedino_jax.sim.policy import PRIVILEGED, ExpertPolicy, Policy, RandomPolicy, is_privileged, policy_name
+
+log = get_logger(__name__)
 
 POLICIES = ("expert", "random")
 # On XLA:CPU (jaxlib 0.10.2, 2 cores) a vmapped step over 40 worlds never returned (all threads parked on a
@@ -293,12 +296,12 @@ def evaluate(
         )
     num_envs, rounds, note = plan_rounds(num_envs, episodes, jax.default_backend())
     if note:
-        print(note)
+        log.info(note)
     limits = np.asarray(env.tables.max_steps)
     num_steps = int(limits.max() if max_steps is None else min(limits.max(), max_steps))
     if demos and cameras:
         gb = episodes * num_steps * len(cameras) * image_size * image_size * 3 / 1e9
-        print(
+        log.info(
             f"note: the demonstrations hold {gb:.2f} GB of uint8 images ({episodes} episodes x {num_steps} "
             f"steps x {len(cameras)} cameras x {image_size}x{image_size}x3)"
         )

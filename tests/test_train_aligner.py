@@ -184,12 +184,18 @@ def test_learns_drawn_captions_and_segment_uses_phi(towers, shapes, tmp_path, ca
     assert (tmp_path / "seg" / "square_labels.png").is_file()
 
 
+# argv: the config as JSON, "fresh" or "resume", and the step whose checkpoint save SIGKILLs the child right
+# after it has been started (-1: none), through the trainer's `after_save` hook
 _RUN = """
-import json, sys
+import json, os, signal, sys
 from train.config import AlignerTrainConfig
 from train.run import train_aligner
 config = AlignerTrainConfig(**json.loads(sys.argv[1]))
-report = train_aligner(config, resume=sys.argv[2] == "resume", progress=False)
+kill_at = int(sys.argv[3])
+def after_save(step):
+    if step == kill_at:
+        os.kill(os.getpid(), signal.SIGKILL)
+report = train_aligner(config, resume=sys.argv[2] == "resume", progress=False, after_save=after_save)
 print("REPORT", json.dumps(report))
 """
 
@@ -203,11 +209,10 @@ def _cpu_env(devices: int) -> dict:
 def _subprocess(config, mode="fresh", devices=1, kill_after_save=None):
     import dataclasses
 
-    env = _cpu_env(devices)
-    if kill_after_save is not None:
-        env["SEDINO_TRAIN_KILL_AFTER_SAVE"] = str(kill_after_save)
-    return subprocess.Popen([sys.executable, "-c", _RUN, json.dumps(dataclasses.asdict(config)), mode],
-                            env=env, cwd=str(REPO), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    kill = str(-1 if kill_after_save is None else kill_after_save)
+    return subprocess.Popen([sys.executable, "-c", _RUN, json.dumps(dataclasses.asdict(config)), mode, kill],
+                            env=_cpu_env(devices), cwd=str(REPO), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
 
 
 def _wait(proc):

@@ -24,9 +24,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import signal
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -39,9 +38,6 @@ from sedino_jax.log import get_logger
 from train.config import AlignerTrainConfig, validate
 
 log = get_logger(__name__)
-
-# Test hook: kill the process (SIGKILL) right after the async save of this step has been started.
-_KILL_AFTER_SAVE_ENV = "SEDINO_TRAIN_KILL_AFTER_SAVE"
 
 
 @dataclasses.dataclass
@@ -166,8 +162,9 @@ def _validation_metrics(params, val: Split, config, loss_fn, scores_fn, batch: i
 
 
 def train_aligner(config: AlignerTrainConfig, *, resume: bool = False, progress: bool = True,
-                  towers: tuple | None = None) -> dict:
-    """Run one training (see the module docstring); returns the report `--json` writes."""
+                  towers: tuple | None = None, after_save: Callable[[int], None] | None = None) -> dict:
+    """Run one training (see the module docstring); returns the report `--json` writes. `after_save(step)`
+    is called right after the (asynchronous) save of each checkpoint has been started."""
     import orbax.checkpoint as ocp
     from tqdm import tqdm
 
@@ -259,7 +256,6 @@ def train_aligner(config: AlignerTrainConfig, *, resume: bool = False, progress:
             last_line = {**last_line, **row}
             if "val_loss" in row:
                 last_val = {k: v for k, v in row.items() if k.startswith(("val", "recall"))}
-    kill_at = int(os.environ.get(_KILL_AFTER_SAVE_ENV, "-1"))
     bar = tqdm(total=total, initial=step, unit="step", desc="train φ", disable=not progress,
                dynamic_ncols=True)
     tick = time.perf_counter()
@@ -297,8 +293,8 @@ def train_aligner(config: AlignerTrainConfig, *, resume: bool = False, progress:
                 last_line = {**last_line, **line}
             if step % config.save_every == 0 or step == total:
                 manager.save(step, args=ocp.args.StandardSave(state), force=True)
-                if step == kill_at:
-                    os.kill(os.getpid(), signal.SIGKILL)
+                if after_save is not None:
+                    after_save(step)
     bar.close()
     manager.wait_until_finished()
     best_manager.wait_until_finished()

@@ -23,11 +23,11 @@ from eval.segmentation import (
     build_method,
     evaluate,
     evaluate_predictions,
-    pamr_padded,
     scored_classes,
-    window_starts,
 )
 from sedino_jax.cli import main as sedino_main
+from sedino_jax.encoder.pamr import pamr
+from sedino_jax.encoder.windows import window_starts
 from sedino_jax.errors import SedinoError
 
 SIZE = 112  # a multiple of both DINOv2's 14 and CLIP's 16
@@ -195,21 +195,24 @@ def test_class_files_parse_with_the_shared_syntax():
     assert ds.dataset_class_names("voc20")[0] == ["aeroplane", "airplane", "aircraft"]
 
 
-def test_window_grid_matches_segmenter():
-    from sedino_jax.encoder.segmentation import _windows
+def _mmseg_starts(n, crop, stride):
+    """mmseg's slide_inference loop: y2 = min(i·stride + crop, n), y1 = max(y2 - crop, 0)."""
+    grids = max(n - crop + stride - 1, 0) // stride + 1
+    return sorted({max(min(i * stride + crop, n) - crop, 0) for i in range(grids)})
 
+
+def test_window_grid_matches_mmseg():
     for n, crop, stride in [(597, 448, 224), (448, 448, 224), (300, 448, 224), (1000, 448, 100)]:
-        assert [(y, 0) for y in window_starts(n, crop, stride)] == _windows(n, 1, crop, stride)
+        assert window_starts(n, crop, stride) == _mmseg_starts(n, crop, stride)
+    assert window_starts(597, 448, 224) == [0, 149] and window_starts(300, 448, 224) == [0]
 
 
-def test_pamr_padded_equals_pamr_on_the_crop():
-    from sedino_jax.encoder.segmentation import pamr
-
+def test_pamr_of_a_padded_canvas_equals_pamr_on_the_crop():
     rng = np.random.default_rng(3)
     image = rng.uniform(0, 255, (3, 13, 17)).astype(np.float32)
     masks = rng.uniform(0, 1, (2, 13, 17)).astype(np.float32)
     h, w = 9, 12
-    padded = np.asarray(pamr_padded(image, masks, np.array([h, w]), 3, (1, 2, 4)))[:, :h, :w]
+    padded = np.asarray(pamr(image, masks, 3, (1, 2, 4), valid=np.array([h, w])))[:, :h, :w]
     np.testing.assert_allclose(padded, np.asarray(pamr(image[:, :h, :w], masks[:, :h, :w], 3, (1, 2, 4))),
                                rtol=1e-5, atol=1e-6)
 
@@ -250,7 +253,7 @@ def reference_labels(method, cfg, sample, background):
     masks upsampled with resize_bilinear, averaged, resized back, PAMR, background, argmax."""
     import jax.numpy as jnp
 
-    from sedino_jax.encoder.segmentation import _windows, pamr, resize_bilinear
+    from sedino_jax.encoder.segmentation import resize_bilinear
     from sedino_jax.towers.image import resize
 
     h0, w0 = sample.label.shape
@@ -264,7 +267,8 @@ def reference_labels(method, cfg, sample, background):
     norm = (resized / 255.0 - np.asarray(method.mean)) / np.asarray(method.std)
     crop = cfg.window
     total, count = 0.0, np.zeros((h1, w1))
-    for y, x in _windows(h1, w1, crop, cfg.step) if cfg.slide else [(0, 0)]:
+    corners = [(y, x) for y in _mmseg_starts(h1, crop, cfg.step) for x in _mmseg_starts(w1, crop, cfg.step)]
+    for y, x in corners if cfg.slide else [(0, 0)]:
         window = norm[y : y + crop, x : x + crop]
         wh, ww = window.shape[:2]
         window = np.pad(window, ((0, crop - wh), (0, crop - ww), (0, 0)))
@@ -313,6 +317,53 @@ def test_pipeline_matches_per_image_reference(towers, voc_root, tmp_path):
 
 def _models(towers):
     return {k: towers[k] for k in ("dinov2", "clip", "aligner")}
+
+
+def _voc_classes_flag(dataset):
+    """voc21's classes without the background, in `sedino segment --classes` syntax (same label order)."""
+    return ",".join(";".join(names) for names in dataset.class_names[1:])
+
+
+def test_segment_and_eval_seg_give_the_same_label_map(towers, photos, tmp_path, capsys):
+    """One engine: `sedino segment` (the CLI) and `evaluate` under its protocol (PIL bicubic, shortest edge,
+    slide windows, background cleaning, PAMR, dino-aligner) give the same labels for one image; and
+    `Segmenter` under mmseg's protocol with the sedino method gives `sedino eval seg`'s saved labels."""
+    from sedino_jax.encoder.encoder import SedinoEncoder
+    from sedino_jax.encoder.segmentation import Segmenter
+
+    image = np.ascontiguousarray(photos["voc"][60:260, 100:400])  # (200, 300): 3 windows along the width
+    label = np.zeros(image.shape[:2], np.int64)
+    root = make_layout(tmp_path / "one", "voc21", [("photo", image, label)])
+    dataset = ds.get_dataset("voc21", root)
+    weights = ["--dinov2", str(towers["root"] / "hf_dino"), "--clip", str(towers["root"] / "hf_clip"),
+               "--aligner", str(towers["root"] / "phi")]
+    # background 0.5: random towers' sigmoid scores sit near it, so classes and background both win
+    common = ["--size", str(SIZE), "--slide", "--stride", "42", "--bg-clean", "--pamr", "--background", "0.5"]
+    decoded = dataset.load(0).image  # the JPEG as both commands read it
+
+    Image.fromarray(decoded).save(tmp_path / "photo.png")
+    assert sedino_main(["segment", str(tmp_path / "photo.png"), "--classes", _voc_classes_flag(dataset),
+                        "--out", str(tmp_path / "seg"), *common, *weights]) == 0
+    segmented = np.asarray(Image.open(tmp_path / "seg" / "photo_labels.png"))
+    cfg = EvalConfig(size=SIZE, slide=True, stride=42, bg_clean=True, pamr=True, background=0.5,
+                     rescale="shortest-edge", resize_method="bicubic", antialias=True, round_uint8=True,
+                     batch=1)
+    method = build_method("dino-aligner", scored_classes(dataset, cfg), cfg, **_models(towers))
+    evaluate(dataset, method, cfg, save_predictions=str(tmp_path / "eval"), progress=False)
+    evaluated = _saved(tmp_path / "eval", dataset)["photo"]
+    assert len(np.unique(segmented)) > 2  # several classes win somewhere: the maps can disagree
+    np.testing.assert_array_equal(segmented, evaluated)
+
+    assert sedino_main(["eval", "seg", "--dataset", "voc21", "--root", root, "--method", "sedino", *common,
+                        "--save-predictions", str(tmp_path / "cli"), *weights]) == 0
+    capsys.readouterr()
+    encoder = SedinoEncoder(towers["dinov2"], towers["clip"], towers["aligner"], image_size=SIZE)
+    segmenter = Segmenter(encoder, method="sedino", size=SIZE, slide=True, stride=42, bg_clean=True,
+                          pamr=True, background=0.5, rescale="mmseg", resize_method="bilinear",
+                          antialias=False, round_uint8=False)
+    result = segmenter(decoded, dataset.class_names[1:])
+    assert len(np.unique(result.labels)) > 2
+    np.testing.assert_array_equal(result.labels, _saved(tmp_path / "cli", dataset)["photo"])
 
 
 def test_slide_equals_whole_image_when_one_window_covers_it(towers, photos, tmp_path):
@@ -488,7 +539,7 @@ def test_cli_all_methods_json_table_and_saved_predictions(towers, voc_root, tmp_
 @pytest.mark.parametrize("argv,match", [
     (["--dataset", "voc21", "--root", "{tmp}/nowhere"], "no such folder"),
     (["--dataset", "ade20k", "--root", "{tmp}"], "ADEChallengeData2016"),
-    (["--dataset", "voc21", "--root", "{tmp}", "--json", "{tmp}"], "is a folder"),
+    (["--dataset", "voc21", "--root", "{tmp}", "--json", "{tmp}"], "is a directory"),
 ])
 def test_cli_bad_input_is_one_clean_line(argv, match, tmp_path, capsys):
     argv = [a.format(tmp=tmp_path) for a in argv]

@@ -103,7 +103,8 @@ def test_preprocess_matches_host_processor(photos, size, crop):
 
 
 def test_device_options_of_the_processors_equal_the_host(photos):
-    from sedino_jax.encoder.segmentation import _prepare
+    from sedino_jax.encoder.segmentation import SegmentationConfig
+    from sedino_jax.encoder.windows import plan, source_image
     from sedino_jax.towers.clip import preprocess_images
 
     images = [photos["chelsea"], photos["coffee"]]  # different sizes: one device call each
@@ -115,9 +116,11 @@ def test_device_options_of_the_processors_equal_the_host(photos):
     on_device = host_preprocess(batch, shortest_edge=70, crop_size=56, device=True)
     on_host = host_preprocess(batch, shortest_edge=70, crop_size=56)
     np.testing.assert_array_equal(np.asarray(on_device), on_host)
-    # the segmenter's window: the whole image resized to a square with PIL bicubic, normalised
-    expected = normalize(_pil_resize(photos["voc"], (56, 56), "bicubic"), IMAGENET_MEAN, IMAGENET_STD)
-    np.testing.assert_array_equal(np.asarray(_prepare(jnp.asarray(photos["voc"]), (56, 56))), expected)
+    # the segmenter's window source (whole image, 56): PIL's bicubic on the host, the device's exact path
+    cfg = SegmentationConfig(size=56)
+    source = source_image(photos["voc"], plan(0, *photos["voc"].shape[:2], cfg), cfg)
+    on_device = resize(jnp.asarray(photos["voc"]), (56, 56), "bicubic", round_uint8=True)
+    np.testing.assert_array_equal(source, np.asarray(on_device))
 
 
 # ------------------------------------------------------------------------------------------ vs PyTorch

@@ -13,12 +13,9 @@ from PIL import Image
 from tiny_towers import hf_towers
 
 from sedino_jax.cli import main as sedino_main
-from sedino_jax.encoder.segmentation import (
-    Segmenter,
-    background_clean,
-    pamr,
-    resize_bilinear,
-)
+from sedino_jax.encoder.pamr import pamr
+from sedino_jax.encoder.scoring import background_clean
+from sedino_jax.encoder.segmentation import Segmenter, resize_bilinear
 
 SIZE = 56
 

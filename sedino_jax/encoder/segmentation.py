@@ -1,24 +1,25 @@
 """Open-vocabulary segmentation with SeDINO / Talk2DINO: label every pixel with one of a list of classes.
 
-Per window (the whole image resized to size×size, or slide windows of the short-side-resized image):
-    v = DINOv2 patch features (h, w, D);  τ_c,s = φ(mean over templates of CLIP(template(synonym s)))
-    score_c = max_s cos(v_p, τ_c,s)                       per-class cosine map        (C, h, w)
-    mask_c  = sigmoid(score_c)   or  softmax_c(score_c / temperature)
-    optional background cleaning (Talk2DINO): mix in head attention maps weighted by softmax over heads of
-        the head–text similarity: mask = (mask + λ·attn_c) / (1 + λ), attn_c min-max scaled to mask's range
-    bilinear upsampling (align_corners=True) to the window, windows averaged, upsampled to the image
-optional PAMR refinement (10 iterations, dilations 1, 2, 4, 8, 12, 24) on the image, then
-labels = argmax over [background channel (a constant, 0.55 for sigmoid in Talk2DINO), classes]:
-0 = background, c + 1 = class c (without a background channel, c = class c).
+One engine serves `Segmenter` (one image, `sedino segment`) and `eval.segmentation.evaluate` (datasets,
+sharded over devices): a batch of images of mixed sizes, padded into one canvas, goes through one compiled
+program (`engine`), every size entering as matrices (`encoder.windows`):
+    windows: the image resized (whole: size×size; slide: short side `size`, crop×crop windows at `stride`)
+    per window, a method's masks in activation space (`encoder.scoring`: sedino, dino-aligner, maskclip;
+        sigmoid or softmax; optional background cleaning), bilinear upsampling (align_corners) to the window
+    windows averaged where they overlap, upsampled (align_corners) to the image
+    optional PAMR refinement (10 iterations, dilations 1, 2, 4, 8, 12, 24) on the image (`encoder.pamr`)
+    labels = argmax over [background channel (a constant, 0.55 for sigmoid in Talk2DINO), classes]:
+    0 = background, c + 1 = class c (without a background channel, c = class c).
+The protocol's resampling: PIL's 8-bit bicubic (`round_uint8`, Talk2DINO's transform, `Segmenter`'s
+default) or float bilinear / bicubic matrices (mmseg's `Resize`, the evaluation's default).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import os
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import flax.struct
@@ -27,24 +28,18 @@ import jax.numpy as jnp
 import numpy as np
 from PIL import Image
 
-from sedino_jax.encoder.aligner import apply_aligner
-from sedino_jax.encoder.heads import cls_patch_logits, l2_normalize
+from sedino_jax.encoder.pamr import PAMR_DILATIONS, pamr
+from sedino_jax.encoder.scoring import METHODS, Method, build_method
+from sedino_jax.encoder.windows import Canvas, WindowMatrices, batch_arrays, plan
 from sedino_jax.errors import ImageError, SedinoError
-from sedino_jax.towers.image import (
-    IMAGENET_MEAN,
-    IMAGENET_STD,
-    normalize,
-    resize,
-    resize_matrix,
-    shortest_edge_size,
-)
+from sedino_jax.towers.image import METHODS as RESAMPLING
+from sedino_jax.towers.image import normalize, resize_matrix
 from sedino_jax.towers.prompts import parse_class_names
 
-PAMR_DILATIONS = (1, 2, 4, 8, 12, 24)
-_NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
+_HIGHEST = jax.lax.Precision.HIGHEST
+RESCALES = ("shortest-edge", "mmseg")
 
 
-# --------------------------------------------------------------------------------------------- pieces
 def resize_bilinear(maps: jax.Array, size: tuple[int, int]) -> jax.Array:
     """(..., h, w) -> (..., H, W), bilinear with align_corners=True (Talk2DINO's `F.interpolate`)."""
     rows = jnp.asarray(resize_matrix(maps.shape[-2], size[0], method="bilinear", antialias=False,
@@ -54,83 +49,20 @@ def resize_bilinear(maps: jax.Array, size: tuple[int, int]) -> jax.Array:
     return jnp.einsum("Hh,...hw,Ww->...HW", rows, maps.astype(jnp.float32), cols)
 
 
-def _shift(x: jax.Array, dy: int, dx: int, pad: int) -> jax.Array:
-    """x padded by `pad` (edge-replicated) on the last two axes -> the value at (y + dy, x + dx)."""
-    height, width = x.shape[-2] - 2 * pad, x.shape[-1] - 2 * pad
-    return x[..., pad + dy : pad + dy + height, pad + dx : pad + dx + width]
-
-
-@functools.partial(jax.jit, static_argnames=("iterations", "dilations"))
-def pamr(image: jax.Array, masks: jax.Array, iterations: int = 10,
-         dilations: tuple[int, ...] = PAMR_DILATIONS) -> jax.Array:
-    """Pixel-adaptive mask refinement (Araslanov & Roth, 2020). image (K, H, W), masks (C, H, W).
-
-    Affinity to each of the 8 neighbours at every dilation d: −|x − x_nb| / (1e-8 + 0.1·σ), σ the standard
-    deviation (unbiased) of the 3×3 dilated windows of all dilations together; averaged over channels,
-    softmax over all neighbours; then `iterations` times mask <- Σ_nb affinity · mask_nb. Edges replicate.
-    """
-    pad = max(dilations)
-    image = jnp.pad(image.astype(jnp.float32), ((0, 0), (pad, pad), (pad, pad)), mode="edge")
-    taps = [(dy * d, dx * d) for d in dilations for dy, dx in _NEIGHBOURS]
-    windows = jnp.stack([_shift(image, 0, 0, pad)] * len(dilations) + [_shift(image, dy, dx, pad)
-                                                                      for dy, dx in taps])  # (9·n, K, H, W)
-    std = jnp.std(windows, axis=0, ddof=1)  # (K, H, W)
-    center = _shift(image, 0, 0, pad)
-    diffs = jnp.stack([jnp.abs(center - _shift(image, dy, dx, pad)) for dy, dx in taps])  # (8·n, K, H, W)
-    affinity = jax.nn.softmax((-diffs / (1e-8 + 0.1 * std)).mean(axis=1), axis=0)  # (8·n, H, W)
-
-    def step(m, _):
-        padded = jnp.pad(m, ((0, 0), (pad, pad), (pad, pad)), mode="edge")
-        # a running sum over the neighbours: no (8·n, C, H, W) intermediate
-        refined = sum(affinity[k] * _shift(padded, dy, dx, pad) for k, (dy, dx) in enumerate(taps))
-        return refined, None
-
-    refined, _ = jax.lax.scan(step, masks.astype(jnp.float32), None, length=iterations)
-    return refined
-
-
-def background_clean(mask: jax.Array, patches: jax.Array, logits: jax.Array, text: jax.Array,
-                     lambda_bg: float = 0.2) -> jax.Array:
-    """Talk2DINO's background cleaning. mask (C, h, w) after the activation; patches (h, w, D); logits
-    (H, P) raw CLS->patch attention logits; text (C, D) unit class embeddings."""
-    num_classes, h, w = mask.shape
-    v = patches.reshape(h * w, -1).astype(jnp.float32)  # (P, D)
-    logits = logits.astype(jnp.float32)
-    head_embed = logits @ v / v.shape[0]  # (H, D): raw logits as weights, as Talk2DINO does here
-    head_embed = l2_normalize(head_embed)
-    head_weights = jax.nn.softmax(text @ head_embed.T, axis=-1)  # (C, H), rows sum to 1
-    attn = jax.nn.softmax(head_weights @ logits, axis=-1)  # (C, P) class attention over patches
-    lo, hi = attn.min(), attn.max()
-    attn = (attn - lo) / jnp.maximum(hi, hi - lo)
-    attn = attn * (mask.max() - mask.min()) + mask.min()
-    return (mask + lambda_bg * attn.reshape(num_classes, h, w)) / (1 + lambda_bg)
-
-
-def class_cosines(patches: jax.Array, text: jax.Array, synonym_mask: jax.Array) -> jax.Array:
-    """max_s cos(v_p, τ_c,s): patches (h, w, D), text (C, S, D) unit, synonym mask (C, S) -> (C, h, w)."""
-    cos = jnp.einsum("hwd,csd->cshw", l2_normalize(patches.astype(jnp.float32)), text)
-    return jnp.where(synonym_mask[:, :, None, None], cos, -jnp.inf).max(axis=1)
-
-
-def class_masks(cos: jax.Array, patches: jax.Array, logits: jax.Array, text: jax.Array,
-                synonym_mask: jax.Array, *, activation: str = "sigmoid", temperature: float = 0.01,
-                bg_clean: bool = False, lambda_bg: float = 0.2) -> jax.Array:
-    """One window's per-class scores (C, h, w) -> masks in activation space (sigmoid, or softmax over
-    classes of cos / temperature), then optional background cleaning (text (C, S, D) unit, its synonyms
-    averaged; logits (H, P) raw CLS->patch attention)."""
-    mask = jax.nn.sigmoid(cos) if activation == "sigmoid" else jax.nn.softmax(cos / temperature, axis=0)
-    if bg_clean:
-        mean_text = l2_normalize((text * synonym_mask[..., None]).sum(1))
-        mask = background_clean(mask, patches, logits, mean_text, lambda_bg)
-    return mask
-
-
 # ---------------------------------------------------------------------------------------------- config
 @dataclasses.dataclass(frozen=True)
 class SegmentationConfig:
-    size: int = 448  # window side (no slide: the whole image resized to size×size)
+    """The protocol. Defaults: Talk2DINO's (PIL bicubic, transformers' shortest edge)."""
+
+    size: int = 448  # short side (slide) or square side (whole image)
     slide: bool = False  # slide windows over the image resized to short side `size`
-    stride: int | None = None  # slide stride (default size // 2)
+    crop: int | None = None  # slide window side (default: size)
+    stride: int | None = None  # slide stride (default crop // 2)
+    rescale: str = "shortest-edge"  # slide: "shortest-edge" (long side truncated) or "mmseg" (RESCALES)
+    max_long: int = 2048  # mmseg's Resize scale (2048, size): the long side's cap
+    resize_method: str = "bicubic"  # "bilinear" (mmseg's Resize, cv2) or "bicubic"
+    antialias: bool = True  # True: PIL's filter; False: cv2 / PyTorch sampling
+    round_uint8: bool = True  # PIL's 8-bit resampling exactly (each pass rounded; needs antialias)
     activation: str = "sigmoid"  # or "softmax"
     temperature: float = 0.01  # softmax(cos / temperature)
     background: float | None = 0.55  # constant background channel in activation space; None: no background
@@ -140,12 +72,28 @@ class SegmentationConfig:
     pamr_iterations: int = 10
     pamr_dilations: tuple[int, ...] = PAMR_DILATIONS
     templates: Any = "talk2dino"  # a template-set name or a list of "{}" templates
+    threshold: float = 0.0  # sedino: minimum head margin for the selected head's weights
+    mode: str = "embedding"  # sedino: head similarity (heads.MODES)
 
     def __post_init__(self):
         if self.activation not in ("sigmoid", "softmax"):
             raise SedinoError(f"activation must be 'sigmoid' or 'softmax', got {self.activation!r}")
-        if self.size <= 0 or (self.stride is not None and self.stride <= 0):
-            raise SedinoError(f"bad window size {self.size} / stride {self.stride}")
+        if self.size <= 0 or (self.crop or 1) <= 0 or (self.stride or 1) <= 0:
+            raise SedinoError(f"bad window size {self.size} / crop {self.crop} / stride {self.stride}")
+        if self.rescale not in RESCALES or self.resize_method not in RESAMPLING:
+            raise SedinoError(f"rescale must be one of {RESCALES} and resize_method one of {RESAMPLING}, got "
+                              f"{self.rescale!r}, {self.resize_method!r}")
+        if self.round_uint8 and not self.antialias:
+            raise SedinoError("round_uint8 (PIL's 8-bit resampling) needs antialias=True: PIL always "
+                              "antialiases")
+
+    @property
+    def window(self) -> int:
+        return (self.crop or self.size) if self.slide else self.size
+
+    @property
+    def step(self) -> int:
+        return self.stride or self.window // 2
 
 
 @flax.struct.dataclass
@@ -169,6 +117,84 @@ def check_background_name(synonyms: Sequence[Sequence[str]], background: float |
             )
 
 
+# ---------------------------------------------------------------------------------------------- engine
+def engine(method: Method, cfg: SegmentationConfig, background: float | None) -> Callable:
+    """The engine's device program (pure; the caller jits or shards it): (params, text, arrays of
+    `windows.batch_arrays`) -> scores (B, C [+ 1], Hc, Wc) float32, the background channel first."""
+
+    def run(params, text, batch):
+        source = batch["source"] if "source" in batch else batch["images"]  # (B, Hs, Ws, 3) uint8
+        normalised = normalize(source, method.mean, method.std)  # zero outside = zero padding after it
+        src = normalised[batch["win_image"]]  # (N, Hs, Ws, 3)
+        tmp = jnp.einsum("nrH,nHWk->nrWk", batch["win_rows"], src, precision=_HIGHEST)
+        windows = jnp.einsum("nrWk,ncW->nrck", tmp, batch["win_cols"], precision=_HIGHEST)  # (N, c, c, 3)
+        masks = method.fn(params, windows, text).astype(jnp.float32)  # (N, C, h, w)
+        per_image = masks[batch["out_window"]]  # (B, K, C, h, w)
+        tmp = jnp.einsum("bkHh,bkchw->bkcHw", batch["out_rows"], per_image, precision=_HIGHEST)
+        scores = jnp.einsum("bkcHw,bkWw->bcHW", tmp, batch["out_cols"], precision=_HIGHEST)  # (B, C, Hc, Wc)
+        if cfg.pamr:
+            rgb = batch["images"].astype(jnp.float32).transpose(0, 3, 1, 2)  # (B, 3, Hc, Wc)
+            refine = lambda im, m, v: pamr(im, m, cfg.pamr_iterations, tuple(cfg.pamr_dilations),  # noqa: E731
+                                           valid=v)
+            scores = jax.vmap(refine)(rgb, scores, batch["valid"])
+        if background is not None:
+            const = jnp.full((scores.shape[0], 1, *scores.shape[2:]), background, scores.dtype)
+            scores = jnp.concatenate([const, scores], axis=1)
+        return scores
+
+    return run
+
+
+# -------------------------------------------------------------------------------------------- segmenter
+class Segmenter:
+    """Segmentation with an encoder's towers (`SedinoEncoder`): `segmenter(image, classes)`. `method`:
+    one of METHODS (default dino-aligner, Talk2DINO's); the rest configures the protocol
+    (`SegmentationConfig` fields)."""
+
+    def __init__(self, encoder: Any, config: SegmentationConfig | None = None, *,
+                 method: str = "dino-aligner", **overrides):
+        self.encoder = encoder
+        self.config = cfg = dataclasses.replace(config or SegmentationConfig(), **overrides)
+        if method not in METHODS:
+            raise SedinoError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+        # the encoder's DINOv2 module carries its compute options (preset), so they hold here too
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # maskclip skips background cleaning: said by build_method
+            self.method = build_method(method, None, cfg, dinov2=encoder.dinov2, clip=encoder.clip,
+                                       aligner=encoder.aligner)
+        if cfg.window % self.method.patch_size:
+            raise SedinoError(f"window size {cfg.window} is not a multiple of the patch "
+                              f"{self.method.patch_size}")
+        self._step = jax.jit(engine(self.method, cfg, cfg.background))  # one program per canvas
+
+    def __call__(self, image: np.ndarray, classes: Sequence[str | Sequence[str]] | str) -> SegmentationResult:
+        image = np.asarray(image)
+        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] != 3:
+            raise ImageError(f"expected a uint8 RGB image (H, W, 3), got {image.dtype} {image.shape}")
+        cfg = self.config
+        synonyms = parse_class_names(classes)
+        check_background_name(synonyms, cfg.background)
+        text = self.method.text_of(synonyms)
+        p = plan(0, *image.shape[:2], cfg)
+        # the evaluation's canvas rule (sides rounded up to 32): images of similar sizes share a program
+        canvas = Canvas.of([p], cfg)
+        matrices = WindowMatrices(cfg, canvas, cfg.window // self.method.patch_size)
+        arrays = batch_arrays([[(p, image)]], matrices, 1, len(p.windows))
+        scores = self._step(self.method.params, text, arrays)[0, :, : p.h0, : p.w0]
+        scores = np.asarray(scores, np.float32)  # (C [+ 1], H, W)
+        names = [s[0] for s in synonyms]
+        if cfg.background is not None:
+            names = ["background"] + names
+        return SegmentationResult(np.argmax(scores, axis=0).astype(np.int32), scores, names)
+
+
+def segment(encoder: Any, image: np.ndarray, classes: Sequence[str | Sequence[str]] | str,
+            **options) -> SegmentationResult:
+    """One-shot `Segmenter(encoder, **options)(image, classes)`."""
+    return Segmenter(encoder, **options)(image, classes)
+
+
+# ------------------------------------------------------------------------------------------ image files
 def to_rgb8(image: Image.Image, *, name: str = "the image") -> tuple[np.ndarray, str | None]:
     """A decoded PIL image -> (uint8 RGB (H, W, 3), a note saying what was converted, or None).
 
@@ -238,105 +264,6 @@ def load_image(path: str | os.PathLike, *, min_side: int = 1) -> np.ndarray:
     if note:
         warnings.warn(note, stacklevel=2)
     return rgb
-
-
-def _prepare(image: jax.Array, size: tuple[int, int]) -> jax.Array:
-    """uint8 (H, W, 3) -> resized to `size` (PIL bicubic, rounded to uint8 as PIL), normalised (h, w, 3)."""
-    return normalize(resize(image, size, "bicubic", round_uint8=True), IMAGENET_MEAN, IMAGENET_STD)
-
-
-def _windows(height: int, width: int, crop: int, stride: int) -> list[tuple[int, int]]:
-    """Top-left corners of crop×crop windows covering (height, width), the last ones flush with the edge."""
-    def starts(n):
-        if n <= crop:
-            return [0]
-        count = -(-(n - crop) // stride) + 1
-        return sorted({min(i * stride, n - crop) for i in range(count)})
-    return [(y, x) for y in starts(height) for x in starts(width)]
-
-
-# -------------------------------------------------------------------------------------------- segmenter
-class Segmenter:
-    """Segmentation with an encoder's towers (`SedinoEncoder`): `segmenter(image, classes)`."""
-
-    def __init__(self, encoder: Any, config: SegmentationConfig | None = None, **overrides):
-        self.encoder = encoder
-        self.config = dataclasses.replace(config or SegmentationConfig(), **overrides)
-        if self.config.size % encoder.dinov2.config.patch_size:
-            raise SedinoError(f"window size {self.config.size} is not a multiple of the patch "
-                              f"{encoder.dinov2.config.patch_size}")
-        # the encoder's DINOv2 module carries its compute options (preset), so they hold here too
-        module, registers = encoder.dinov2.module, encoder.dinov2.config.num_register_tokens
-        aligner_config = encoder.aligner.config
-        cfg = self.config
-
-        def window_scores(dino_params, aligner_params, window, class_text, synonym_mask):
-            """window (1, S, S, 3); class_text (C, Syn, P) raw CLIP -> masks (C, S, S), activation space."""
-            out = module.apply({"params": dino_params}, window)
-            patches = out.patch_tokens[0].astype(jnp.float32)  # (h, w, D)
-            logits = cls_patch_logits(out.attn_logits, registers)[0]  # (H, P)
-            text = apply_aligner(aligner_params, class_text, aligner_config)  # (C, Syn, D)
-            text = l2_normalize(text)
-            cos = class_cosines(patches, text, synonym_mask)  # (C, h, w)
-            mask = class_masks(cos, patches, logits, text, synonym_mask, activation=cfg.activation,
-                               temperature=cfg.temperature, bg_clean=cfg.bg_clean, lambda_bg=cfg.lambda_bg)
-            return resize_bilinear(mask, window.shape[1:3])
-
-        self._window_scores = jax.jit(window_scores)
-        self._prepare = jax.jit(_prepare, static_argnums=1)  # on the device; one program per image size
-
-    def class_text(self, classes: Sequence[str | Sequence[str]] | str) -> tuple[list[list[str]], Any]:
-        from sedino_jax.towers.prompts import class_text_embeddings
-
-        synonyms = parse_class_names(classes)
-        return synonyms, class_text_embeddings(self.encoder.clip, synonyms, self.config.templates)
-
-    def __call__(self, image: np.ndarray, classes: Sequence[str | Sequence[str]] | str) -> SegmentationResult:
-        image = np.asarray(image)
-        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] != 3:
-            raise ImageError(f"expected a uint8 RGB image (H, W, 3), got {image.dtype} {image.shape}")
-        cfg, enc = self.config, self.encoder
-        check_background_name(parse_class_names(classes), cfg.background)
-        synonyms, text = self.class_text(classes)
-        class_text, synonym_mask = jnp.asarray(text.embeddings), jnp.asarray(text.mask)
-        height, width = image.shape[:2]
-        pixels = jnp.asarray(image)  # (H, W, 3) uint8
-        if cfg.slide:
-            rh, rw = shortest_edge_size(height, width, cfg.size)
-            resized = self._prepare(pixels, (rh, rw))  # (rh, rw, 3)
-            crop, stride = cfg.size, cfg.stride or cfg.size // 2
-            total = np.zeros((len(synonyms), rh, rw), np.float32)
-            count = np.zeros((rh, rw), np.float32)
-            for y, x in _windows(rh, rw, crop, stride):
-                window = resized[y : y + crop, x : x + crop]
-                wh, ww = window.shape[:2]
-                if (wh, ww) != (crop, crop):  # an image smaller than a window: zero-pad, as mmseg does
-                    window = jnp.pad(window, ((0, crop - wh), (0, crop - ww), (0, 0)))
-                scores = np.asarray(self._window_scores(enc.dinov2.params, enc.aligner.params,
-                                                        window[None], class_text, synonym_mask))
-                total[:, y : y + wh, x : x + ww] += scores[:, :wh, :ww]
-                count[y : y + wh, x : x + ww] += 1
-            masks = jnp.asarray(total / count)
-        else:
-            window = self._prepare(pixels, (cfg.size, cfg.size))[None]  # (1, S, S, 3)
-            masks = self._window_scores(enc.dinov2.params, enc.aligner.params, window, class_text,
-                                        synonym_mask)
-        masks = resize_bilinear(masks, (height, width))  # (C, H, W)
-        if cfg.pamr:
-            rgb = jnp.asarray(image, jnp.float32).transpose(2, 0, 1)
-            masks = pamr(rgb, masks, iterations=cfg.pamr_iterations, dilations=tuple(cfg.pamr_dilations))
-        names = [s[0] for s in synonyms]
-        if cfg.background is not None:
-            masks = jnp.concatenate([jnp.full((1, height, width), cfg.background, masks.dtype), masks])
-            names = ["background"] + names
-        scores = np.asarray(masks, np.float32)
-        return SegmentationResult(np.argmax(scores, axis=0).astype(np.int32), scores, names)
-
-
-def segment(encoder: Any, image: np.ndarray, classes: Sequence[str | Sequence[str]] | str,
-            **options) -> SegmentationResult:
-    """One-shot `Segmenter(encoder, **options)(image, classes)`."""
-    return Segmenter(encoder, **options)(image, classes)
 
 
 # ------------------------------------------------------------------------------------------------ images

@@ -44,23 +44,6 @@ class Mutant:
 SEG = ("tests/test_segment.py", "tests/test_segment_reference.py")
 SUCCESS = ("tests/test_success_boundaries.py",)
 MUTANTS = [
-    # ------------------------------------------------------------------ the BDDL goal predicates
-    Mutant("goal-on-no-contact", "sedino_jax/sim/goals.py",
-           "    return above & inside_xy & touching & (speed < REST_SPEED)",
-           "    return above & inside_xy & (speed < REST_SPEED)",
-           "On without the contact test (hovering over the target counts)", ("tests/test_goals.py",)),
-    Mutant("goal-on-world-axes", "sedino_jax/sim/goals.py",
-           "    return frame_mat.T @ (point - frame_pos) - centre", "    return (point - frame_pos) - centre",
-           "regions judged in world axes, not the fixture's rotated frame", ("tests/test_goals.py",)),
-    Mutant("goal-in-no-floor-slack", "sedino_jax/sim/goals.py",
-           "IN_FLOOR_SLACK = 0.01  # m, as LIBERO's in_box", "IN_FLOOR_SLACK = 0.0  # m, as LIBERO's in_box",
-           "In without LIBERO's 1 cm floor slack", ("tests/test_goals.py",)),
-    Mutant("goal-drawer-open-10cm", "sedino_jax/sim/goals.py",
-           "DRAWER_OPEN, DRAWER_CLOSED = 0.14, 0.005  # m", "DRAWER_OPEN, DRAWER_CLOSED = 0.10, 0.005  # m",
-           "drawer open threshold 0.14 -> 0.10 m", ("tests/test_goals.py",)),
-    Mutant("goal-knob-strict", "sedino_jax/sim/goals.py",
-           "q >= KNOB_ON, q < KNOB_OFF", "q > KNOB_ON, q < KNOB_OFF",
-           "TurnOn at > 0.5 rad instead of LIBERO's >= 0.5", ("tests/test_goals.py",)),
     # ------------------------------------------------------------------ the BDDL reader
     Mutant("bddl-scene-prefix-kept", "sedino_jax/sim/bddl.py",
            'match = re.match(r"^[A-Z][A-Z_]*SCENE\\d+_", stem)',

@@ -161,23 +161,74 @@ def _validation_metrics(params, val: Split, config, loss_fn, scores_fn, batch: i
     return out
 
 
+@dataclasses.dataclass
+class _Model:
+    """φ's train state on the mesh and the jitted functions that step and score it."""
+
+    aligner_config: Any
+    state: Any  # TrainState, replicated
+    chunk_fn: Any  # (state, heads, text, image_idx, text_idx) -> (state, losses)
+    loss_fn: Any
+    scores_fn: Any
+    schedule: Any  # step -> learning rate
+    heads_table: jax.Array  # (N, H, D), replicated
+    text_table: jax.Array  # (U, P), replicated
+    replicated: jax.sharding.NamedSharding
+
+
+@dataclasses.dataclass
+class _Progress:
+    """Where the run stands: the step, the losses since the last log line, the latest line and validation."""
+
+    step: int = 0
+    window: list[float] = dataclasses.field(default_factory=list)
+    last_line: dict[str, Any] = dataclasses.field(default_factory=dict)
+    last_val: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
 def train_aligner(config: AlignerTrainConfig, *, resume: bool = False, progress: bool = True,
                   towers: tuple | None = None, after_save: Callable[[int], None] | None = None) -> dict:
     """Run one training (see the module docstring); returns the report `--json` writes. `after_save(step)`
     is called right after the (asynchronous) save of each checkpoint has been started."""
-    import orbax.checkpoint as ocp
-    from tqdm import tqdm
+    started = time.perf_counter()
+    out, mesh = _prepare_run(config, resume)
+    train, val, skipped, dims = _load_splits(config, out, mesh, progress, towers)
+    total = config.steps or config.epochs * (train.num_pairs // config.batch_size)
+    model = _build_model(config, dims, train, mesh, total)
+    manager, best_manager = _checkpoint_managers(out, config)
+    metrics_path = out / "metrics.jsonl"
+    if resume and manager.latest_step() is not None:
+        model.state = _restore(manager, model, metrics_path, out / "checkpoints", total)
+    else:  # a fresh run (or --resume with nothing saved yet)
+        metrics_path.unlink(missing_ok=True)
+    run = _resumed_progress(int(model.state.step), metrics_path)
+    _train_steps(config, model, train, val, total, run, manager, best_manager, out, progress, after_save)
+    _save_aligners(model, manager, best_manager, out)
+    if metrics_path.stat().st_size:
+        plot_curves(metrics_path, out / "curves.png")
+    last_val = run.last_val
+    report = {
+        "steps": run.step,
+        "final_loss": run.last_line.get("loss"),
+        "val_loss": last_val.get("val_loss"),
+        **{f"recall@{k}": {"image_to_text": last_val.get(f"recall@{k}_i2t"),
+                           "text_to_image": last_val.get(f"recall@{k}_t2i")} for k in (1, 5)},
+        "images_skipped": len(skipped),
+        "checkpoint": str(out / "aligner"),
+        "seconds": time.perf_counter() - started,
+    }
+    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    return report
 
-    from sedino_jax.encoder.aligner import Aligner
-    from train.aligner import TrainState, init_params, make_eval_fns, make_optimizer, make_train_chunk
-    from train.data import parse_source
+
+def _prepare_run(config: AlignerTrainConfig, resume: bool) -> tuple[Path, jax.sharding.Mesh]:
+    """The config checked, the output folder (absolute) and the device mesh."""
     from train.features import make_mesh
 
-    started = time.perf_counter()
     validate(config)
     _validate_paths(config)
     out = Path(config.out).absolute()
-    ckpt_dir, best_dir, metrics_path = out / "checkpoints", out / "best", out / "metrics.jsonl"
+    ckpt_dir = out / "checkpoints"
     if not resume and ckpt_dir.is_dir() and any(p.name.isdigit() for p in ckpt_dir.iterdir()):
         raise SedinoError(f"{out} already holds a run's checkpoints; pass --resume to continue it or choose "
                           "another --out")
@@ -185,8 +236,15 @@ def train_aligner(config: AlignerTrainConfig, *, resume: bool = False, progress:
     devices = mesh.devices.size
     if config.batch_size % devices:
         raise SedinoError(f"batch size {config.batch_size} is not a multiple of the {devices} devices")
+    return out, mesh
 
-    # ---- data and features
+
+def _load_splits(config: AlignerTrainConfig, out: Path, mesh, progress: bool, towers
+                 ) -> tuple[Split, Split | None, list[str], tuple[int, int]]:
+    """The training and validation pairs (features extracted or read from the cache), the skipped images
+    and (text_dim, vision_dim). Validation: --val-data, else a seeded share of the training images."""
+    from train.data import parse_source
+
     train_data = parse_source(config.data, config)
     val_data = parse_source(config.val_data, config) if config.val_data else None
     out.mkdir(parents=True, exist_ok=True)
@@ -213,12 +271,15 @@ def train_aligner(config: AlignerTrainConfig, *, resume: bool = False, progress:
     if train.num_pairs < config.batch_size:
         raise SedinoError(f"{train.num_pairs} training pairs are fewer than the batch size "
                           f"{config.batch_size}")
-    per_epoch = train.num_pairs // config.batch_size
-    total = config.steps or config.epochs * per_epoch
-    val_batch = min(config.batch_size, val.num_pairs) if val is not None else 0
+    return train, val, skipped, (features.text.shape[-1], features.heads.shape[-1])
 
-    # ---- model, optimiser, state
-    text_dim, vision_dim = features.text.shape[-1], features.heads.shape[-1]
+
+def _build_model(config: AlignerTrainConfig, dims: tuple[int, int], train: Split, mesh, total: int) -> _Model:
+    """φ initialised from the seed, its optimiser state and the feature tables, replicated on the mesh."""
+    from sedino_jax.encoder.aligner import Aligner
+    from train.aligner import TrainState, init_params, make_eval_fns, make_optimizer, make_train_chunk
+
+    text_dim, vision_dim = dims
     phi = Aligner.random(text_dim, vision_dim, act=config.act, hidden_layers=config.hidden_layers,
                          seed=config.seed)
     aligner_config = phi.config
@@ -230,69 +291,87 @@ def train_aligner(config: AlignerTrainConfig, *, resume: bool = False, progress:
     loss_fn, scores_fn = make_eval_fns(config, aligner_config)
     heads_table = jax.device_put(jnp.asarray(train.heads), replicated)
     text_table = jax.device_put(jnp.asarray(train.text), replicated)
+    return _Model(aligner_config, state, chunk_fn, loss_fn, scores_fn, schedule, heads_table, text_table,
+                  replicated)
 
-    manager = ocp.CheckpointManager(ckpt_dir, options=ocp.CheckpointManagerOptions(
+
+def _checkpoint_managers(out: Path, config: AlignerTrainConfig):
+    """The train-state manager (async, keep-N) and the best-validation φ manager."""
+    import orbax.checkpoint as ocp
+
+    manager = ocp.CheckpointManager(out / "checkpoints", options=ocp.CheckpointManagerOptions(
         max_to_keep=config.keep, enable_async_checkpointing=True, create=True, cleanup_tmp_directories=True))
-    best_manager = ocp.CheckpointManager(best_dir, options=ocp.CheckpointManagerOptions(
+    best_manager = ocp.CheckpointManager(out / "best", options=ocp.CheckpointManagerOptions(
         max_to_keep=1, best_fn=lambda m: m["val_loss"], best_mode="min", create=True))
-    if resume and manager.latest_step() is not None:
-        restored_step = manager.latest_step()
-        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=replicated), state)
-        state = manager.restore(restored_step, args=ocp.args.StandardRestore(abstract))
-        _truncate_metrics(metrics_path, restored_step)
-        log.info(f"resumed from {ckpt_dir / str(restored_step)} (step {restored_step} of {total})")
-    else:  # a fresh run (or --resume with nothing saved yet)
-        metrics_path.unlink(missing_ok=True)
+    return manager, best_manager
 
+
+def _restore(manager, model: _Model, metrics_path: Path, ckpt_dir: Path, total: int):
+    """The train state of the latest checkpoint; metric lines past it are dropped."""
+    import orbax.checkpoint as ocp
+
+    restored_step = manager.latest_step()
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=model.replicated),
+                            model.state)
+    state = manager.restore(restored_step, args=ocp.args.StandardRestore(abstract))
+    _truncate_metrics(metrics_path, restored_step)
+    log.info(f"resumed from {ckpt_dir / str(restored_step)} (step {restored_step} of {total})")
+    return state
+
+
+def _resumed_progress(step: int, metrics_path: Path) -> _Progress:
+    """The run's progress at `step`; resumed, the report covers the lines already written."""
+    run = _Progress(step=step)
+    if step and metrics_path.is_file():
+        for row in map(json.loads, metrics_path.read_text().splitlines()):
+            run.last_line = {**run.last_line, **row}
+            if "val_loss" in row:
+                run.last_val = {k: v for k, v in row.items() if k.startswith(("val", "recall"))}
+    return run
+
+
+def _train_steps(config: AlignerTrainConfig, model: _Model, train: Split, val: Split | None, total: int,
+                 run: _Progress, manager, best_manager, out: Path, progress: bool,
+                 after_save: Callable[[int], None] | None = None) -> None:
+    """Jitted chunks of steps up to `total`, each ending on a log, validation or save boundary."""
+    import orbax.checkpoint as ocp
     from tensorboardX import SummaryWriter
+    from tqdm import tqdm
 
     writer = SummaryWriter(str(out / "tensorboard"))
-    step = int(state.step)
-    window: list[float] = []
-    last_line: dict[str, Any] = {}
-    last_val: dict[str, Any] = {}
-    if step and metrics_path.is_file():  # resumed: the report covers the lines already written
-        for row in map(json.loads, metrics_path.read_text().splitlines()):
-            last_line = {**last_line, **row}
-            if "val_loss" in row:
-                last_val = {k: v for k, v in row.items() if k.startswith(("val", "recall"))}
-    bar = tqdm(total=total, initial=step, unit="step", desc="train φ", disable=not progress,
+    val_batch = min(config.batch_size, val.num_pairs) if val is not None else 0
+    bar = tqdm(total=total, initial=run.step, unit="step", desc="train φ", disable=not progress,
                dynamic_ncols=True)
     tick = time.perf_counter()
-    ticks_from = step
-    with open(metrics_path, "a") as metrics_file:
-        while step < total:
-            count = _next_boundary(step, total, config) - step
-            image_idx, text_idx = batch_indices(train, config.seed, step, count, config.batch_size)
-            state, losses = chunk_fn(state, heads_table, text_table, image_idx, text_idx)
+    ticks_from = run.step
+    with open(out / "metrics.jsonl", "a") as metrics_file:
+        while run.step < total:
+            count = _next_boundary(run.step, total, config) - run.step
+            image_idx, text_idx = batch_indices(train, config.seed, run.step, count, config.batch_size)
+            model.state, losses = model.chunk_fn(model.state, model.heads_table, model.text_table, image_idx,
+                                                 text_idx)
             losses = np.asarray(losses)
-            window.extend(losses.tolist())
-            step += count
+            run.window.extend(losses.tolist())
+            run.step += count
+            step = run.step
             bar.update(count)
             bar.set_postfix(loss=f"{losses[-1]:.4f}")
             line: dict[str, Any] = {}
             if step % config.log_every == 0 or step == total:
                 now = time.perf_counter()
-                line = {"step": step, "loss": float(np.mean(window)), "lr": float(schedule(step - 1)),
-                        "temperature": float(1.0 / np.exp(state.params["log_scale"]))
-                        if "log_scale" in state.params else config.temperature,
-                        "steps_per_s": (step - ticks_from) / max(now - tick, 1e-9)}
-                tick, ticks_from, window = now, step, []
+                line = _train_line(config, model, run, step, (step - ticks_from) / max(now - tick, 1e-9))
+                tick, ticks_from, run.window = now, step, []
             if val is not None and (step % config.eval_every == 0 or step == total):
-                last_val = _validation_metrics(state.params, val, config, loss_fn, scores_fn, val_batch)
-                best_manager.save(step, args=ocp.args.StandardSave({"phi": state.params["phi"]}),
-                                  metrics={"val_loss": last_val["val_loss"]})
-                line = {**(line or {"step": step, "loss": float(losses[-1])}), **last_val}
+                run.last_val = _validation_metrics(model.state.params, val, config, model.loss_fn,
+                                                   model.scores_fn, val_batch)
+                best_manager.save(step, args=ocp.args.StandardSave({"phi": model.state.params["phi"]}),
+                                  metrics={"val_loss": run.last_val["val_loss"]})
+                line = {**(line or {"step": step, "loss": float(losses[-1])}), **run.last_val}
             if line:
-                metrics_file.write(json.dumps(line) + "\n")
-                metrics_file.flush()
-                for key, value in line.items():
-                    if key != "step":
-                        group = "val" if key.startswith(("val", "recall")) else "train"
-                        writer.add_scalar(f"{group}/{key}", value, step)
-                last_line = {**last_line, **line}
+                _write_line(metrics_file, writer, line, step)
+                run.last_line = {**run.last_line, **line}
             if step % config.save_every == 0 or step == total:
-                manager.save(step, args=ocp.args.StandardSave(state), force=True)
+                manager.save(step, args=ocp.args.StandardSave(model.state), force=True)
                 if after_save is not None:
                     after_save(step)
     bar.close()
@@ -300,25 +379,37 @@ def train_aligner(config: AlignerTrainConfig, *, resume: bool = False, progress:
     best_manager.wait_until_finished()
     writer.close()
 
-    final_phi = Aligner(config=aligner_config, params=jax.device_get(state.params["phi"]))
+
+def _train_line(config: AlignerTrainConfig, model: _Model, run: _Progress, step: int, rate: float) -> dict:
+    """The metrics line of a logged step: mean loss since the last line, lr, temperature, steps/s."""
+    params = model.state.params
+    return {"step": step, "loss": float(np.mean(run.window)), "lr": float(model.schedule(step - 1)),
+            "temperature": float(1.0 / np.exp(params["log_scale"]))
+            if "log_scale" in params else config.temperature,
+            "steps_per_s": rate}
+
+
+def _write_line(metrics_file, writer, line: dict, step: int) -> None:
+    """One line to metrics.jsonl (flushed) and its scalars to TensorBoard."""
+    metrics_file.write(json.dumps(line) + "\n")
+    metrics_file.flush()
+    for key, value in line.items():
+        if key != "step":
+            group = "val" if key.startswith(("val", "recall")) else "train"
+            writer.add_scalar(f"{group}/{key}", value, step)
+
+
+def _save_aligners(model: _Model, manager, best_manager, out: Path) -> None:
+    """The final φ to OUT/aligner and the best-validation φ (if any) to OUT/aligner_best."""
+    import orbax.checkpoint as ocp
+
+    from sedino_jax.encoder.aligner import Aligner
+
+    final_phi = Aligner(config=model.aligner_config, params=jax.device_get(model.state.params["phi"]))
     final_phi.save(out / "aligner", overwrite=True)
     if best_manager.best_step() is not None:
         best = best_manager.restore(best_manager.best_step(), args=ocp.args.StandardRestore())
-        Aligner(config=aligner_config, params=jax.device_get(best["phi"])).save(out / "aligner_best",
-                                                                                 overwrite=True)
+        Aligner(config=model.aligner_config, params=jax.device_get(best["phi"])).save(out / "aligner_best",
+                                                                                       overwrite=True)
     manager.close()
     best_manager.close()
-    if metrics_path.stat().st_size:
-        plot_curves(metrics_path, out / "curves.png")
-    report = {
-        "steps": step,
-        "final_loss": last_line.get("loss"),
-        "val_loss": last_val.get("val_loss"),
-        **{f"recall@{k}": {"image_to_text": last_val.get(f"recall@{k}_i2t"),
-                           "text_to_image": last_val.get(f"recall@{k}_t2i")} for k in (1, 5)},
-        "images_skipped": len(skipped),
-        "checkpoint": str(out / "aligner"),
-        "seconds": time.perf_counter() - started,
-    }
-    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
-    return report

@@ -73,13 +73,30 @@ def _device() -> str:
     return d.platform if kind.lower() in ("", d.platform) else f"{d.platform}: {kind}"
 
 
-def _finish(records: list[dict], paths: dict, steps: int, seconds: float, name: str, extra: dict) -> dict:
+def policy_info(name: str, model: Any = None) -> dict:
+    """The results' "policy" block: its name, encoder, whether it reads the simulator's privileged state
+    (the scripted expert and the "state" encoder do), and the demonstrations per task it learned from."""
+    if model is not None:
+        cfg = model.config
+        return {"name": name, "encoder": cfg.encoder, "privileged": bool(model.privileged),
+                "demos_per_task": int(cfg.demos_per_task)}
+    return {"name": name, "encoder": None, "privileged": name == "expert", "demos_per_task": 0}
+
+
+def policy_name(result: dict) -> str:
+    """The name of a results dict's policy (its "policy" block, or the plain name of older files)."""
+    p = result.get("policy")
+    return p.get("name", "policy") if isinstance(p, dict) else (p or "policy")
+
+
+def _finish(records: list[dict], paths: dict, steps: int, seconds: float, name: str, extra: dict,
+            model: Any = None) -> dict:
     suites = metrics.summarise(records)
     for suite, block in suites.items():
         for t, row in block["per_task"].items():
             row["mean_tcp_path"] = paths.get(suite, {}).get(t)
     return {
-        "policy": name,
+        "policy": policy_info(name, model),
         "suites": suites,
         "episodes": len(records),
         "steps_per_second": steps / seconds if seconds > 0 else 0.0,
@@ -94,7 +111,7 @@ def resolve(policy: Any) -> tuple[str, Any]:
     from sedino_jax.policies.model import PolicyModel
 
     if isinstance(policy, PolicyModel):
-        return policy.policy().name, policy
+        return f"policy-{policy.config.encoder}", policy
     if policy in ("expert", "random"):
         return policy, policy
     return "policy", PolicyModel.load(policy)
@@ -166,6 +183,7 @@ def evaluate_policy(
         seconds,
         name,
         {"episodes_per_task": episodes, "seed": seed, "num_envs": num_envs, "max_steps": max_steps},
+        kind if isinstance(kind, PolicyModel) else None,
     )
     if frames:
         out["_frames"] = frames
@@ -350,9 +368,19 @@ def recompute(episodes_file: str | Path) -> dict:
     return metrics.summarise(rows)
 
 
+def display_name(name: str, result: dict) -> str:
+    """`name`, marked "(privileged)" when the policy reads the simulator's state (tables and plots)."""
+    info = result.get("policy")
+    privileged = isinstance(info, dict) and info.get("privileged")
+    return f"{name} (privileged)" if privileged and "privileged" not in name else name
+
+
 def policy_table(results: dict[str, dict]) -> str:
-    """Markdown: one row per policy and suite, then one per policy, suite and task."""
+    """Markdown: one row per policy and suite, then one per policy, suite and task; policies that read the
+    simulator's state are marked (privileged)."""
     from eval.tables import fmt, markdown
+
+    results = {display_name(k, v): v for k, v in results.items()}
 
     suite_rows, task_rows = [], []
     for name, res in results.items():
@@ -380,6 +408,7 @@ def plot_success(results: dict[str, dict], path: str | Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    results = {display_name(k, v): v for k, v in results.items()}
     suites = [
         s for s in ("spatial", "object", "goal", "long") if any(s in r["suites"] for r in results.values())
     ]
@@ -474,10 +503,10 @@ def write_outputs(
         public["episode_file"] = episodes_file.name
         json_path.write_text(json.dumps(public, indent=2) + "\n")
         episodes_file.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    results = {label or result.get("policy", "policy"): public}
+    results = {label or policy_name(result): public}
     for other in compare:
         data = json.loads(Path(other).read_text())
-        key = data.get("policy") or Path(other).stem
+        key = policy_name(data) if data.get("policy") else Path(other).stem
         results[Path(other).stem if key in results else key] = data
     if plots:
         plots = Path(plots)

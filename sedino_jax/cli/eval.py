@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from eval.datasets import DATASETS
-from eval.policy import DEFAULT_SEED, SUITE_CHOICES
+from eval.policy import DEFAULT_SEED, SUITE_CHOICES, policy_name
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -152,6 +152,8 @@ def _register_policy(evaluators: argparse._SubParsersAction) -> None:
     who = p.add_mutually_exclusive_group(required=True)
     who.add_argument("--checkpoint", metavar="CKPT", help="`sedino train policy` output (OUT or OUT/policy)")
     who.add_argument("--policy", choices=("expert", "random"))
+    who.add_argument("--remote", metavar="ws://HOST:PORT",
+                     help="a policy served over openpi's websocket protocol (e.g. `sedino serve policy`)")
     p.add_argument("--suite", choices=SUITE_CHOICES, required=True)
     p.add_argument("--episodes", type=int, required=True, metavar="K", help="episodes per task")
     p.add_argument("--num-envs", type=int, default=64, metavar="N", help="worlds in parallel (default 64)")
@@ -177,7 +179,37 @@ def _register_policy(evaluators: argparse._SubParsersAction) -> None:
     p.add_argument("--dinov2", metavar="CKPT", help="replace the DINOv2 checkpoint recorded in CKPT")
     p.add_argument("--clip", metavar="CKPT", help="replace the CLIP checkpoint recorded in CKPT")
     p.add_argument("--aligner", metavar="CKPT", help="replace the aligner checkpoint recorded in CKPT")
+    _add_remote_options(p)
     p.set_defaults(func=_eval_policy)
+
+
+def _add_remote_options(p: argparse.ArgumentParser) -> None:
+    from sedino_jax.policies.remote import ACTION_CONVENTIONS, EXECUTIONS, STATE_CONVENTIONS
+
+    g = p.add_argument_group("remote policies (--remote)")
+    g.add_argument("--remote-batch", type=int, default=0, metavar="B",
+                   help="worlds per request: 0 (default) sends all worlds in one batched message, 1 "
+                        "one message per world over concurrent connections")
+    g.add_argument("--execution", choices=EXECUTIONS, default=None,
+                   help="run each returned chunk's first action (first) or ACT's temporal ensemble "
+                        "(ensemble); default: what the server's metadata says, else first")
+    g.add_argument("--ensemble-decay", type=float, default=None, help="m in exp(-m i) (default: server's)")
+    g.add_argument("--replan-steps", type=int, default=0, metavar="K",
+                   help="ask every K steps and run the chunk's first K actions (openpi's LIBERO client: 5); "
+                        "default 0: ask every step")
+    g.add_argument("--actions", choices=ACTION_CONVENTIONS, default="sedino",
+                   help="the server's actions: sedino (5-D dx dy dz dyaw grip) or libero (7-D dx dy dz droll "
+                        "dpitch dyaw grip; roll and pitch dropped, with a warning)")
+    g.add_argument("--state", choices=STATE_CONVENTIONS, default="sedino",
+                   help="observation/state sent: sedino (12-D proprio) or libero (8-D: TCP position, "
+                        "axis-angle, finger positions)")
+    g.add_argument("--cameras", default=None, help="agentview,wrist or one of them (default: the server's)")
+    g.add_argument("--image-size", type=int, default=None, help="rendered side (default: server's, else 224)")
+    g.add_argument("--image-rotate", type=int, choices=(0, 180), default=0,
+                   help="rotate frames before sending (openpi's LIBERO models expect 180)")
+    g.add_argument("--send-size", type=int, default=None, help="resize frames (with padding) to this side")
+    g.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for each reply (default 30)")
+    g.add_argument("--retries", type=int, default=2, help="resends after a timeout or dropped connection")
 
 
 def _eval_policy(args: argparse.Namespace) -> int:
@@ -188,22 +220,26 @@ def _eval_policy(args: argparse.Namespace) -> int:
     for path in (args.json, args.video):
         if path and not Path(path).absolute().parent.is_dir():
             raise SedinoError(f"output folder {Path(path).parent} does not exist")
-    if args.checkpoint:
-        from sedino_jax.policies.model import PolicyModel
-
-        policy = PolicyModel.load(args.checkpoint, dinov2=args.dinov2, clip=args.clip, aligner=args.aligner)
+    if args.remote:
+        result = _eval_remote(args)
     else:
-        policy = args.policy
-    result = evaluate_policy(
-        policy,
-        args.suite,
-        episodes=args.episodes,
-        num_envs=args.num_envs,
-        seed=args.seed,
-        max_steps=args.max_steps,
-        record=args.video_worlds if args.video else 0,
-        progress=not args.quiet,
-    )
+        if args.checkpoint:
+            from sedino_jax.policies.model import PolicyModel
+
+            policy = PolicyModel.load(args.checkpoint, dinov2=args.dinov2, clip=args.clip,
+                                      aligner=args.aligner)
+        else:
+            policy = args.policy
+        result = evaluate_policy(
+            policy,
+            args.suite,
+            episodes=args.episodes,
+            num_envs=args.num_envs,
+            seed=args.seed,
+            max_steps=args.max_steps,
+            record=args.video_worlds if args.video else 0,
+            progress=not args.quiet,
+        )
     frames = result.pop("_frames", None)
     for suite, b in result["suites"].items():
         for t, row in b["per_task"].items():
@@ -218,8 +254,8 @@ def _eval_policy(args: argparse.Namespace) -> int:
             f"path {_fmt(b['path_length'])} m"
         )
     print(
-        f"{result['policy']}: {result['episodes']} episodes, {result['steps_per_second']:.0f} env steps/s on "
-        f"{result['device']}"
+        f"{policy_name(result)}: {result['episodes']} episodes, {result['steps_per_second']:.0f} env steps/s "
+        f"on {result['device']}"
     )
     write_outputs(result, args.json, compare=args.compare, plots=args.plots, label=args.label)
     if args.json:
@@ -228,3 +264,30 @@ def _eval_policy(args: argparse.Namespace) -> int:
         save_video(frames, args.video)
         print(f"wrote {args.video}")
     return 0
+
+
+def _eval_remote(args: argparse.Namespace) -> dict:
+    """evaluate_remote with the CLI's options; a server that fails mid-run still gets its partial result
+    written (JSON and episode rows) before the error."""
+    from eval.policy import write_outputs
+    from eval.remote import RemoteEvalError, evaluate_remote
+    from sedino_jax.errors import SedinoError
+
+    cameras = None if args.cameras is None else [c.strip() for c in args.cameras.split(",") if c.strip()]
+    try:
+        return evaluate_remote(
+            args.remote, args.suite, episodes=args.episodes, num_envs=args.num_envs, seed=args.seed,
+            max_steps=args.max_steps, remote_batch=args.remote_batch, execution=args.execution,
+            ensemble_decay=args.ensemble_decay, replan_steps=args.replan_steps, actions=args.actions,
+            state=args.state, cameras=cameras, image_size=args.image_size, image_rotate=args.image_rotate,
+            send_size=args.send_size, timeout=args.timeout, retries=args.retries,
+            record=args.video_worlds if args.video else 0, progress=not args.quiet,
+        )
+    except RemoteEvalError as error:
+        partial = error.partial
+        partial.pop("_frames", None)
+        where = "no --json given, so nothing was written"
+        if args.json:
+            write_outputs(partial, args.json, label=args.label)
+            where = f"wrote the partial result to {args.json}"
+        raise SedinoError(f"{error}; {where}") from None

@@ -93,7 +93,9 @@ def _register_policy(trainers: argparse._SubParsersAction) -> None:
         "--encoder",
         choices=ENCODER_CHOICES,
         required=True,
-        help="visual features (none: proprioception and instruction only)",
+        help="what the policy sees: frozen towers (clip, dino, sedino), none (proprioception and "
+        "instruction only), state (PRIVILEGED simulator state: every object's position and yaw, the "
+        "drawer), cnn (a convolutional encoder trained with the head)",
     )
     p.add_argument("--dinov2", metavar="CKPT", help="DINOv2 checkpoint (dino, sedino)")
     p.add_argument(
@@ -119,6 +121,17 @@ def _register_policy(trainers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save-every", type=int, default=500)
     p.add_argument("--bf16", action="store_true", help="towers in bfloat16 for the feature extraction")
+    p.add_argument("--ema", type=float, default=0.999,
+                   help="EMA decay of the weights that are saved and evaluated (0: off)")
+    p.add_argument("--val-fraction", type=float, default=0.1,
+                   help="share of each task's episodes held out for the validation loss (OUT/policy_best)")
+    p.add_argument("--width", type=int, default=256, help="head width")
+    p.add_argument("--mlp-dim", type=int, default=512, help="head MLP width")
+    p.add_argument("--noise", type=float, default=0.0,
+                   help="training input noise, in standard deviations of each input")
+    p.add_argument("--cameras", metavar="CAM,CAM",
+                   help="cameras a trained image encoder reads (e.g. agentview,wrist)")
+    p.add_argument("--image-size", type=int, default=0, help="frame side of a trained image encoder")
     p.set_defaults(func=_train_policy)
 
 
@@ -145,6 +158,13 @@ def _train_policy(args: argparse.Namespace) -> int:
         seed=args.seed,
         save_every=args.save_every,
         bf16=args.bf16,
+        ema=args.ema,
+        val_fraction=args.val_fraction,
+        width=args.width,
+        mlp_dim=args.mlp_dim,
+        noise=args.noise,
+        cameras=tuple(c for c in (args.cameras or "").split(",") if c),
+        image_size=args.image_size,
     )
     report = train_policy(config, resume=args.resume, progress=not args.quiet)
     print(

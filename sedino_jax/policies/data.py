@@ -5,6 +5,7 @@
                             success; plus the collection's counts (collected, kept, failed per task)
     DIR/episodes-00000.npz  the steps of whole episodes, in order, one row per step:
                             image_<camera> (S, H, W, 3) uint8, proprio (S, 12) float32, action (S, 5) float32,
+                            state (S, 10, 6) float32 (the privileged object state, policies.encoders),
                             episode (S,) int32 (index into index.json's episodes), step (S,) int32
 
 Plain compressed .npz: no dependency beyond numpy, no pickles, an episode never spans two shards, and the
@@ -199,13 +200,25 @@ class DemoDataset:
         """The step order of an epoch: a function of (seed, epoch) only."""
         return np.random.default_rng([int(seed), int(epoch)]).permutation(len(self))
 
-    def batch_indices(self, step: int, batch_size: int, seed: int) -> np.ndarray:
-        """Rows of training step `step`: epoch = step // (S // B), its permutation sliced (drop last)."""
-        per_epoch = len(self) // batch_size
+    def batch_indices(
+        self, step: int, batch_size: int, seed: int, rows: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Rows of training step `step`: epoch = step // (S // B), its permutation sliced (drop last).
+        `rows`: draw from these steps only (the training episodes' steps), S = len(rows)."""
+        n = len(self) if rows is None else len(rows)
+        per_epoch = n // batch_size
         if per_epoch < 1:
-            raise SedinoError(f"batch size {batch_size} exceeds the {len(self)} demonstration steps")
+            raise SedinoError(f"batch size {batch_size} exceeds the {n} demonstration steps")
         epoch, i = divmod(int(step), per_epoch)
-        return self.permutation(seed, epoch)[i * batch_size : (i + 1) * batch_size]
+        order = np.random.default_rng([int(seed), int(epoch)]).permutation(n)[
+            i * batch_size : (i + 1) * batch_size
+        ]
+        return order if rows is None else np.asarray(rows)[order]
+
+    def keys(self) -> list[str]:
+        """The per-step arrays the shards hold (those of the first shard)."""
+        with np.load(self.path / shard_name(0)) as shard:
+            return list(shard.files)
 
     def iterate(
         self,

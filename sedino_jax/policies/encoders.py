@@ -139,10 +139,10 @@ class NoImage:
 
 
 class StateEncoder:
-    """ "state": the privileged object state as tokens, one per object: its fields (position in the table
-    frame, sin/cos yaw, drawer opening; normalised by the demonstrations' mean and std, kept in the params'
-    "mean"/"std", not trained) concatenated with a one-hot of the object's identity. The head's attention
-    then reads the objects an instruction names."""
+    """ "state": the privileged object state as tokens, one per object: its fields (already standardised
+    by the policy with the demonstrations' per-field mean and std, `PolicyConfig.state_mean/std`)
+    concatenated with a one-hot of the object's identity, so that the head's attention can find the
+    objects an instruction names. No parameters of its own: the head projects the tokens."""
 
     name, trainable, privileged, frozen = "state", True, True, False
 
@@ -156,25 +156,28 @@ class StateEncoder:
         return STATE_TOKENS, STATE_FIELDS + STATE_TOKENS
 
     def init(self, rng: jax.Array, config: Any) -> dict:
-        return {
-            "mean": jnp.zeros((STATE_TOKENS, STATE_FIELDS), jnp.float32),
-            "std": jnp.ones((STATE_TOKENS, STATE_FIELDS), jnp.float32),
-        }
+        return {}
 
     def apply(self, params, obs, train, rng):
-        x = obs["state"].astype(jnp.float32)  # (B, 10, 6)
-        x = (x - jax.lax.stop_gradient(params["mean"])) / jax.lax.stop_gradient(params["std"])
-        ident = jnp.broadcast_to(
-            jnp.eye(STATE_TOKENS, dtype=jnp.float32), (x.shape[0], STATE_TOKENS, STATE_TOKENS)
-        )
+        x = obs["state"].astype(jnp.float32)  # (B, 10, 6) standardised
+        eye = jnp.eye(STATE_TOKENS, dtype=jnp.float32)
+        ident = jnp.broadcast_to(eye, (x.shape[0], STATE_TOKENS, STATE_TOKENS))
         return jnp.concatenate([x, ident], -1)  # (B, 10, 16)
 
 
 # ------------------------------------------------------------------------------------------ registry
+def _towers_encoder(name: str, config: Any) -> Encoder:
+    """Frozen towers, or with encoder_options["finetune_blocks"] = K > 0 their last K blocks trained
+    (policies/finetune.py)."""
+    from sedino_jax.policies.finetune import FinetunedTowers, finetune_blocks
+
+    return FinetunedTowers(name, config) if finetune_blocks(config) > 0 else FrozenTowers(name, config)
+
+
 _FACTORIES: dict[str, Callable[[Any], Encoder]] = {
     "clip": lambda c: FrozenTowers("clip", c),
-    "dino": lambda c: FrozenTowers("dino", c),
-    "sedino": lambda c: FrozenTowers("sedino", c),
+    "dino": lambda c: _towers_encoder("dino", c),
+    "sedino": lambda c: _towers_encoder("sedino", c),
     "none": NoImage,
     "state": StateEncoder,
 }

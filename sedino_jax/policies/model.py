@@ -67,6 +67,8 @@ class PolicyConfig:
     text_std: tuple = ()
     action_mean: tuple = ()  # the head predicts (action - mean) / std; () = raw actions
     action_std: tuple = ()
+    state_mean: tuple = ()  # the privileged state's per-field mean and std, flattened (STATE_TOKENS x FIELDS)
+    state_std: tuple = ()
     encoder_options: dict = dataclasses.field(default_factory=dict)  # JSON-able options of the encoder
     encoder_lr: float = 0.0  # learning rate of a trainable encoder's params (0: the head's)
     demos_per_task: int = 0  # what the policy was trained on (reported with its results)
@@ -114,7 +116,17 @@ class PolicyConfig:
         return cls(**d)
 
 
-_TUPLES = ("cameras", "proprio_mean", "proprio_std", "text_mean", "text_std", "action_mean", "action_std")
+_TUPLES = (
+    "cameras",
+    "proprio_mean",
+    "proprio_std",
+    "text_mean",
+    "text_std",
+    "action_mean",
+    "action_std",
+    "state_mean",
+    "state_std",
+)
 
 
 def denormalise(chunks: jax.Array, norm: dict) -> jax.Array:
@@ -306,6 +318,13 @@ class PolicyModel:
             "action_mean": _vec(config.action_mean, a, 0.0),
             "action_std": _vec(config.action_std, a, 1.0),
         }
+        if self.encoder.privileged:
+            shape, n = (
+                (encoders.STATE_TOKENS, encoders.STATE_FIELDS),
+                encoders.STATE_TOKENS * encoders.STATE_FIELDS,
+            )
+            self._norm["state_mean"] = _vec(config.state_mean, n, 0.0).reshape(shape)
+            self._norm["state_std"] = _vec(config.state_std, n, 1.0).reshape(shape)
         self._sample = jax.jit(self.apply)
 
     @property
@@ -335,7 +354,10 @@ class PolicyModel:
             if frames is None:
                 frames = jnp.zeros((rows.shape[0], 1, 1, 3), jnp.uint8)
             return self.towers.features(params["towers"], frames, rows)
-        return self.encoder.apply(params["encoder"], obs, train, rng)
+        if "state" in obs and "state_mean" in params["norm"]:
+            norm = params["norm"]
+            obs = dict(obs, state=(obs["state"] - norm["state_mean"]) / norm["state_std"])
+        return self.encoder.apply(params["encoder"], dict(obs, rows=rows), train, rng)  # rows: sedino's tags
 
     def apply(self, params: dict, obs: dict, rows: jax.Array) -> jax.Array:
         """params (`rollout_params`: head, norm, towers, encoder); obs {"images": {camera: (B, S, S, 3)

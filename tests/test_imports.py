@@ -8,10 +8,10 @@ Layers, low to high (a module may import its own layer and any lower one):
     conversion  weights_conversion.* (reads PyTorch weights into the towers' and the aligner's configs)
     loading     sedino_jax.loading and the `sedino_jax` facade (checkpoints or raw sources)
     users       train.*, eval.*, sedino_jax.policies.*
-    commands    sedino_jax.demo (a module or a package) and its figures and report
+    commands    sedino_jax.demo (a module, or a package with its stages, figures and report)
     cli         sedino_jax.cli.* (the `sedino` command: argument parsing, one module per command group)
-The simulator (sedino_jax.sim.*) stands apart: it imports only base and itself, and only users and
-commands import it. Imports inside functions and under `if TYPE_CHECKING:` count like the others.
+The simulator (sedino_jax.sim.*) stands apart: it imports only base and itself, and only users, commands
+and cli import it. Imports inside functions and under `if TYPE_CHECKING:` count like the others.
 """
 
 from __future__ import annotations
@@ -70,7 +70,7 @@ def _in(name: str, package: str) -> bool:
 def layer(name: str) -> str:
     if _in(name, "sedino_jax.cli"):
         return "cli"
-    if _in(name, "sedino_jax.demo") or name in ("sedino_jax.demo_figures", "sedino_jax.report"):
+    if _in(name, "sedino_jax.demo"):
         return "commands"
     if name in ("sedino_jax.errors", "sedino_jax.log", "sedino_jax.io", "sedino_jax.checkpoint",
                 "sedino_jax.home"):

@@ -36,6 +36,7 @@ import numpy as np
 from sedino_jax.errors import SedinoError
 from sedino_jax.log import get_logger
 from train.config import AlignerTrainConfig, validate
+from train.metrics_log import plot_curves, truncate_metrics, write_line
 
 log = get_logger(__name__)
 
@@ -84,39 +85,6 @@ def _next_boundary(step: int, total: int, config: AlignerTrainConfig) -> int:
     for every in (config.log_every, config.eval_every, config.save_every):
         nxt.append((step // every + 1) * every)
     return min(nxt)
-
-
-def _truncate_metrics(path: Path, after_step: int) -> None:
-    """Drop metric lines past the restored step (they belong to the interrupted tail)."""
-    if not path.is_file():
-        return
-    keep = [line for line in path.read_text().splitlines() if line.strip()
-            and json.loads(line)["step"] <= after_step]
-    path.write_text("".join(line + "\n" for line in keep))
-
-
-def plot_curves(metrics_path: Path, out: Path) -> None:
-    """curves.png: training loss and validation loss against steps."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
-    fig, ax = plt.subplots(figsize=(7, 4), dpi=120)
-    ax.plot([r["step"] for r in rows], [r["loss"] for r in rows], label="train", lw=1.2)
-    val = [r for r in rows if "val_loss" in r]
-    if val:
-        ax.plot([r["step"] for r in val], [r["val_loss"] for r in val], "o-", label="validation", lw=1.5,
-                ms=3)
-    ax.set_xlabel("step")
-    ax.set_ylabel("InfoNCE loss")
-    ax.set_title("aligner φ training")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
 
 
 def _validate_paths(config: AlignerTrainConfig) -> None:
@@ -314,7 +282,7 @@ def _restore(manager, model: _Model, metrics_path: Path, ckpt_dir: Path, total: 
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=model.replicated),
                             model.state)
     state = manager.restore(restored_step, args=ocp.args.StandardRestore(abstract))
-    _truncate_metrics(metrics_path, restored_step)
+    truncate_metrics(metrics_path, restored_step)
     log.info(f"resumed from {ckpt_dir / str(restored_step)} (step {restored_step} of {total})")
     return state
 
@@ -368,7 +336,7 @@ def _train_steps(config: AlignerTrainConfig, model: _Model, train: Split, val: S
                                   metrics={"val_loss": run.last_val["val_loss"]})
                 line = {**(line or {"step": step, "loss": float(losses[-1])}), **run.last_val}
             if line:
-                _write_line(metrics_file, writer, line, step)
+                write_line(metrics_file, writer, line, step)
                 run.last_line = {**run.last_line, **line}
             if step % config.save_every == 0 or step == total:
                 manager.save(step, args=ocp.args.StandardSave(model.state), force=True)
@@ -387,16 +355,6 @@ def _train_line(config: AlignerTrainConfig, model: _Model, run: _Progress, step:
             "temperature": float(1.0 / np.exp(params["log_scale"]))
             if "log_scale" in params else config.temperature,
             "steps_per_s": rate}
-
-
-def _write_line(metrics_file, writer, line: dict, step: int) -> None:
-    """One line to metrics.jsonl (flushed) and its scalars to TensorBoard."""
-    metrics_file.write(json.dumps(line) + "\n")
-    metrics_file.flush()
-    for key, value in line.items():
-        if key != "step":
-            group = "val" if key.startswith(("val", "recall")) else "train"
-            writer.add_scalar(f"{group}/{key}", value, step)
 
 
 def _save_aligners(model: _Model, manager, best_manager, out: Path) -> None:

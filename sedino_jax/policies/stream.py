@@ -148,9 +148,58 @@ def stream_batches(
         rows_of_step = functools.partial(ds.batch_indices, batch_size=batch_size, seed=seed)
     if end <= start:
         return iter(())
-    small = step_arrays(ds, horizon) if small is None else small
+    small = step_arrays(ds, horizon) if small is None else small  # {} when the caller gathers them
     dataset = grain.MapDataset.range(start * batch_size, end * batch_size).map(
         _Row(cache, small, rows_of_step, batch_size)
     )
     options = grain.ReadOptions(num_threads=max(1, workers), prefetch_buffer_size=2 * batch_size)
     return iter(dataset.to_iter_dataset(options).batch(batch_size, drop_remainder=True))
+
+
+class StreamingSource:
+    """The trainer's batch source (`train.policy.make_batch_source`) for image encoders: `source(step)` is
+    `gather(rows)` of the in-memory arrays plus obs["images"] {camera: (B, H, W, 3) uint8} streamed from
+    `cache`, where rows = `rows_of_step(step)`. Consecutive steps come from one grain pipeline that reads
+    ahead; a step out of sequence (a resume, a restart) starts a new pipeline at that step, so a batch is a
+    function of the step alone. `source.gather(rows)` reads the frames of given rows directly (validation)."""
+
+    def __init__(
+        self,
+        cache: FrameCache,
+        rows_of_step: Callable[[int], np.ndarray],
+        batch_size: int,
+        gather: Callable[[np.ndarray], dict],
+        *,
+        end: int,
+        workers: int = 2,
+    ):
+        self.cache, self.rows_of_step, self.batch_size = cache, rows_of_step, int(batch_size)
+        self._gather, self.end, self.workers = gather, int(end), workers
+        self._it: Iterator[dict] | None = None
+        self._next = -1
+
+    def _with_images(self, batch: dict, images: dict) -> dict:
+        batch["obs"] = dict(batch["obs"], images=images)
+        return batch
+
+    def __call__(self, step: int) -> dict:
+        step = int(step)
+        if self._it is None or step != self._next:
+            self._it = stream_batches(
+                self.cache,
+                start=step,
+                end=max(self.end, step + 1),
+                batch_size=self.batch_size,
+                rows_of_step=self.rows_of_step,
+                workers=self.workers,
+                small={},
+            )
+        item = next(self._it)
+        self._next = step + 1
+        rows = np.asarray(item["rows"], np.int64)
+        return self._with_images(self._gather(rows), item["images"])
+
+    def gather(self, rows: np.ndarray) -> dict:
+        rows = np.asarray(rows, np.int64)
+        images = {c: self.cache.frames(c, rows) for c in self.cache.cameras}
+        return self._with_images(self._gather(rows), images)

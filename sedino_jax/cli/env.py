@@ -9,6 +9,20 @@ import os
 
 from sedino_jax.policies.collect import SUITE_CHOICES
 
+# = sedino_jax.sim.tasks.SUITES + sedino_jax.sim.libero.LIBERO_SUITES, written out so that `sedino --help`
+# does not import jax
+ENV_SUITES = (
+    "spatial",
+    "object",
+    "goal",
+    "long",
+    "libero_spatial",
+    "libero_object",
+    "libero_goal",
+    "libero_10",
+    "libero_90",
+)
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     _register_env(subparsers)
@@ -20,7 +34,7 @@ def _register_env(subparsers: argparse._SubParsersAction) -> None:
     env_sub = env_parser.add_subparsers(dest="env_command", metavar="ENV_COMMAND", required=True)
 
     rollout = env_sub.add_parser("rollout", help="evaluate a policy on a suite with N worlds in parallel")
-    rollout.add_argument("--suite", choices=("spatial", "object", "goal", "long"), required=True)
+    rollout.add_argument("--suite", choices=ENV_SUITES, required=True)
     rollout.add_argument("--num-envs", type=int, default=16, help="worlds stepped in parallel (default 16)")
     rollout.add_argument("--policy", choices=("expert", "random"), default="expert")
     rollout.add_argument(
@@ -54,22 +68,42 @@ def _register_env(subparsers: argparse._SubParsersAction) -> None:
 
     picture = env_sub.add_parser("picture", help="save a grid of rendered worlds (RGB, segmentation, depth)")
     picture.add_argument("out", metavar="OUT.png")
-    picture.add_argument("--suite", choices=("spatial", "object", "goal", "long", "all"), default="all")
+    picture.add_argument("--suite", choices=(*ENV_SUITES, "all"), default="all")
     picture.add_argument("--worlds", type=int, default=8)
     picture.add_argument("--size", type=int, default=160, help="image side in pixels (<= 224)")
     picture.add_argument("--seed", type=int, default=0)
     picture.set_defaults(func=_picture)
 
     listing = env_sub.add_parser("tasks", help="print the tasks of a suite")
-    listing.add_argument("--suite", choices=("spatial", "object", "goal", "long"), required=True)
+    listing.add_argument("--suite", choices=ENV_SUITES, required=True)
+    listing.add_argument(
+        "--json",
+        action="store_true",
+        help='print [{"task", "instruction", "goal"}] as JSON instead of a table',
+    )
     listing.set_defaults(func=_tasks)
 
 
 def _tasks(args: argparse.Namespace) -> int:
-    from sedino_jax.sim import tasks
+    from sedino_jax.sim import libero, tasks
 
-    for i, task in enumerate(tasks.suite_tasks(args.suite)):
-        print(f"{i:2d}  {task.instruction}")
+    if args.suite in libero.LIBERO_SUITES:
+        rows = [
+            {"task": i, "instruction": text, "goal": libero.goal_text(task)}
+            for i, (task, text) in enumerate(
+                zip(libero.suite_tasks(args.suite), libero.instructions(args.suite), strict=True)
+            )
+        ]
+    else:
+        rows = [
+            {"task": i, "instruction": task.instruction, "goal": tasks.goal_text(task)}
+            for i, task in enumerate(tasks.suite_tasks(args.suite))
+        ]
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    for row in rows:
+        print(f"{row['task']:2d}  {row['instruction']}")
     return 0
 
 
@@ -150,7 +184,8 @@ def _register_collect(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("collect", help="collect expert demonstrations (images, proprio, actions)")
     p.add_argument("--suite", choices=SUITE_CHOICES, required=True)
     p.add_argument("--episodes-per-task", type=int, default=10, metavar="K")
-    p.add_argument("--cameras", default="agentview,wrist", help="comma-separated (default agentview,wrist)")
+    p.add_argument("--cameras", default="agentview,wrist",
+                   help="comma-separated (default agentview,wrist); 'none': no images (the state is kept)")
     p.add_argument("--image-size", type=int, default=224, help="square image side, <= 224 (default 224)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--num-envs", type=int, default=32, help="worlds in parallel (default 32)")
@@ -181,7 +216,7 @@ def _ints(text: str | None, what: str) -> list[int] | None:
 def _collect(args: argparse.Namespace) -> int:
     from sedino_jax.policies.collect import collect
 
-    cameras = [c.strip() for c in args.cameras.split(",") if c.strip()]
+    cameras = [c.strip() for c in args.cameras.split(",") if c.strip() and c.strip() != "none"]
     if args.format == "lerobot":  # collect npz shards beside DIR, export them to DIR, drop the shards
         return _collect_lerobot(args, cameras)
     summary = collect(

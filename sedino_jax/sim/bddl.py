@@ -17,6 +17,7 @@ from sedino_jax.errors import SedinoError
 
 # Predicate name (lower case, as LIBERO matches them) -> arity. LIBERO's files write "Turnon" and "TurnOn".
 PREDICATES = {"on": 2, "in": 2, "open": 1, "close": 1, "turnon": 1, "turnoff": 1}
+SPELLING = dict(on="On", **{"in": "In"}, open="Open", close="Close", turnon="TurnOn", turnoff="TurnOff")
 SECTIONS = (":domain", ":language", ":regions", ":fixtures", ":objects", ":obj_of_interest", ":init", ":goal")
 REQUIRED = (":language", ":regions", ":fixtures", ":objects", ":init", ":goal")
 _NUMBER = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
@@ -44,7 +45,7 @@ class Predicate:
     line: int = 0
 
     def __str__(self) -> str:
-        return f"({self.name} {' '.join(self.args)})"
+        return f"({SPELLING[self.name]} {' '.join(self.args)})"
 
 
 @dataclasses.dataclass(frozen=True)

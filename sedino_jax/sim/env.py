@@ -90,7 +90,17 @@ def quat_yaw(quat: jax.Array) -> jax.Array:
 
 
 class TabletopEnv:
-    """A suite of language-instructed tabletop tasks. Per-world functions; compose with jax.vmap / jax.jit."""
+    """A suite of language-instructed tabletop tasks. Per-world functions; compose with jax.vmap / jax.jit.
+    A LIBERO suite (`libero_spatial`, ...) builds a `libero_env.LiberoEnv`, a subclass read from BDDL."""
+
+    def __new__(cls, config: EnvConfig = EnvConfig()):
+        from sedino_jax.sim import libero
+
+        if cls is TabletopEnv and config.suite in libero.LIBERO_SUITES:
+            from sedino_jax.sim.libero_env import LiberoEnv
+
+            return super().__new__(LiberoEnv)
+        return super().__new__(cls)
 
     def __init__(self, config: EnvConfig = EnvConfig()):
         from mujoco import mjx
@@ -104,6 +114,7 @@ class TabletopEnv:
         if not (1 <= h <= 224 and 1 <= w <= 224):
             raise SedinoError(f"image size {h}x{w} out of range; expected 1..224 per side")
         self.config = config
+        self.workspace_lo, self.workspace_hi = config.workspace_lo, config.workspace_hi
         if not (np.isfinite(config.friction) and config.friction > 0):
             raise SedinoError(f"friction must be a positive number, got {config.friction}")
         self.scene_config = scene.SceneConfig(
@@ -241,6 +252,10 @@ class TabletopEnv:
             self.drawer_opening(state.data),
         )
 
+    def world_model(self, info: dict):
+        """The MJX model a world steps with (LiberoEnv places its fixtures per world)."""
+        return self.mjx_model
+
     # ---------------------------------------------------------------- API
     def reset(self, rng: jax.Array, task_id: jax.Array | int | None = None) -> State:
         """A fresh world of task `task_id` (0..num_tasks-1; None draws one) with a layout drawn from `rng`."""
@@ -299,13 +314,14 @@ class TabletopEnv:
         action = jnp.clip(jnp.nan_to_num(action), -1.0, 1.0)
         tcp_pos, _ = self.tcp_pose(data)
         target = info["target_pos"] + action[:3] * cfg.pos_scale
-        target = jnp.clip(target, jnp.asarray(cfg.workspace_lo), jnp.asarray(cfg.workspace_hi))
+        target = jnp.clip(target, jnp.asarray(self.workspace_lo), jnp.asarray(self.workspace_hi))
         target = tcp_pos + jnp.clip(target - tcp_pos, -0.06, 0.06)  # no wind-up when the arm is held back
         yaw = jnp.clip(info["target_yaw"] + action[3] * cfg.yaw_scale, -np.pi / 2, np.pi / 2)
         arm_ctrl = self.ik(data, target, yaw)
         finger_ctrl = (action[4] + 1.0) * 0.5 * scene.FINGER_OPEN_HALF_GAP  # 0 open .. max closed
         data = data.replace(ctrl=jnp.concatenate([arm_ctrl, jnp.stack([finger_ctrl, finger_ctrl])]))
-        data = jax.lax.fori_loop(0, cfg.n_substeps, lambda _, d: mjx.step(self.mjx_model, d), data)
+        model = self.world_model(info)
+        data = jax.lax.fori_loop(0, cfg.n_substeps, lambda _, d: mjx.step(model, d), data)
         info = dict(info, step=info["step"] + 1, target_pos=target, target_yaw=yaw)
         state = state.replace(data=data, info=info)
         success = jnp.all(self.goals_met(state))

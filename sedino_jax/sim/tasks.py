@@ -248,6 +248,24 @@ def suite_tasks(suite: str) -> list[Task]:
     return _BUILDERS[suite]()
 
 
+def goal_text(task: Task) -> str:
+    """The task's goal written as BDDL, e.g. "(And (On bowl_1 plate))"."""
+    parts = []
+    for g in task.goals:
+        if g.kind == OPEN:
+            parts.append("(Open cabinet_drawer)")
+        elif g.kind == CLOSE:
+            parts.append("(Close cabinet_drawer)")
+        elif g.ref == "basket":
+            parts.append(f"(In {g.obj} basket)")
+        elif g.offset == (0.0, 0.0):
+            parts.append(f"(On {g.obj} {g.ref})")
+        else:  # a region beside the receptacle; the robot's left is +y
+            side = "left" if g.offset[1] > 0 else "right"
+            parts.append(f"(On {g.obj} {g.ref}_{side}_region)")
+    return "(And " + " ".join(parts) + ")"
+
+
 class SuiteTables(NamedTuple):
     """A suite as arrays indexed by task id (T tasks, S = 5 slots, R = 3 receptacles, G = 2 goals)."""
 

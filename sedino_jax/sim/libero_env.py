@@ -1,0 +1,491 @@
+"""LIBERO's suites as a TabletopEnv: the same arm, actions, controller, cameras and State, with the scene,
+initial layouts and goals read from the suite's BDDL files (libero_scene.py, goals.py).
+
+`TabletopEnv(EnvConfig(suite="libero_goal"))` builds a LiberoEnv. A world holds one task of the suite: the
+task's instances are placed from its regions (uniform in the ranges and yaw ranges, rejection of overlaps,
+then the objects the init puts On/In another thing placed there), the others are parked behind the cameras.
+Fixture poses are per-world model fields (body_pos / body_quat in `info`), so one compiled program steps
+worlds of every task of the suite.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sedino_jax.errors import SedinoError
+from sedino_jax.sim import bddl, goals, libero, libero_scene, render, scene
+from sedino_jax.sim.env import EnvConfig, State, TabletopEnv, yaw_quat
+
+MAX_GOALS = 3
+CANDIDATES = 16  # rejection sampling: candidate positions drawn per instance
+WORKSPACE_LO, WORKSPACE_HI = (-0.4, -0.45, 0.02), (0.4, 0.45, 0.45)
+# initial joint states for Open/Close/TurnOn in :init (drawers m, door and knob rad)
+INIT_OPEN = {"drawer": (0.145, 0.16), "door": (1.5, 2.0), "knob": (0.7, 1.0)}
+PLACE_TABLE, PLACE_ON_OBJECT, PLACE_ON_REGION = 0, 1, 2
+
+
+class LiberoTables(NamedTuple):
+    """A suite as arrays by task (T tasks, M objects, F fixtures, J articulated joints, G goals)."""
+
+    obj_present: jax.Array  # (T, M) bool
+    fix_present: jax.Array  # (T, F) bool
+    obj_place: jax.Array  # (T, M) int32 PLACE_*
+    obj_rect: jax.Array  # (T, M, 4) x_min y_min x_max y_max (table regions, our frame)
+    obj_yaw: jax.Array  # (T, M, 2)
+    obj_target: jax.Array  # (T, M) int32: object index (PLACE_ON_OBJECT) or region slot (PLACE_ON_REGION)
+    fix_rect: jax.Array  # (T, F, 4)
+    fix_yaw: jax.Array  # (T, F, 2) body yaw range (BDDL yaw - the category's facing)
+    joint_init: jax.Array  # (T, J, 2) initial range
+    goal_kind: jax.Array  # (T, G) int32 goals.KINDS
+    goal_obj: jax.Array  # (T, G) int32 object index (On / In)
+    goal_region: jax.Array  # (T, G) int32 region slot (On / In)
+    goal_joint: jax.Array  # (T, G) int32 joint index (Open / Close / TurnOn / TurnOff)
+    region_body: jax.Array  # (T, G) int32 body id of the goal region's frame (0 = world: a table region)
+    region_centre: jax.Array  # (T, G, 3)
+    region_half: jax.Array  # (T, G, 3)
+    max_steps: jax.Array  # (T,) int32
+
+
+class _Region(NamedTuple):
+    body: int
+    centre: tuple
+    half: tuple
+    support_z: float  # height of the surface in the body frame (for placing)
+
+
+def _rect(region: bddl.Region, shift: float) -> tuple:
+    x0, y0, x1, y1 = region.ranges[0]
+    return (x0 + shift, y0, x1 + shift, y1)
+
+
+LIBERO_GOAL = EnvConfig(suite="libero_goal")
+
+
+class LiberoEnv(TabletopEnv):
+    def __init__(self, config: EnvConfig = LIBERO_GOAL):
+        from mujoco import mjx
+
+        libero.check_suite(config.suite)
+        self._check_config(config)
+        self.config = config
+        self.scene_config = scene.SceneConfig(
+            config.timestep, config.iterations, config.ls_iterations, config.friction
+        )
+        self.suite_scene = libero_scene.suite_scene(config.suite, self.scene_config)
+        self.mj_model = libero_scene.build_model(config.suite, self.scene_config)
+        self.mjx_model = mjx.put_model(self.mj_model)
+        self.workspace_lo, self.workspace_hi = WORKSPACE_LO, WORKSPACE_HI
+        self.task_list = libero.suite_tasks(config.suite)
+        self.instructions = libero.instructions(config.suite)
+        self.num_tasks = len(self.task_list)
+        m = self.mj_model
+        self._ids(m)
+        sc = self.suite_scene
+        self.object_instances = tuple(n for n, _ in sc.objects)
+        self.fixture_instances = tuple(n for n, _ in sc.fixtures)
+        self.object_names = ("background", "table", "robot") + self.object_instances + self.fixture_instances
+        self.obj_bodies = np.array([m.body(n).id for n in self.object_instances], np.int32)
+        self.obj_qpos = np.array([m.jnt_qposadr[m.joint(f"{n}_joint").id] for n in self.object_instances])
+        self.obj_dofs = np.array([m.jnt_dofadr[m.joint(f"{n}_joint").id] for n in self.object_instances])
+        self.obj_half = np.array([libero_scene.category(c, False).half for _, c in sc.objects], np.float32)
+        self.fix_bodies = np.array([m.body(n).id for n in self.fixture_instances], np.int32)
+        self.joint_names = tuple(j for n, c in sc.fixtures for j in libero_scene.fixture_joints(n, c))
+        self.joint_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in self.joint_names], np.int32)
+        self.joint_is_door = np.array(["door" in j for j in self.joint_names])
+        self.joint_kind = tuple(
+            "drawer" if "drawer" in j else "door" if "door" in j else "knob" for j in self.joint_names
+        )
+        self.geom_object = self._geom_objects(m)
+        self.base_rgb = np.array(m.geom_rgba[:, :3], np.float32)
+        mat = m.geom_matid >= 0
+        self.base_rgb[mat] = m.mat_rgba[m.geom_matid[mat], :3]
+        self.tables = self._tables()
+        self.home_qpos = self._solve_home()
+
+    @staticmethod
+    def _check_config(config: EnvConfig) -> None:
+        from sedino_jax.sim.env import CAMERAS
+
+        if config.camera is not None and config.camera not in CAMERAS:
+            raise SedinoError(
+                f"unknown camera {config.camera!r}; expected one of {', '.join(CAMERAS)} or none"
+            )
+        render.check_ray_caster(config.ray_caster)
+        h, w = config.image_size
+        if not (1 <= h <= 224 and 1 <= w <= 224):
+            raise SedinoError(f"image size {h}x{w} out of range; expected 1..224 per side")
+        if not (np.isfinite(config.friction) and config.friction > 0):
+            raise SedinoError(f"friction must be a positive number, got {config.friction}")
+
+    def _ids(self, m) -> None:
+        self.tcp_site = m.site("tcp").id
+        self.gripper_body = m.body("gripper").id
+        self.arm_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in scene.ARM_JOINTS])
+        self.arm_dofs = np.array([m.jnt_dofadr[m.joint(j).id] for j in scene.ARM_JOINTS])
+        self.finger_qpos = np.array([m.jnt_qposadr[m.joint(f"finger_{s}").id] for s in ("left", "right")])
+        self.camera_id = None if self.config.camera is None else m.camera(self.config.camera).id
+
+    def _geom_objects(self, m) -> np.ndarray:
+        """(ngeom,) int32 index into `object_names` of each geom's instance (its root body's name)."""
+        import mujoco
+
+        robot = {m.body(n).id for n in ("robot_base", *scene.ARM_LINKS, "finger_left", "finger_right")}
+        ids = np.zeros(m.ngeom, np.int32)
+        for g in range(m.ngeom):
+            body = m.geom_bodyid[g]
+            while m.body_parentid[body] != 0 and body not in robot:
+                body = m.body_parentid[body]
+            name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, body) or "world"
+            if body in robot:
+                ids[g] = self.object_names.index("robot")
+            elif name in self.object_names:
+                ids[g] = self.object_names.index(name)
+            else:
+                ids[g] = self.object_names.index("table")
+        return ids
+
+    # ---------------------------------------------------------------- task tables
+    def _regions(self) -> dict[str, _Region]:
+        """Every fixture and object sub-region of the suite by LIBERO's full name, in its body's frame."""
+        m, out = self.mj_model, {}
+        for name, cat in self.suite_scene.fixtures + self.suite_scene.objects:
+            for full, sub in libero_scene.sub_regions(name, cat).items():
+                body = m.body(sub.body or name).id
+                out[full] = _Region(body, sub.centre, sub.half, sub.centre[2] - sub.half[2])
+        return out
+
+    def _tables(self) -> LiberoTables:
+        T, M, F, J, G = (
+            self.num_tasks,
+            len(self.obj_bodies),
+            len(self.fix_bodies),
+            len(self.joint_names),
+            MAX_GOALS,
+        )
+        obj_index = {n: i for i, n in enumerate(self.object_instances)}
+        fix_index = {n: i for i, n in enumerate(self.fixture_instances)}
+        regions = self._regions()
+        slots: list[_Region] = []  # region slots that objects are placed on at reset
+
+        def slot(region: _Region) -> int:
+            slots.append(region)
+            return len(slots) - 1
+
+        a = {
+            k: np.zeros(s, np.float32)
+            for k, s in dict(
+                obj_rect=(T, M, 4),
+                obj_yaw=(T, M, 2),
+                fix_rect=(T, F, 4),
+                fix_yaw=(T, F, 2),
+                joint_init=(T, J, 2),
+                region_centre=(T, G, 3),
+                region_half=(T, G, 3),
+            ).items()
+        }
+        i = {
+            k: np.zeros(s, np.int32)
+            for k, s in dict(
+                obj_place=(T, M),
+                obj_target=(T, M),
+                goal_kind=(T, G),
+                goal_obj=(T, G),
+                goal_region=(T, G),
+                goal_joint=(T, G),
+                region_body=(T, G),
+            ).items()
+        }
+        obj_present, fix_present = np.zeros((T, M), bool), np.zeros((T, F), bool)
+        for t, task in enumerate(self.task_list):
+            shift = libero_scene.ROBOT_SHIFT.get(task.problem, 0.16)
+            for n in task.objects:
+                obj_present[t, obj_index[n]] = True
+            for n in task.fixtures:
+                if n in fix_index:
+                    fix_present[t, fix_index[n]] = True
+            for p in task.init:
+                target = p.args[-1]
+                if p.name in ("on", "in"):
+                    n = p.args[0]
+                    region = task.regions.get(target)
+                    if region is not None and region.ranges:  # a table region
+                        rect = _rect(region, shift)
+                        yaw = region.yaw_rotation[0] if region.yaw_rotation else (0.0, 0.0)
+                        if n in fix_index:
+                            k = fix_index[n]
+                            facing = libero_scene.category(self.suite_scene.fixtures[k][1], True).facing
+                            a["fix_rect"][t, k], a["fix_yaw"][t, k] = rect, (yaw[0] - facing, yaw[1] - facing)
+                        elif n in obj_index:
+                            k = obj_index[n]
+                            a["obj_rect"][t, k], a["obj_yaw"][t, k] = rect, yaw
+                    elif n in obj_index and target in obj_index:
+                        i["obj_place"][t, obj_index[n]] = PLACE_ON_OBJECT
+                        i["obj_target"][t, obj_index[n]] = obj_index[target]
+                    elif n in obj_index and target in regions:
+                        i["obj_place"][t, obj_index[n]] = PLACE_ON_REGION
+                        i["obj_target"][t, obj_index[n]] = slot(regions[target])
+                elif p.name in ("open", "close", "turnon", "turnoff"):
+                    for j in self._joints_of(target, task):
+                        rng = INIT_OPEN[self.joint_kind[j]] if p.name in ("open", "turnon") else (0.0, 0.0)
+                        a["joint_init"][t, j] = rng
+            if len(task.goal) > G:
+                raise SedinoError(
+                    f"{task.source}: {len(task.goal)} goal predicates; at most {G} are supported"
+                )
+            for g, p in enumerate(task.goal):
+                i["goal_kind"][t, g] = goals.KINDS[p.name]
+                if p.name in ("on", "in"):
+                    n, target = p.args
+                    if n not in obj_index:
+                        raise SedinoError(
+                            f"{task.source}:{p.line}: {p.name} of {n!r}; expected a movable object"
+                        )
+                    i["goal_obj"][t, g] = obj_index[n]
+                    region = task.regions.get(target)
+                    if target in obj_index:  # On another object: its collision box
+                        k = obj_index[target]
+                        i["region_body"][t, g] = self.obj_bodies[k]
+                        a["region_half"][t, g] = self.obj_half[k]
+                    elif target in regions:
+                        r = regions[target]
+                        i["region_body"][t, g] = r.body
+                        a["region_centre"][t, g], a["region_half"][t, g] = r.centre, r.half
+                    elif region is not None and region.ranges:  # a table region
+                        x0, y0, x1, y1 = _rect(region, shift)
+                        a["region_centre"][t, g] = ((x0 + x1) / 2, (y0 + y1) / 2, 0.0)
+                        a["region_half"][t, g] = ((x1 - x0) / 2, (y1 - y0) / 2, 0.0)
+                    elif self._owner(target) is not None:  # a region of a category outside the table
+                        body, half = self._owner(target)
+                        i["region_body"][t, g] = body
+                        a["region_centre"][t, g], a["region_half"][t, g] = (0.0, 0.0, half[2]), half
+                    else:
+                        raise SedinoError(f"{task.source}:{p.line}: no region {target!r} in this scene")
+                else:
+                    joints = self._joints_of(p.args[0], task)
+                    if not joints:
+                        raise SedinoError(f"{task.source}:{p.line}: {p.args[0]!r} has no joint for {p.name}")
+                    i["goal_joint"][t, g] = joints[0]
+        self.place_slots = slots
+        self.slot_body = np.array([r.body for r in slots] or [0], np.int32)
+        self.slot_centre = np.array([r.centre for r in slots] or [(0, 0, 0)], np.float32)
+        self.slot_surface = np.array([r.support_z for r in slots] or [0.0], np.float32)
+        max_steps = np.full(T, libero.MAX_STEPS[self.config.suite], np.int32)
+        return LiberoTables(
+            obj_present=jnp.asarray(obj_present),
+            fix_present=jnp.asarray(fix_present),
+            **{k: jnp.asarray(v) for k, v in a.items()},
+            **{k: jnp.asarray(v) for k, v in i.items()},
+            max_steps=jnp.asarray(max_steps),
+        )
+
+    def _owner(self, region: str):
+        """(body id, half extents) of the instance a region name starts with: its whole block stands for a
+        region the category table does not describe (libero_90's other fixtures and objects)."""
+        sc = self.suite_scene
+        for (n, cat), fixture in [(x, True) for x in sc.fixtures] + [(x, False) for x in sc.objects]:
+            if region.startswith(n + "_"):
+                return self.mj_model.body(n).id, libero_scene.category(cat, fixture).half
+        return None
+
+    def _joints_of(self, name: str, task: bddl.Task) -> list[int]:
+        """Joint indices an Open/Close/TurnOn argument acts on: a drawer region, or a fixture's joints."""
+        for n, cat in self.suite_scene.fixtures:
+            if name == n:
+                return [
+                    self.joint_names.index(j)
+                    for j in libero_scene.fixture_joints(n, cat)
+                    if "drawer" not in j or len(libero_scene.fixture_joints(n, cat)) == 1
+                ]
+            if name.startswith(n + "_"):
+                level = name[len(n) + 1 :].removesuffix("_region")
+                joint = f"{n}_drawer_{level}_slide"
+                if joint in self.joint_names:
+                    return [self.joint_names.index(joint)]
+        return []
+
+    # ---------------------------------------------------------------- per-world model
+    def world_model(self, info: dict):
+        """The MJX model with this world's fixture poses."""
+        return self.mjx_model.replace(body_pos=info["body_pos"], body_quat=info["body_quat"])
+
+    def sample_layout(self, task_id: jax.Array, rng: jax.Array):
+        """(fixture xy (F, 2), yaw (F,), object xyz (M, 3), yaw (M,), joint q (J,)) of one world."""
+        tb = self.tables
+        F, M = len(self.fix_bodies), len(self.obj_bodies)
+        k_fix, k_obj, k_yaw, k_joint = jax.random.split(rng, 4)
+        fix_present, obj_present = tb.fix_present[task_id], tb.obj_present[task_id]
+        fix_r = jnp.asarray(
+            [libero_scene.category(c, True).half[:2] for _, c in self.suite_scene.fixtures]
+            or np.zeros((0, 2)),
+            jnp.float32,
+        )
+        fix_radius = jnp.linalg.norm(fix_r, axis=-1) * 0.8 if F else jnp.zeros((0,))
+        obj_radius = jnp.linalg.norm(jnp.asarray(self.obj_half[:, :2]), axis=-1) * 0.8
+
+        def uniform(key, rect, n):  # (n, 2) points in x_min y_min x_max y_max
+            u = jax.random.uniform(key, (n, 2))
+            return rect[:2] + u * (rect[2:] - rect[:2])
+
+        placed_xy, placed_r = [], []
+        fix_xy = []
+        keys = jax.random.split(k_fix, max(F, 1))
+        for k in range(F):
+            cand = uniform(keys[k], tb.fix_rect[task_id, k], CANDIDATES)
+            xy = self._pick(cand, fix_radius[k], placed_xy, placed_r)
+            xy = jnp.where(fix_present[k], xy, jnp.asarray([libero_scene.PARK_X + 0.6 * k, -6.0]))
+            fix_xy.append(xy)
+            placed_xy.append(xy)
+            placed_r.append(jnp.where(fix_present[k], fix_radius[k], 0.0))
+        fix_yaw = jax.random.uniform(
+            k_yaw,
+            (max(F, 1),),
+            minval=tb.fix_yaw[task_id, :, 0] if F else 0.0,
+            maxval=tb.fix_yaw[task_id, :, 1] if F else 0.0,
+        )[:F]
+        k_obj_yaw, k_obj = jax.random.split(k_obj)
+        obj_yaw = jax.random.uniform(
+            k_obj_yaw, (M,), minval=tb.obj_yaw[task_id, :, 0], maxval=tb.obj_yaw[task_id, :, 1]
+        )
+        keys = jax.random.split(k_obj, M)
+        obj_xy = []
+        on_table = (tb.obj_place[task_id] == PLACE_TABLE) & obj_present
+        for k in range(M):
+            cand = uniform(keys[k], tb.obj_rect[task_id, k], CANDIDATES)
+            xy = self._pick(cand, obj_radius[k], placed_xy, placed_r)
+            xy = jnp.where(obj_present[k], xy, jnp.asarray([libero_scene.PARK_X + 0.3 * k, 6.0]))
+            obj_xy.append(xy)
+            placed_xy.append(xy)
+            placed_r.append(jnp.where(on_table[k], obj_radius[k], 0.0))
+        obj_xy = jnp.stack(obj_xy) if M else jnp.zeros((0, 2))
+        obj_z = jnp.asarray(self.obj_half[:, 2])
+        q_lo, q_hi = tb.joint_init[task_id, :, 0], tb.joint_init[task_id, :, 1]
+        joint_q = q_lo + jax.random.uniform(k_joint, q_lo.shape) * (q_hi - q_lo)
+        fix_xy = jnp.stack(fix_xy) if F else jnp.zeros((0, 2))
+        return fix_xy, fix_yaw, jnp.concatenate([obj_xy, obj_z[:, None]], -1), obj_yaw, joint_q
+
+    @staticmethod
+    def _pick(cand: jax.Array, radius: jax.Array, placed_xy: list, placed_r: list) -> jax.Array:
+        """The first candidate (K, 2) clear of every placed disc, else the one with the most clearance."""
+        if not placed_xy:
+            return cand[0]
+        xy, r = jnp.stack(placed_xy), jnp.stack(placed_r)  # (P, 2), (P,)
+        gap = jnp.linalg.norm(cand[:, None] - xy[None], axis=-1) - r[None] - radius  # (K, P)
+        clearance = jnp.min(jnp.where(r[None] > 0, gap, jnp.inf), axis=1)  # (K,)
+        clear = clearance > 0
+        best = jnp.where(jnp.any(clear), jnp.argmax(clear), jnp.argmax(clearance))
+        return cand[best]
+
+    def _body_poses(self, fix_xy, fix_yaw):
+        body_pos = jnp.asarray(self.mj_model.body_pos, jnp.float32)
+        body_quat = jnp.asarray(self.mj_model.body_quat, jnp.float32)
+        if len(self.fix_bodies):
+            body_pos = body_pos.at[self.fix_bodies, :2].set(fix_xy)
+            body_quat = body_quat.at[self.fix_bodies].set(jnp.stack([yaw_quat(y) for y in fix_yaw]))
+        return body_pos, body_quat
+
+    # ---------------------------------------------------------------- API
+    def reset(self, rng: jax.Array, task_id: jax.Array | int | None = None) -> State:
+        from mujoco import mjx
+
+        self.check_task_ids(task_id)
+        rng, k_task, k_layout = jax.random.split(rng, 3)
+        if task_id is None:
+            task_id = jax.random.randint(k_task, (), 0, self.num_tasks)
+        task_id = jnp.asarray(task_id, jnp.int32)
+        fix_xy, fix_yaw, obj_xyz, obj_yaw, joint_q = self.sample_layout(task_id, k_layout)
+        body_pos, body_quat = self._body_poses(fix_xy, fix_yaw)
+        info = {"body_pos": body_pos, "body_quat": body_quat}
+        model = self.world_model(info)
+        qpos = jnp.asarray(self.mj_model.qpos0, jnp.float32)
+        qpos = qpos.at[self.arm_qpos].set(jnp.asarray(self.home_qpos, jnp.float32))
+        if len(self.joint_qpos):
+            qpos = qpos.at[self.joint_qpos].set(joint_q)
+        ctrl = jnp.concatenate([jnp.asarray(self.home_qpos, jnp.float32), jnp.zeros(2)])
+        data = mjx.make_data(model).replace(qpos=qpos, ctrl=ctrl)
+        data = self._set_objects(model, data, obj_xyz, obj_yaw)
+        # stacked objects: placed on their target (an object or a fixture region) once the others stand
+        tb = self.tables
+        place, target = tb.obj_place[task_id], tb.obj_target[task_id]
+        data = mjx.kinematics(model, data)
+        qpos = data.qpos
+        for k in range(len(self.obj_bodies)):
+            below = target[k]
+            on_obj = data.xpos[jnp.asarray(self.obj_bodies)[below]] + jnp.asarray([0.0, 0.0, 1.0]) * (
+                jnp.asarray(self.obj_half[:, 2])[below] + self.obj_half[k, 2]
+            )
+            sb = jnp.asarray(self.slot_body)[below % len(self.slot_body)]
+            surface = data.xpos[sb] + data.xmat[sb] @ jnp.concatenate(
+                [
+                    jnp.asarray(self.slot_centre)[below % len(self.slot_body), :2],
+                    jnp.asarray(self.slot_surface)[below % len(self.slot_body)][None],
+                ]
+            )
+            on_region = surface + jnp.asarray([0.0, 0.0, self.obj_half[k, 2] + 0.002])
+            pos = jnp.where(
+                place[k] == PLACE_ON_OBJECT,
+                on_obj + jnp.asarray([0, 0, 0.002]),
+                jnp.where(
+                    place[k] == PLACE_ON_REGION, on_region, qpos[self.obj_qpos[k] : self.obj_qpos[k] + 3]
+                ),
+            )
+            qpos = qpos.at[self.obj_qpos[k] : self.obj_qpos[k] + 3].set(pos)
+        data = mjx.forward(model, data.replace(qpos=qpos))
+        tcp_pos, tcp_yaw = self.tcp_pose(data)
+        info.update(
+            {
+                "rng": rng,
+                "task_id": task_id,
+                "step": jnp.zeros((), jnp.int32),
+                "target_pos": tcp_pos,
+                "target_yaw": tcp_yaw,
+                "geom_rgb": jnp.asarray(self.base_rgb),
+                "success": jnp.zeros((), bool),
+            }
+        )
+        state = State(data, {}, jnp.zeros(()), jnp.zeros(()), {"success": jnp.zeros(())}, info)
+        return state.replace(obs=self.observe(state))
+
+    def _set_objects(self, model, data, xyz, yaw):
+        qpos = data.qpos
+        for k in range(len(self.obj_bodies)):
+            adr = int(self.obj_qpos[k])
+            qpos = qpos.at[adr : adr + 3].set(xyz[k]).at[adr + 3 : adr + 7].set(yaw_quat(yaw[k]))
+        return data.replace(qpos=qpos)
+
+    # ---------------------------------------------------------------- state readers
+    def object_state(self, data) -> tuple[jax.Array, jax.Array]:
+        """(M, 3) positions and (M,) speeds of the movable objects."""
+        pos = data.xpos[self.obj_bodies]
+        vel = data.qvel[self.obj_dofs[:, None] + np.arange(3)]
+        return pos, jnp.linalg.norm(vel, axis=-1)
+
+    def joint_state(self, data) -> jax.Array:
+        """(J,) articulated joint positions (drawer openings in m, door and knob angles in rad)."""
+        return data.qpos[self.joint_qpos]
+
+    def goals_met(self, state: State) -> jax.Array:
+        """(G,) bool per goal predicate of the world's task (padding goals hold)."""
+        tb, data, t = self.tables, state.data, state.info["task_id"]
+        pos, speed = self.object_state(data)
+        q = self.joint_state(data) if len(self.joint_qpos) else jnp.zeros((1,))
+        is_door = jnp.asarray(self.joint_is_door if len(self.joint_qpos) else np.zeros(1, bool))
+        out = []
+        for g in range(MAX_GOALS):
+            kind, obj, body = tb.goal_kind[t, g], tb.goal_obj[t, g], tb.region_body[t, g]
+            args = (data.xpos[body], data.xmat[body], tb.region_centre[t, g], tb.region_half[t, g])
+            on = goals.on(pos[obj], jnp.asarray(self.obj_half[:, 2])[obj], speed[obj], *args)
+            inside = goals.inside(pos[obj], speed[obj], *args)
+            j = tb.goal_joint[t, g]
+            joint = goals.joint(kind, q[j], is_door[j])
+            out.append(
+                jnp.select(
+                    [kind == goals.NONE, kind == goals.ON, kind == goals.IN],
+                    [True, on, inside],
+                    default=joint,
+                )
+            )
+        return jnp.stack(out)

@@ -1,0 +1,527 @@
+"""LIBERO scenes in MJX: one model per suite holding every object and fixture instance its tasks use, built
+from primitives by the category table `CATEGORIES`; per task, the instances it does not use are parked far
+from the table (behind every camera), and the used ones are placed per world from the BDDL regions.
+
+The table below is the one place where a category's look and physics are written. Sizes are approximate
+real sizes of LIBERO's assets (metres, half extents of the collision box `half`), colours their dominant
+colour. Movable objects are free bodies whose collision geom is that box; fixtures are static bodies moved
+per world (their body_pos / body_quat are per-world model fields), with articulated parts on joints:
+drawers (slide), the microwave door (hinge), the stove knob (hinge). Collisions come only from explicit
+pairs, as in scene.py: each movable object against the table plane, the finger pads and the support
+surfaces of the suite's fixtures (cabinet top, drawer floors, stove top, rack shelf, microwave floor), and
+against the objects some task stacks it on at reset; the finger pads against handles, the knob and the
+door. Everything else is visual, and a goal is judged geometrically (goals.py).
+
+LIBERO's region coordinates are on the table with the robot's base at x = -0.66 (table and kitchen scenes),
+-0.51 (living room), -0.55 (study) or -0.6 (floor); our robot stands at x = -0.5, so regions are shifted by
+`ROBOT_SHIFT` to keep LIBERO's robot-to-object distances.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import numpy as np
+
+from sedino_jax.sim import bddl, libero, scene
+from sedino_jax.sim.scene import _v, _vis
+
+# x shift (m) from LIBERO's region frame to ours, by the file's problem class
+ROBOT_SHIFT = {
+    "LIBERO_Tabletop_Manipulation": 0.16,
+    "LIBERO_Kitchen_Tabletop_Manipulation": 0.16,
+    "LIBERO_Living_Room_Tabletop_Manipulation": 0.01,
+    "LIBERO_Study_Tabletop_Manipulation": 0.05,
+    "LIBERO_Floor_Manipulation": 0.10,
+}
+TABLE_CATEGORIES = ("table", "kitchen_table", "living_room_table", "study_table", "floor", "coffee_table")
+PARK_X = 8.0  # absent instances stand in a row from here, behind the cameras (which look towards -x)
+DRAWER_TRAVEL = 0.16
+DOOR_RANGE = 2.1  # rad
+KNOB_RANGE = 2.1  # rad
+
+
+@dataclasses.dataclass(frozen=True)
+class Category:
+    """One category of LIBERO object or fixture. `shape` picks the builder; `half` is the collision box of
+    a movable object (or a fixture's footprint); `facing` is the BDDL yaw at which our model faces the robot
+    (LIBERO's assets face different ways at yaw 0)."""
+
+    shape: str
+    half: tuple
+    rgb: tuple
+    mass: float = 0.1
+    facing: float = 0.0
+    fixture: bool = False
+
+
+WOOD, DARK_WOOD, WHITE = (0.60, 0.42, 0.25), (0.40, 0.26, 0.14), (0.90, 0.90, 0.88)
+CATEGORIES: dict[str, Category] = {
+    # ---- objects
+    "akita_black_bowl": Category("bowl", (0.04, 0.04, 0.025), (0.12, 0.12, 0.13)),
+    "plate": Category("plate", (0.08, 0.08, 0.008), (0.93, 0.93, 0.92), 0.2),
+    "glazed_rim_porcelain_ramekin": Category("bowl", (0.035, 0.035, 0.02), (0.85, 0.80, 0.70)),
+    "cookies": Category("box", (0.06, 0.035, 0.02), (0.85, 0.65, 0.30)),
+    "cream_cheese": Category("box", (0.035, 0.025, 0.014), (0.80, 0.85, 0.95)),
+    "butter": Category("box", (0.04, 0.022, 0.014), (0.95, 0.85, 0.40)),
+    "chocolate_pudding": Category("box", (0.03, 0.025, 0.015), (0.45, 0.28, 0.15)),
+    "alphabet_soup": Category("can", (0.03, 0.03, 0.045), (0.85, 0.20, 0.15)),
+    "tomato_sauce": Category("can", (0.03, 0.03, 0.04), (0.80, 0.10, 0.10)),
+    "ketchup": Category("bottle", (0.03, 0.02, 0.06), (0.75, 0.05, 0.05)),
+    "bbq_sauce": Category("bottle", (0.03, 0.02, 0.06), (0.35, 0.15, 0.08)),
+    "salad_dressing": Category("bottle", (0.025, 0.025, 0.065), (0.90, 0.85, 0.60)),
+    "milk": Category("box", (0.03, 0.03, 0.06), (0.95, 0.95, 0.95)),
+    "orange_juice": Category("box", (0.03, 0.03, 0.06), (0.98, 0.60, 0.10)),
+    "wine_bottle": Category("bottle", (0.032, 0.032, 0.1), (0.10, 0.30, 0.12), 0.3),
+    "moka_pot": Category("can", (0.035, 0.035, 0.06), (0.70, 0.70, 0.72), 0.3),
+    "white_yellow_mug": Category("mug", (0.035, 0.035, 0.04), (0.95, 0.88, 0.45)),
+    "porcelain_mug": Category("mug", (0.035, 0.035, 0.04), (0.95, 0.95, 0.95)),
+    "red_coffee_mug": Category("mug", (0.035, 0.035, 0.04), (0.80, 0.12, 0.12)),
+    "black_book": Category("box", (0.015, 0.06, 0.07), (0.10, 0.10, 0.10)),
+    "chefmate_8_frypan": Category("pan", (0.09, 0.09, 0.02), (0.15, 0.15, 0.16), 0.4),
+    "basket": Category("basket", (0.09, 0.12, 0.005), (0.70, 0.55, 0.35), 0.5),
+    # ---- fixtures
+    "wooden_cabinet": Category("cabinet", (0.1, 0.14, 0.11), WOOD, facing=np.pi, fixture=True),
+    "white_cabinet": Category("cabinet", (0.1, 0.14, 0.11), WHITE, facing=0.0, fixture=True),
+    "flat_stove": Category("stove", (0.1, 0.1, 0.015), (0.25, 0.25, 0.27), fixture=True),
+    "wine_rack": Category("rack", (0.07, 0.07, 0.04), DARK_WOOD, facing=np.pi, fixture=True),
+    "microwave": Category("microwave", (0.12, 0.16, 0.1), (0.85, 0.85, 0.85), fixture=True),
+    "desk_caddy": Category("caddy", (0.08, 0.1, 0.03), (0.55, 0.40, 0.25), facing=np.pi, fixture=True),
+}
+GENERIC_OBJECT = Category("box", (0.03, 0.03, 0.03), (0.6, 0.6, 0.6))  # categories outside the table
+GENERIC_FIXTURE = Category("box", (0.08, 0.08, 0.05), (0.5, 0.45, 0.4), fixture=True)
+
+
+def category(name: str, fixture: bool) -> Category:
+    return CATEGORIES.get(name, GENERIC_FIXTURE if fixture else GENERIC_OBJECT)
+
+
+# ---------------------------------------------------------------- regions of fixtures and objects
+@dataclasses.dataclass(frozen=True)
+class SubRegion:
+    """A box in the frame of `body` (a part of the instance, "" for its root): centre and half extents.
+    `support`: the box's bottom is a surface objects rest on (On); `joint`: the articulated joint it opens."""
+
+    body: str
+    centre: tuple
+    half: tuple
+    joint: str = ""
+
+
+CABINET_DRAWERS = ("top", "middle", "bottom")
+
+
+def _cabinet_dims(cat: Category):
+    hx, hy, hz = cat.half
+    drawer_h = 2 * hz / 3
+    return hx, hy, hz, drawer_h
+
+
+def sub_regions(instance: str, cat_name: str) -> dict[str, SubRegion]:
+    """The named regions of an instance, keyed by LIBERO's full region name (INSTANCE_LOCAL)."""
+    cat = category(cat_name, True)
+    out = {}
+    if cat.shape == "cabinet":
+        hx, hy, hz, dh = _cabinet_dims(cat)
+        for level in CABINET_DRAWERS:
+            out[f"{instance}_{level}_region"] = SubRegion(
+                f"{instance}_drawer_{level}",
+                (0.0, 0.0, -dh / 2 + 0.012 + 0.03),
+                (hx - 0.02, hy - 0.03, 0.03),
+                f"{instance}_drawer_{level}_slide",
+            )
+        out[f"{instance}_top_side"] = SubRegion("", (0.0, 0.0, 2 * hz), (hx - 0.01, hy - 0.01, 0.0))
+    elif cat.shape == "stove":
+        out[f"{instance}_cook_region"] = SubRegion("", (0.0, 0.02, 2 * cat.half[2]), (0.06, 0.06, 0.0))
+    elif cat.shape == "rack":
+        out[f"{instance}_top_region"] = SubRegion("", (0.0, 0.0, 2 * cat.half[2]), (0.05, 0.05, 0.0))
+    elif cat.shape == "basket":
+        hx, hy, _ = cat.half
+        out[f"{instance}_contain_region"] = SubRegion("", (0.0, 0.0, 0.05), (hx - 0.01, hy - 0.01, 0.06))
+    elif cat.shape == "microwave":
+        hx, hy, hz = cat.half
+        out[f"{instance}_heating_region"] = SubRegion("", (0.0, 0.02, hz), (hx - 0.03, hy - 0.06, hz - 0.02))
+    elif cat.shape == "caddy":
+        hx, hy, hz = cat.half
+        q = (hx / 2 - 0.005, hy / 2 - 0.005, hz + 0.04)
+        for local, (cx, cy) in {
+            "front": (-hx / 2, 0),
+            "back": (hx / 2, 0),
+            "left": (0, hy / 2),
+            "right": (0, -hy / 2),
+        }.items():
+            out[f"{instance}_{local}_contain_region"] = SubRegion("", (cx, cy, hz), q)
+    return out
+
+
+def fixture_joints(instance: str, cat_name: str) -> tuple[str, ...]:
+    """The instance's articulated joints (Open/Close/TurnOn act on them)."""
+    shape = category(cat_name, True).shape
+    if shape == "cabinet":
+        return tuple(f"{instance}_drawer_{level}_slide" for level in CABINET_DRAWERS)
+    if shape == "microwave":
+        return (f"{instance}_door_hinge",)
+    if shape == "stove":
+        return (f"{instance}_knob_hinge",)
+    return ()
+
+
+# ---------------------------------------------------------------- MJCF builders
+def _box(name, half, rgb, pos=(0, 0, 0), **kw) -> str:
+    return _vis(name, "box", rgb, size=_v(*half), pos=_v(*pos), **kw)
+
+
+def _support(name, half, pos) -> str:
+    """An invisible collision box objects rest on (its pairs are in the contact list)."""
+    return (
+        f'<geom name="{name}" type="box" size="{_v(*half)}" pos="{_v(*pos)}" contype="0" conaffinity="0" '
+        f'group="{scene.COLLISION_GROUP}" rgba="1 1 1 0"/>'
+    )
+
+
+def _object_visual(name: str, cat: Category) -> str:
+    hx, hy, hz = cat.half
+    rgb = cat.rgb
+    if cat.shape == "bowl":
+        return scene._bowl(name, cat.half).replace('rgba="0.2 0.2 0.2 1"', f'rgba="{_v(*rgb, 1)}"')
+    if cat.shape == "plate":
+        return "\n".join(
+            [
+                _vis(f"{name}_geom", "ellipsoid", rgb, size=_v(hx + 0.01, hy + 0.01, hz)),
+                _vis(
+                    f"{name}_rim",
+                    "ellipsoid",
+                    tuple(c * 0.9 for c in rgb),
+                    size=_v(hx * 0.6, hy * 0.6, hz + 0.001),
+                ),
+            ]
+        )
+    if cat.shape == "can":
+        r = min(hx, hy)
+        return "\n".join(
+            [
+                _vis(f"{name}_body", "capsule", rgb, size=_v(r, max(hz - r, 0.002))),
+                _box(f"{name}_lid", (r * 0.7, r * 0.7, 0.003), (0.75, 0.75, 0.75), (0, 0, hz - 0.003)),
+            ]
+        )
+    if cat.shape == "bottle":
+        r = min(hx, hy)
+        return "\n".join(
+            [
+                _vis(
+                    f"{name}_body",
+                    "capsule",
+                    rgb,
+                    size=_v(r, max(hz * 0.55 - r, 0.002)),
+                    pos=_v(0, 0, -hz * 0.3),
+                ),
+                _vis(f"{name}_neck", "capsule", rgb, size=_v(r * 0.4, hz * 0.35), pos=_v(0, 0, hz * 0.55)),
+            ]
+        )
+    if cat.shape == "mug":
+        r = min(hx, hy)
+        return "\n".join(
+            [
+                _vis(
+                    f"{name}_body",
+                    "capsule",
+                    rgb,
+                    size=_v(r, max(hz - r * 0.6, 0.002)),
+                    pos=_v(0, 0, r * 0.1),
+                ),
+                _box(f"{name}_handle", (0.012, 0.005, hz * 0.6), rgb, (r + 0.008, 0, 0)),
+            ]
+        )
+    if cat.shape == "pan":
+        return "\n".join(
+            [
+                _vis(f"{name}_body", "ellipsoid", rgb, size=_v(hx, hy, hz)),
+                _box(f"{name}_handle", (0.07, 0.012, 0.008), (0.1, 0.1, 0.1), (hx + 0.06, 0, hz * 0.5)),
+            ]
+        )
+    if cat.shape == "basket":
+        ix, iy = hx, hy
+        h, t = 0.03, 0.006
+        wicker = rgb
+        return "\n".join(
+            [
+                _box(f"{name}_floor", (ix, iy, 0.004), tuple(c * 0.85 for c in rgb), (0, 0, 0)),
+                _box(f"{name}_wall_px", (t, iy + t, h), wicker, (ix + t, 0, h)),
+                _box(f"{name}_wall_nx", (t, iy + t, h), wicker, (-ix - t, 0, h)),
+                _box(f"{name}_wall_py", (ix, t, h), wicker, (0, iy + t, h)),
+                _box(f"{name}_wall_ny", (ix, t, h), wicker, (0, -iy - t, h)),
+            ]
+        )
+    return _box(f"{name}_visual", cat.half, rgb)  # box, and categories outside the table
+
+
+def object_body(name: str, cat: Category) -> str:
+    hull = (
+        f'<geom name="{name}_hull" type="box" size="{_v(*cat.half)}" mass="{cat.mass}" contype="0" '
+        f'conaffinity="0" group="{scene.COLLISION_GROUP}" rgba="1 1 1 0"/>'
+    )
+    return (
+        f'<body name="{name}" pos="0 0 {cat.half[2]}"><freejoint name="{name}_joint"/>{hull}\n'
+        f"{_object_visual(name, cat)}</body>"
+    )
+
+
+def _handle(name: str, x: float, z: float) -> str:
+    """A vertical bar standing off a front face (at -x), gripped between the fingers."""
+    return "\n".join(
+        [
+            f'<geom name="{name}" type="box" size="0.008 0.008 0.02" pos="{_v(x - 0.025, 0, z)}" '
+            f'rgba="{_v(*scene.COLOURS["grey"], 1)}" contype="0" conaffinity="0" '
+            f'group="{scene.RENDER_GROUP}"/>',
+            _box(f"{name}_arm", (0.012, 0.005, 0.005), scene.COLOURS["grey"], (x - 0.008, 0, z + 0.015)),
+        ]
+    )
+
+
+def fixture_body(name: str, cat: Category) -> str:
+    """A fixture facing -x (the robot) in its own frame; placed per world by body_pos / body_quat."""
+    rgb, t = cat.rgb, 0.008
+    hx, hy, hz = cat.half
+    parts = []
+    if cat.shape == "cabinet":
+        hx, hy, hz, dh = _cabinet_dims(cat)
+        dark = tuple(c * 0.7 for c in rgb)
+        parts += [
+            _box(f"{name}_top", (hx, hy, t), rgb, (0, 0, 2 * hz - t)),
+            _support(f"{name}_top_support", (hx, hy, 0.005), (0, 0, 2 * hz - 0.005)),
+            _box(f"{name}_left", (hx, t, hz), rgb, (0, hy - t, hz)),
+            _box(f"{name}_right", (hx, t, hz), rgb, (0, -hy + t, hz)),
+            _box(f"{name}_back", (t, hy, hz), rgb, (hx - t, 0, hz)),
+        ]
+        for k, level in enumerate(CABINET_DRAWERS):
+            zc = 2 * hz - (k + 0.5) * dh
+            parts += [
+                f'<body name="{name}_drawer_{level}" pos="0 0 {zc:.5f}">',
+                f'<joint name="{name}_drawer_{level}_slide" type="slide" axis="-1 0 0" '
+                f'range="0 {DRAWER_TRAVEL}" damping="4" armature="0.05"/>',
+                '<inertial pos="0 0 0" mass="0.5" diaginertia="0.01 0.01 0.01"/>',
+                _box(f"{name}_drawer_{level}_front", (t, hy - 2 * t, dh / 2 - 0.004), dark, (-hx + t, 0, 0)),
+                _box(
+                    f"{name}_drawer_{level}_floor",
+                    (hx - 2 * t, hy - 2 * t, 0.004),
+                    rgb,
+                    (0, 0, -dh / 2 + 0.008),
+                ),
+                _support(
+                    f"{name}_drawer_{level}_support", (hx - 2 * t, hy - 2 * t, 0.006), (0, 0, -dh / 2 + 0.006)
+                ),
+                _box(
+                    f"{name}_drawer_{level}_side_l",
+                    (hx - 2 * t, 0.004, 0.02),
+                    rgb,
+                    (0, hy - 2 * t, -dh / 2 + 0.02),
+                ),
+                _box(
+                    f"{name}_drawer_{level}_side_r",
+                    (hx - 2 * t, 0.004, 0.02),
+                    rgb,
+                    (0, -hy + 2 * t, -dh / 2 + 0.02),
+                ),
+                _handle(f"{name}_drawer_{level}_handle", -hx, 0.0),
+                "</body>",
+            ]
+    elif cat.shape == "stove":
+        parts += [
+            _box(f"{name}_base", (hx, hy, hz), rgb, (0, 0, hz)),
+            _support(f"{name}_top_support", (hx, hy, 0.005), (0, 0, 2 * hz - 0.005)),
+            _vis(
+                f"{name}_burner",
+                "ellipsoid",
+                (0.08, 0.08, 0.08),
+                size=_v(0.055, 0.055, 0.003),
+                pos=_v(0, 0.02, 2 * hz),
+            ),
+            f'<body name="{name}_knob" pos="{_v(-hx + 0.03, -hy + 0.025, 2 * hz + 0.012)}">',
+            f'<joint name="{name}_knob_hinge" type="hinge" axis="0 0 1" range="0 {KNOB_RANGE}" '
+            'damping="0.05" armature="0.002" frictionloss="0.02"/>',
+            '<inertial pos="0 0 0" mass="0.05" diaginertia="0.0001 0.0001 0.0001"/>',
+            f'<geom name="{name}_knob_grip" type="box" size="0.006 0.016 0.012" rgba="0.9 0.1 0.1 1" '
+            f'contype="0" conaffinity="0" group="{scene.RENDER_GROUP}"/>',
+            "</body>",
+        ]
+    elif cat.shape == "rack":
+        parts += [
+            _box(f"{name}_shelf", (hx, hy, 0.006), rgb, (0, 0, 2 * hz - 0.006)),
+            _support(f"{name}_shelf_support", (hx, hy, 0.006), (0, 0, 2 * hz - 0.006)),
+        ]
+        for sx in (-1, 1):
+            for sy in (-1, 1):
+                parts.append(
+                    _box(
+                        f"{name}_leg_{sx}{sy}",
+                        (0.006, 0.006, hz),
+                        rgb,
+                        (sx * (hx - 0.006), sy * (hy - 0.006), hz),
+                    )
+                )
+    elif cat.shape == "microwave":
+        parts += [
+            _box(f"{name}_floor", (hx, hy, 0.01), rgb, (0, 0, 0.01)),
+            _support(f"{name}_floor_support", (hx, hy, 0.01), (0, 0, 0.01)),
+            _box(f"{name}_roof", (hx, hy, 0.01), rgb, (0, 0, 2 * hz - 0.01)),
+            _box(f"{name}_back", (0.01, hy, hz), rgb, (hx - 0.01, 0, hz)),
+            _box(f"{name}_left", (hx, 0.01, hz), rgb, (0, hy - 0.01, hz)),
+            _box(f"{name}_panel", (hx, 0.03, hz), (0.2, 0.2, 0.22), (0, -hy + 0.03, hz)),
+            # the door hinges on its -y edge (the robot's right), opening towards the robot
+            f'<body name="{name}_door" pos="{_v(-hx - 0.008, -hy, hz)}">',
+            f'<joint name="{name}_door_hinge" type="hinge" axis="0 0 1" range="0 {DOOR_RANGE}" damping="0.3" '
+            'armature="0.01"/>',
+            '<inertial pos="0 0.12 0" mass="0.3" diaginertia="0.002 0.002 0.002"/>',
+            f'<geom name="{name}_door_panel" type="box" size="{_v(0.008, hy - 0.03, hz - 0.01)}" '
+            f'pos="{_v(0, hy - 0.03, 0)}" rgba="0.15 0.15 0.18 1" contype="0" conaffinity="0" '
+            f'group="{scene.RENDER_GROUP}"/>',
+            "</body>",
+        ]
+    elif cat.shape == "caddy":
+        parts += [_box(f"{name}_floor", (hx, hy, 0.004), rgb, (0, 0, 0.004))]
+        for k, (size, pos) in enumerate(
+            [
+                ((t / 2, hy, hz), (hx, 0, hz)),
+                ((t / 2, hy, hz), (-hx, 0, hz)),
+                ((hx, t / 2, hz), (0, hy, hz)),
+                ((hx, t / 2, hz), (0, -hy, hz)),
+                ((t / 2, hy, hz * 0.8), (0, 0, hz * 0.8)),
+                ((hx, t / 2, hz * 0.8), (0, 0, hz * 0.8)),
+            ]
+        ):
+            parts.append(_box(f"{name}_wall{k}", size, rgb, pos))
+    else:  # generic fixture: a block
+        parts.append(_box(f"{name}_block", (hx, hy, hz), rgb, (0, 0, hz)))
+    return f'<body name="{name}" pos="0 0 0">' + "\n".join(parts) + "</body>"
+
+
+# ---------------------------------------------------------------- the suite's instances
+@dataclasses.dataclass(frozen=True)
+class SuiteScene:
+    suite: str
+    objects: tuple[tuple[str, str], ...]  # (instance, category) of the movable objects
+    fixtures: tuple[tuple[str, str], ...]  # (instance, category) of the fixtures (tables excluded)
+    stacks: tuple[tuple[str, str], ...]  # (object, object below) pairs that some task stacks at reset
+    xml: str
+
+
+def _instances(tasks: tuple[bddl.Task, ...]):
+    objects: dict[str, str] = {}
+    fixtures: dict[str, str] = {}
+    for t in tasks:
+        for name, cat in t.objects.items():
+            objects.setdefault(name, cat)
+        for name, cat in t.fixtures.items():
+            if cat not in TABLE_CATEGORIES:
+                fixtures.setdefault(name, cat)
+    stacks = set()
+    for t in tasks:
+        for p in t.init:
+            if p.name == "on" and p.args[0] in t.objects and p.args[1] in t.objects:
+                stacks.add((p.args[0], p.args[1]))
+    return tuple(objects.items()), tuple(fixtures.items()), tuple(sorted(stacks))
+
+
+def region_support(region: str, fixtures) -> str | None:
+    """The collision geom an object rests on in a fixture's region (None: the region has no surface)."""
+    for name, cat_name in fixtures:
+        if not region.startswith(name + "_"):
+            continue
+        local, shape = region[len(name) + 1 :], category(cat_name, True).shape
+        if shape == "cabinet" and local == "top_side":
+            return f"{name}_top_support"
+        if shape == "cabinet" and local.endswith("_region") and local[: -len("_region")] in CABINET_DRAWERS:
+            return f"{name}_drawer_{local[: -len('_region')]}_support"
+        if shape == "stove":
+            return f"{name}_top_support"
+        if shape == "rack":
+            return f"{name}_shelf_support"
+        if shape == "microwave":
+            return f"{name}_floor_support"
+    return None
+
+
+def support_pairs(tasks, objects, fixtures) -> list[tuple[str, str]]:
+    """(object, support geom) pairs: an object collides with a fixture's surface when some task of the suite
+    puts it there (init or goal), which keeps the pair count (MJX's cost) to what the tasks use."""
+    names = {n for n, _ in objects}
+    pairs = set()
+    for t in tasks:
+        for p in t.init + t.goal:
+            if p.name in ("on", "in") and p.args[0] in names:
+                support = region_support(p.args[1], fixtures)
+                if support is not None:
+                    pairs.add((p.args[0], support))
+    return sorted(pairs)
+
+
+def grip_geoms(fixtures) -> list[str]:
+    """Fixture geoms the finger pads touch: drawer handles, the stove knob, the microwave door."""
+    names = []
+    for name, cat_name in fixtures:
+        shape = category(cat_name, True).shape
+        if shape == "cabinet":
+            names += [f"{name}_drawer_{lv}_handle" for lv in CABINET_DRAWERS]
+        elif shape == "stove":
+            names.append(f"{name}_knob_grip")
+        elif shape == "microwave":
+            names.append(f"{name}_door_panel")
+    return names
+
+
+def scene_xml(objects, fixtures, stacks, supports, config: scene.SceneConfig) -> str:
+    """The suite's MJCF: scene.py's arm and table with these objects and fixtures."""
+    base = scene.scene_xml(config)
+    # keep the arm, table, cameras, lights and actuators; replace the hand-written objects and contacts
+    head, rest = base.split('    <body name="bowl_1"', 1)
+    tail = rest[rest.index("  </worldbody>") :]
+    tail = tail[: tail.index("  <contact>")] + tail[tail.index("  </contact>") + len("  </contact>\n") :]
+    bodies = [object_body(n, category(c, False)) for n, c in objects]
+    bodies += [fixture_body(n, category(c, True)) for n, c in fixtures]
+    fr = _v(config.friction, config.friction, 0.005, 0.0001, 0.0001)
+    pairs = []
+    for name, _ in objects:
+        hull = f"{name}_hull"
+        pairs.append(
+            f'<pair geom1="table_plane" geom2="{hull}" condim="3" friction="1 1 0.005 0.0001 0.0001"/>'
+        )
+        for side in ("left", "right"):
+            pairs.append(f'<pair geom1="finger_{side}_pad" geom2="{hull}" condim="3" friction="{fr}"/>')
+    for obj, support in supports:
+        pairs.append(
+            f'<pair geom1="{support}" geom2="{obj}_hull" condim="3" friction="1 1 0.005 0.0001 0.0001"/>'
+        )
+    for top, below in stacks:
+        pairs.append(
+            f'<pair geom1="{below}_hull" geom2="{top}_hull" condim="3" friction="1 1 0.005 0.0001 0.0001"/>'
+        )
+    for g in grip_geoms(fixtures):
+        for side in ("left", "right"):
+            pairs.append(f'<pair geom1="finger_{side}_pad" geom2="{g}" condim="3" friction="{fr}"/>')
+    for side in ("left", "right"):
+        pairs.append(f'<pair geom1="table_plane" geom2="finger_{side}_pad" condim="1"/>')
+    contact = "  <contact>\n    " + "\n    ".join(pairs) + "\n  </contact>\n"
+    actuator_at = tail.index("  <actuator>")
+    tail = tail[:actuator_at] + contact + tail[actuator_at:]
+    return head + "\n".join(bodies) + "\n" + tail
+
+
+DEFAULT_SCENE = scene.SceneConfig()
+
+
+@functools.lru_cache(maxsize=8)
+def suite_scene(suite: str, config: scene.SceneConfig = DEFAULT_SCENE) -> SuiteScene:
+    tasks = libero.suite_tasks(suite)
+    objects, fixtures, stacks = _instances(tasks)
+    supports = tuple(support_pairs(tasks, objects, fixtures))
+    return SuiteScene(
+        suite, objects, fixtures, stacks, scene_xml(objects, fixtures, stacks, supports, config)
+    )
+
+
+@functools.lru_cache(maxsize=8)
+def build_model(suite: str, config: scene.SceneConfig = DEFAULT_SCENE):
+    import mujoco
+
+    return mujoco.MjModel.from_xml_string(suite_scene(suite, config).xml)

@@ -1,0 +1,129 @@
+"""LIBERO's suites as environments: every suite builds from its BDDL files, the tables follow the files, the
+initial layouts are sampled inside the regions' ranges and yaws, and `sedino env tasks --json` lists them."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from sedino_jax.sim import goals, libero, libero_scene, xla
+from sedino_jax.sim.env import EnvConfig, TabletopEnv
+from sedino_jax.sim.libero_env import PLACE_TABLE, LiberoEnv
+
+
+@pytest.fixture(scope="module")
+def envs() -> dict[str, LiberoEnv]:
+    return {s: TabletopEnv(EnvConfig(suite=s)) for s in libero.LIBERO_SUITES}
+
+
+def test_every_suite_builds_from_its_files(envs):
+    for suite, env in envs.items():
+        assert isinstance(env, LiberoEnv)
+        assert env.num_tasks == len(libero.task_files(suite))
+        assert env.instructions == libero.instructions(suite)
+        expected = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520}
+        if suite in expected:
+            assert set(np.asarray(env.tables.max_steps).tolist()) == {expected[suite]}
+        for t, task in enumerate(env.task_list):
+            present = {env.object_instances[k] for k in np.flatnonzero(np.asarray(env.tables.obj_present[t]))}
+            assert present == set(task.objects)
+            kinds = np.asarray(env.tables.goal_kind[t])
+            assert kinds[: len(task.goal)].tolist() == [goals.KINDS[p.name] for p in task.goal]
+            assert (kinds[len(task.goal) :] == goals.NONE).all()
+        # segmentation classes are the BDDL instance names
+        assert set(env.object_names[3:]) == {n for n, _ in env.suite_scene.objects + env.suite_scene.fixtures}
+
+
+def test_four_suites_use_only_categories_of_the_table(envs):
+    for suite in libero.LIBERO_SUITES[:4]:
+        for _, category in envs[suite].suite_scene.objects + envs[suite].suite_scene.fixtures:
+            assert category in libero_scene.CATEGORIES, (suite, category)
+
+
+def test_goal_tables_hand_read(envs):
+    """libero_goal task 3: (And (In akita_black_bowl_1 wooden_cabinet_1_top_region)), the top drawer."""
+    env = envs["libero_goal"]
+    tb = env.tables
+    assert int(tb.goal_kind[3, 0]) == goals.IN
+    assert env.object_instances[int(tb.goal_obj[3, 0])] == "akita_black_bowl_1"
+    assert int(tb.region_body[3, 0]) == env.mj_model.body("wooden_cabinet_1_drawer_top").id
+    # task 0 opens the middle drawer; task 7 turns the stove's knob
+    assert env.joint_names[int(tb.goal_joint[0, 0])] == "wooden_cabinet_1_drawer_middle_slide"
+    assert env.joint_names[int(tb.goal_joint[7, 0])] == "flat_stove_1_knob_hinge"
+    # task 5: (On plate_1 main_table_stove_front_region), x (-0.09, -0.01) + 0.16, y (0.17, 0.25)
+    np.testing.assert_allclose(np.asarray(tb.region_centre[5, 0]), [-0.05 + 0.16, 0.21, 0.0], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(tb.region_half[5, 0]), [0.04, 0.04, 0.0], atol=1e-6)
+
+
+@pytest.mark.parametrize("suite", ["libero_spatial", "libero_10"])
+def test_layouts_inside_the_regions(envs, suite):
+    """Sampled per world (jit(vmap)): table objects and fixtures inside their ranges, yaws in their yaw
+    ranges, absent instances parked behind the cameras."""
+    env = envs[suite]
+    n = 3 * env.num_tasks
+    task_ids = np.arange(n) % env.num_tasks
+    sample = xla.jit(jax.vmap(env.sample_layout))
+    fix_xy, fix_yaw, obj_xyz, obj_yaw, _ = jax.device_get(
+        sample(task_ids, jax.random.split(jax.random.key(1), n))
+    )
+    tb = jax.device_get(env.tables)
+    checked = 0
+    for w, t in enumerate(task_ids):
+        for k in range(len(env.object_instances)):
+            if not tb.obj_present[t, k]:
+                assert obj_xyz[w, k, 0] >= libero_scene.PARK_X
+                continue
+            if tb.obj_place[t, k] != PLACE_TABLE:
+                continue
+            x0, y0, x1, y1 = tb.obj_rect[t, k]
+            assert x0 - 1e-6 <= obj_xyz[w, k, 0] <= x1 + 1e-6 and y0 - 1e-6 <= obj_xyz[w, k, 1] <= y1 + 1e-6
+            lo, hi = tb.obj_yaw[t, k]
+            assert lo - 1e-6 <= obj_yaw[w, k] <= hi + 1e-6
+            checked += 1
+        for k in range(len(env.fixture_instances)):
+            if not tb.fix_present[t, k]:
+                assert fix_xy[w, k, 0] >= libero_scene.PARK_X
+                continue
+            x0, y0, x1, y1 = tb.fix_rect[t, k]
+            assert x0 - 1e-6 <= fix_xy[w, k, 0] <= x1 + 1e-6 and y0 - 1e-6 <= fix_xy[w, k, 1] <= y1 + 1e-6
+            lo, hi = tb.fix_yaw[t, k]
+            assert lo - 1e-6 <= fix_yaw[w, k] <= hi + 1e-6
+    assert checked > n  # most objects stand on table regions
+    # layouts differ between worlds of the same task where the ranges are wider than a point
+    assert np.abs(obj_xyz[0] - obj_xyz[env.num_tasks]).max() > 1e-4
+
+
+def test_table_region_shift_follows_the_problem_class(envs):
+    """libero_spatial (tabletop, robot at x = -0.66 in LIBERO) shifts x by 0.16; libero_object (floor, -0.6)
+    by 0.1: the plate region of spatial task 0 is x (0.05, 0.07) in the file."""
+    env = envs["libero_spatial"]
+    k = env.object_instances.index("plate_1")
+    np.testing.assert_allclose(
+        np.asarray(env.tables.obj_rect[0, k])[[0, 2]], [0.05 + 0.16, 0.07 + 0.16], atol=1e-5
+    )
+    env = envs["libero_object"]
+    k = env.object_instances.index("basket_1")
+    rect = np.asarray(env.tables.obj_rect[0, k])
+    assert abs((rect[0] + rect[2]) / 2 - (0.0 + 0.10)) < 0.011
+
+
+def test_cli_tasks_json():
+    out = subprocess.run(
+        [sys.executable, "-m", "sedino_jax.cli", "env", "tasks", "--suite", "libero_goal", "--json"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    rows = json.loads(out)
+    assert [r["task"] for r in rows] == list(range(10))
+    assert rows[0] == {
+        "task": 0,
+        "instruction": "open the middle drawer of the cabinet",
+        "goal": "(And (Open wooden_cabinet_1_middle_region))",
+    }
+    assert rows[7]["goal"] == "(And (TurnOn flat_stove_1))"

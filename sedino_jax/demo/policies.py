@@ -15,9 +15,9 @@ from sedino_jax.demo.inputs import HELD_OUT_EPISODE_SEED, Settings
 class SwitchPolicy:
     """The scripted expert (params["mode"] 0), the cloned policy (1) or uniform random actions (2), so one
     compiled rollout program collects the demonstrations and evaluates all three. The branches are
-    `ExpertPolicy`'s, `LearnedPolicy`'s and `RandomPolicy`'s acts; the learned branch gets its proprio
-    normalised with params["mean"/"std"] (the trained policy's statistics) and runs a head built with the
-    identity normalisation, which is what the trained `PolicyModel` computes."""
+    `ExpertPolicy`'s, `LearnedPolicy`'s and `RandomPolicy`'s acts; the learned branch runs with
+    params["policy"], a `PolicyModel`'s rollout_params (its head, towers and normalisation), so the branch
+    compiled with the untrained model runs the cloned one."""
 
     name = "switch"
     privileged = True
@@ -45,7 +45,6 @@ class SwitchPolicy:
 
         def learned(_):
             seen = {k: v for k, v in obs.items() if k in ("rgb", "proprio")}
-            seen["proprio"] = (obs["proprio"] - params["mean"]) / params["std"]
             action, s = self.learned.act(params["policy"], learned_state, seen, features, rng)
             return action, (expert_state, s, random_state)
 
@@ -174,7 +173,7 @@ def _rollout_program(args, settings: Settings, dino, clip, phi) -> _Rollouts:
     program = xla.jit(
         rollout.episode_fn(
             env,
-            SwitchPolicy(env, untrained.policy()),
+            SwitchPolicy(env, untrained.policy(env)),
             num_steps,
             demos=True,
             cameras=("agentview",),
@@ -195,7 +194,6 @@ def _collect(args, settings: Settings, out: Path, r: _Rollouts) -> tuple[dict, d
     from sedino_jax.policies.data import EpisodeWriter
 
     env, s = r.env, r.size
-    identity = {"mean": jnp.zeros(12, jnp.float32), "std": jnp.ones(12, jnp.float32)}
     demo_ids = np.arange(settings.demos_per_task * env.num_tasks)
     print(
         f"[4/4] policies: the expert collects {len(demo_ids)} demonstrations ({settings.demos_per_task} per "
@@ -203,7 +201,7 @@ def _collect(args, settings: Settings, out: Path, r: _Rollouts) -> tuple[dict, d
         "rollout program"
     )
     t0 = time.perf_counter()
-    params = {"mode": jnp.int32(MODES["expert"]), "policy": r.untrained.rollout_params, **identity}
+    params = {"mode": jnp.int32(MODES["expert"]), "policy": r.untrained.rollout_params}
     demos = run_episodes(r.program, env, params, r.table, demo_ids, args.seed, r.worlds)
     collect_seconds = time.perf_counter() - t0
     writer = EpisodeWriter(out / "demos", ["agentview"], s, env.config.ctrl_dt, shard_steps=2000)
@@ -285,12 +283,7 @@ def _evaluate(args, settings: Settings, r: _Rollouts, trained) -> tuple[dict[str
 
     env = r.env
     eval_ids = np.arange(settings.eval_per_task * env.num_tasks)
-    cloned_params = {
-        "mode": jnp.int32(MODES["cloned"]),
-        "policy": trained.rollout_params,
-        "mean": jnp.asarray(trained.config.proprio_mean, jnp.float32),
-        "std": jnp.asarray(trained.config.proprio_std, jnp.float32),
-    }
+    cloned_params = {"mode": jnp.int32(MODES["cloned"]), "policy": trained.rollout_params}
     results: dict[str, dict] = {}
     runs: dict[str, dict] = {}
     for name in ("expert", "cloned", "random"):

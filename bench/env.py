@@ -3,6 +3,7 @@ CPU MuJoCo stepping the same scene on all cores (mujoco.rollout, open loop), mea
 
     PYTHONPATH=. python3 bench/env.py              # on the GPU machine
     PYTHONPATH=. python3 bench/env.py --smoke      # tiny CPU check
+    PYTHONPATH=. python3 bench/env.py --suite libero_goal --variants "state only,64x64 RGB,128x128 RGB"
 
 One env step = ctrl_dt / timestep physics steps (5 by default) plus the IK controller, success check and, when
 asked, the image. With --expert it also measures the scripted expert's success over --seeds seeds per task on
@@ -59,17 +60,23 @@ def time_env(
     return num_envs * steps / statistics.median(times), compile_s
 
 
-def time_cpu_mujoco(num_envs: int, steps: int, n_substeps: int) -> tuple[float, int]:
+def time_cpu_mujoco(num_envs: int, steps: int, n_substeps: int, suite: str = "spatial") -> tuple[float, int]:
     """(env steps/s, threads) of CPU MuJoCo: mujoco.rollout on all cores, servos holding the home pose."""
+    import copy
+
     import mujoco
     from mujoco import rollout
 
     from sedino_jax.sim.env import EnvConfig, TabletopEnv
 
-    env = TabletopEnv(EnvConfig())
-    m = env.mj_model
-    d = mujoco.MjData(m)
+    env = TabletopEnv(EnvConfig(suite=suite))
     st = jax.jit(env.reset)(jax.random.PRNGKey(0), 0)
+    m = env.mj_model
+    if "body_pos" in st.info:  # a LIBERO suite: task 0's fixture poses
+        m = copy.deepcopy(m)
+        m.body_pos[:] = np.asarray(st.info["body_pos"])
+        m.body_quat[:] = np.asarray(st.info["body_quat"])
+    d = mujoco.MjData(m)
     d.qpos[:] = np.asarray(st.data.qpos)
     d.mocap_pos[:] = np.asarray(st.data.mocap_pos)
     d.ctrl[:] = np.asarray(st.data.ctrl)
@@ -125,6 +132,7 @@ def main() -> None:
     parser.add_argument("--variants", default=None, help='comma list of names to time, e.g. "64x64 RGB"')
     parser.add_argument("--profile", default=None, metavar="DIR", help="GPU kernel table of each timing")
     parser.add_argument("--cpu-worlds", default="1024", help="CPU MuJoCo baseline sizes ('' to skip)")
+    parser.add_argument("--suite", default="spatial", help="the suite stepped (e.g. libero_goal, libero_10)")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     from sedino_jax.sim.env import EnvConfig
@@ -135,6 +143,7 @@ def main() -> None:
     variants = [
         ("state only", None, (64, 64), 0.01, "fused"),
         ("64x64 RGB", "agentview", (64, 64), 0.01, "fused"),
+        ("128x128 RGB", "agentview", (128, 128), 0.01, "fused"),
         ("224x224 RGB", "agentview", (224, 224), 0.01, "fused"),
         ("64x64 RGB (mjx.ray)", "agentview", (64, 64), 0.01, "mjx"),
         ("224x224 RGB (mjx.ray)", "agentview", (224, 224), 0.01, "mjx"),
@@ -158,6 +167,7 @@ def main() -> None:
         variants = [by_name[name.strip()] for name in args.variants.split(",")]
     print(f"devices: {jax.devices()}", flush=True)
     out = {"rows": [], "n_substeps": EnvConfig().n_substeps, "device": str(jax.devices()[0])}
+    out["suite"] = args.suite
 
     def save():
         if args.json:
@@ -184,7 +194,7 @@ def main() -> None:
     n_substeps = EnvConfig().n_substeps
     rows = out["rows"]
     for cpu_worlds in [64] if args.smoke else [int(w) for w in args.cpu_worlds.split(",") if w]:
-        cpu_sps, nthread = time_cpu_mujoco(cpu_worlds, 2 if args.smoke else 20, n_substeps)
+        cpu_sps, nthread = time_cpu_mujoco(cpu_worlds, 2 if args.smoke else 20, n_substeps, args.suite)
         rows.append(
             {
                 "variant": f"CPU MuJoCo rollout, {nthread} threads, state only",
@@ -205,7 +215,9 @@ def main() -> None:
             run_expert()
         if args.skip_224_at and n >= args.skip_224_at and size == (224, 224):
             continue
-        config = EnvConfig(camera=camera, image_size=size, timestep=timestep, ray_caster=caster)
+        config = EnvConfig(
+            suite=args.suite, camera=camera, image_size=size, timestep=timestep, ray_caster=caster
+        )
         profile = args.profile and f"{args.profile}/{k}"
         sps, compile_s = time_env(config, n, steps, repeats, profile)
         rows.append(

@@ -58,9 +58,23 @@ STAGES = {
         200,
         needs_wheels=True,
     ),
+    # LIBERO's suites: 1,024 and 4,096 worlds, state only, 64x64 and 128x128 RGB, CPU MuJoCo in the same run
+    **{
+        f"env_{suite}": Stage(
+            "bench/env.py",
+            ("--suite", suite, "--worlds", "1024,4096", "--variants", "state only,64x64 RGB,128x128 RGB",
+             "--steps", "10", "--repeats", "3"),
+            420,
+            needs_wheels=True,
+        )
+        for suite in ("libero_goal", "libero_10")
+    },
     "train_aligner": Stage("bench/train_aligner.py", (), 200, needs_wheels=True),
     "eval_seg": Stage("bench/eval_seg.py", (), 200),
     "eval_policy": Stage("bench/eval_policy.py", (), 300, needs_wheels=True),
+    "remote_policy": Stage(
+        "bench/remote_policy.py", ("--worlds", "1,8,64", "--steps", "20"), 300, needs_wheels=True
+    ),
 }
 
 

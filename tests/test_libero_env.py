@@ -127,3 +127,23 @@ def test_cli_tasks_json():
         "goal": "(And (Open wooden_cabinet_1_middle_region))",
     }
     assert rows[7]["goal"] == "(And (TurnOn flat_stove_1))"
+
+
+def test_cli_tasks_json_of_a_hand_written_suite():
+    out = subprocess.run(
+        [sys.executable, "-m", "sedino_jax.cli", "env", "tasks", "--suite", "long", "--json"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    rows = json.loads(out)
+    assert rows[2]["goal"] == "(And (Open cabinet_drawer) (On mug plate))"
+    assert rows[9]["goal"] == "(And (In box_1 basket) (On bowl_1 plate_left_region))"
+
+
+def test_the_expert_refuses_a_libero_suite(envs):
+    from sedino_jax.errors import SedinoError
+    from sedino_jax.sim.policy import ExpertPolicy
+
+    with pytest.raises(SedinoError, match="does not solve the LIBERO suites"):
+        ExpertPolicy(envs["libero_goal"])

@@ -28,6 +28,7 @@ from typing import Any, Protocol, runtime_checkable
 import jax
 import jax.numpy as jnp
 
+from sedino_jax.errors import SedinoError
 from sedino_jax.sim import expert as expert_lib
 
 PRIVILEGED = "privileged"  # obs key of the env State, for policies with `privileged = True`
@@ -60,6 +61,13 @@ class ExpertPolicy:
     privileged = True
 
     def __init__(self, env):
+        from sedino_jax.sim import libero
+
+        if env.config.suite in libero.LIBERO_SUITES:
+            raise SedinoError(
+                f"the scripted expert does not solve the LIBERO suites yet (suite {env.config.suite!r}); "
+                "expected a hand-written suite (spatial, object, goal, long) or --policy random"
+            )
         self.env = env
 
     def init(self, rng: jax.Array, obs_spec: dict) -> expert_lib.ExpertState:

@@ -224,6 +224,11 @@ MUTANTS = [
            "import os\nimport re\n", "import argparse\nimport os\nimport re\n",
            "a conversion module imports argparse again",
            ("tests/test_imports.py::test_only_the_commands_package_parses_arguments",)),
+    Mutant("cli-help-imports-jax", "sedino_jax/cli/env.py",
+           'SUITE_CHOICES = ("spatial", "object", "goal", "long", "all")',
+           "from sedino_jax.policies.collect import SUITE_CHOICES",
+           "building the parser (sedino --help) imports jax again",
+           ("tests/test_imports.py::test_the_command_parser_is_built_without_jax",)),
     # ------------------------------------------------------------------ the wheel
     Mutant("wheel-without-classnames", "pyproject.toml",
            'eval = ["classnames/*.txt"]', "eval = []",

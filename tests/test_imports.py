@@ -169,6 +169,26 @@ def test_only_the_commands_package_parses_arguments():
     assert parsing and all(layer(name) == "cli" for name in parsing), parsing
 
 
+def test_the_command_parser_is_built_without_jax():
+    """`sedino --help` builds every parser; the heavy imports wait for a command's work."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from sedino_jax.cli import build_parser; build_parser(); "
+            "print(sorted(m for m in ('jax', 'mujoco', 'torch', 'flax') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip() == "[]", out.stdout + out.stderr[-2000:]
+
+
+def test_the_choices_written_out_for_the_parser_are_the_librarys():
+    from sedino_jax.cli.env import SUITE_CHOICES
+    from sedino_jax.cli.train import ENCODER_CHOICES
+    from sedino_jax.policies.collect import SUITE_CHOICES as collect_suites
+    from sedino_jax.policies.encoders import NAMES
+
+    assert SUITE_CHOICES == collect_suites and ENCODER_CHOICES == NAMES
+
+
 def test_a_cycle_and_an_upward_import_would_be_caught(tmp_path):
     """The checks above on a made-up graph: they can fail."""
     assert not _allowed("sedino_jax.towers.dinov2", "weights_conversion.dinov2")

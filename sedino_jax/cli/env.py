@@ -7,7 +7,8 @@ import argparse
 import json
 import os
 
-from sedino_jax.policies.collect import SUITE_CHOICES
+# = sedino_jax.policies.collect.SUITE_CHOICES, written out so that `sedino --help` does not import jax
+SUITE_CHOICES = ("spatial", "object", "goal", "long", "all")
 
 # = sedino_jax.sim.tasks.SUITES + sedino_jax.sim.libero.LIBERO_SUITES, written out so that `sedino --help`
 # does not import jax

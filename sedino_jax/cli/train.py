@@ -6,7 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
-from train.policy import ENCODER_CHOICES
+# = sedino_jax.policies.encoders.NAMES, written out so that `sedino --help` does not import jax
+ENCODER_CHOICES = ("clip", "dino", "sedino", "none", "state", "cnn")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

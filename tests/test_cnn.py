@@ -170,3 +170,95 @@ def test_streamed_batches_are_the_npz_frames_in_the_order_of_the_step_rows(tmp_p
     assert (tmp_path / "cache" / "image_wrist-00000.npy").stat().st_mtime_ns == stamp
     with pytest.raises(SedinoError, match="sideview"):
         FrameCache(ds, ["sideview"], tmp_path / "cache")
+
+
+# ------------------------------------------------------------------------------------------ fine-tuning
+def _tiny_sedino_towers():
+    from sedino_jax.encoder.aligner import Aligner
+    from sedino_jax.policies.features import Towers
+    from sedino_jax.towers.clip import ClipConfig, ClipModel, ClipTextConfig, ClipVisionConfig, init_params
+    from sedino_jax.towers.dinov2 import Dinov2Config, Dinov2Model
+
+    dino = Dinov2Model.random(
+        Dinov2Config(hidden_size=32, num_layers=3, num_heads=4, mlp_dim=64, num_register_tokens=4,
+                     pos_grid=4),
+        seed=1,
+    )
+    clip_config = ClipConfig(
+        text=ClipTextConfig(width=32, mlp_dim=64, depth=1, num_heads=2),
+        vision=ClipVisionConfig(image_size=32, patch_size=16, width=32, mlp_dim=64, depth=1, num_heads=2),
+        projection_dim=16,
+    )
+    clip = ClipModel(clip_config, init_params(clip_config, 0))
+    return Towers("sedino", clip=clip, dinov2=dino, aligner=Aligner.random(16, 32, seed=3), tower_size=28,
+                  grid=2, max_tags=2)
+
+
+def test_finetuning_updates_only_the_last_blocks_and_phi_at_their_own_rate():
+    from types import SimpleNamespace
+
+    import optax
+
+    from sedino_jax.policies import encoders
+    from sedino_jax.policies.finetune import FinetunedTowers
+    from train.policy import PolicyTrainConfig, _optimizer
+
+    towers = _tiny_sedino_towers()
+    options = SimpleNamespace(encoder_options={"finetune_blocks": 1}, camera="agentview")
+    enc = encoders.get("sedino", options)
+    assert isinstance(enc, FinetunedTowers) and enc.trainable and not enc.frozen
+    assert not encoders.get("sedino", SimpleNamespace(encoder_options={})).trainable  # K = 0: frozen towers
+    enc.attach(towers)
+    params = enc.init(jax.random.PRNGKey(0), options)
+    rng = np.random.default_rng(4)
+    frames = jnp.asarray(rng.integers(0, 255, (2, 28, 28, 3)), jnp.uint8)
+    rows = jnp.asarray(towers.instruction_table(["put the red box on the plate", "open the drawer"]))
+    obs = {"images": {"agentview": frames}, "rows": rows}
+    # before any step: the frozen encoder's tokens
+    tokens = jax.jit(lambda p: enc.apply(p, obs, False, None))(params)
+    frozen = jax.jit(towers.features)(towers.params, frames, rows)
+    np.testing.assert_allclose(np.asarray(tokens), np.asarray(frozen), atol=1e-5)
+    target = jnp.asarray(rng.normal(size=tokens.shape), jnp.float32)
+
+    def run(encoder_lr):
+        config = PolicyTrainConfig(demos="", out="", lr=1e-3, encoder_lr=encoder_lr, steps=10, warmup=1)
+        p = {"head": {"w": jnp.ones((3,))}, "encoder": params}
+        tx, _ = _optimizer(config, p)
+        state = tx.init(p)
+
+        def loss(p):
+            tokens = enc.apply(p["encoder"], obs, True, None)
+            return jnp.mean((tokens - target) ** 2) + jnp.sum(p["head"]["w"] ** 2)
+
+        @jax.jit
+        def step(p, state):
+            updates, state = tx.update(jax.grad(loss)(p), state, p)
+            return optax.apply_updates(p, updates), state
+
+        for _ in range(2):  # the warm-up's first rate is 0
+            p, state = step(p, state)
+        return p
+
+    after = run(1e-2)
+    full_before, full_after = towers.dinov2.params, enc.tower_params(after["encoder"])["dinov2"]
+    for key in ("patch_embed", "cls_token", "pos_embed", "register_tokens"):
+        for a, b in zip(jax.tree.leaves(full_before[key]), jax.tree.leaves(full_after[key]), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    leaves = jax.tree.leaves
+    blocks = list(zip(leaves(full_before["blocks"]), leaves(full_after["blocks"]), strict=True))
+    for a, b in blocks:
+        np.testing.assert_array_equal(np.asarray(a[:2]), np.asarray(b[:2]))  # the first L - K = 2 blocks
+    moved = [float(np.abs(np.asarray(a[2]) - np.asarray(b[2])).max()) for a, b in blocks]
+    assert max(moved) > 1e-3  # the last block trains
+    phi_moved = max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in
+                    zip(jax.tree.leaves(params["aligner"]), jax.tree.leaves(after["encoder"]["aligner"]),
+                        strict=True))
+    assert phi_moved > 1e-3
+    # the encoder's own rate: Adam's steps scale with it (identical gradients), the head's do not
+    slow = run(1e-4)
+    delta = [np.abs(np.asarray(a) - np.asarray(b)).max() for a, b in
+             zip(jax.tree.leaves(params), jax.tree.leaves(slow["encoder"]), strict=True)]
+    fast = [np.abs(np.asarray(a) - np.asarray(b)).max() for a, b in
+            zip(jax.tree.leaves(params), jax.tree.leaves(after["encoder"]), strict=True)]
+    np.testing.assert_allclose(max(fast) / max(delta), 100.0, rtol=0.05)
+    np.testing.assert_array_equal(np.asarray(slow["head"]["w"]), np.asarray(after["head"]["w"]))

@@ -183,24 +183,26 @@ def _register_policy(evaluators: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_eval_policy)
 
 
-def _add_remote_options(p: argparse.ArgumentParser) -> None:
-    from sedino_jax.policies.remote import ACTION_CONVENTIONS, EXECUTIONS, STATE_CONVENTIONS
+# written out (policies.remote's constants; tests/test_serving.py checks them) so the parser imports nothing
+REMOTE_EXECUTIONS, REMOTE_CONVENTIONS = ("first", "ensemble"), ("sedino", "libero")
 
+
+def _add_remote_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("remote policies (--remote)")
     g.add_argument("--remote-batch", type=int, default=0, metavar="B",
                    help="worlds per request: 0 (default) sends all worlds in one batched message, 1 "
                         "one message per world over concurrent connections")
-    g.add_argument("--execution", choices=EXECUTIONS, default=None,
+    g.add_argument("--execution", choices=REMOTE_EXECUTIONS, default=None,
                    help="run each returned chunk's first action (first) or ACT's temporal ensemble "
                         "(ensemble); default: what the server's metadata says, else first")
     g.add_argument("--ensemble-decay", type=float, default=None, help="m in exp(-m i) (default: server's)")
     g.add_argument("--replan-steps", type=int, default=0, metavar="K",
                    help="ask every K steps and run the chunk's first K actions (openpi's LIBERO client: 5); "
                         "default 0: ask every step")
-    g.add_argument("--actions", choices=ACTION_CONVENTIONS, default="sedino",
+    g.add_argument("--actions", choices=REMOTE_CONVENTIONS, default="sedino",
                    help="the server's actions: sedino (5-D dx dy dz dyaw grip) or libero (7-D dx dy dz droll "
                         "dpitch dyaw grip; roll and pitch dropped, with a warning)")
-    g.add_argument("--state", choices=STATE_CONVENTIONS, default="sedino",
+    g.add_argument("--state", choices=REMOTE_CONVENTIONS, default="sedino",
                    help="observation/state sent: sedino (12-D proprio) or libero (8-D: TCP position, "
                         "axis-angle, finger positions)")
     g.add_argument("--cameras", default=None, help="agentview,wrist or one of them (default: the server's)")

@@ -45,11 +45,20 @@ class ServedPolicy:
     def __init__(self, model: Any, name: str = "policy"):
         self.model, self.name = model, name
         self.config = model.config
+        if model.privileged:
+            raise SedinoError(
+                f"the {self.config.encoder!r} policy reads the simulator's privileged state, which openpi "
+                "requests do not carry; serve a policy that sees camera images or proprioception only"
+            )
+        self.cameras = tuple(self.config.all_cameras)
+        other = [c for c in self.cameras if c not in IMAGE_KEYS]
+        if other:
+            raise SedinoError(f"openpi requests carry agentview and wrist images, not {other[0]!r}")
         self._rows: dict[str, np.ndarray] = {}
 
     def metadata(self) -> dict:
         cfg = self.config
-        cameras = [] if cfg.encoder == "none" else [cfg.camera]
+        cameras = list(self.cameras)
         return {
             "protocol": PROTOCOL,
             "policy": self.name,
@@ -60,7 +69,7 @@ class ServedPolicy:
             "state_dim": int(cfg.proprio_size),
             "state_convention": "sedino-12d",
             "cameras": cameras,
-            "image_keys": [IMAGE_KEYS[c] for c in cameras if c in IMAGE_KEYS],
+            "image_keys": [IMAGE_KEYS[c] for c in cameras],
             "image_size": int(cfg.image_size),
             "execution": cfg.execution,
             "ensemble_decay": float(cfg.ensemble_decay),
@@ -94,11 +103,11 @@ class ServedPolicy:
         if len(prompts) != b or not all(isinstance(p, str) for p in prompts):
             expected = f"a list of {b} strings" if batched else "a string"
             raise SedinoError(f"{PROMPT_KEY} must be {expected}")
-        frames = None
-        if cfg.encoder != "none":
-            key = IMAGE_KEYS.get(cfg.camera)
+        images = {}
+        for camera in self.cameras:
+            key = IMAGE_KEYS[camera]
             if key not in obs:
-                raise SedinoError(f"this policy reads the {cfg.camera} camera: the request needs {key!r}")
+                raise SedinoError(f"this policy reads the {camera} camera: the request needs {key!r}")
             frames = np.asarray(obs[key])
             frames = frames if batched else frames[None]
             if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[0] != b or frames.shape[-1] != 3:
@@ -106,7 +115,8 @@ class ServedPolicy:
                     f"{key} of shape {frames.shape} and dtype {frames.dtype}; expected uint8 (H, W, 3) "
                     f"or (B, H, W, 3) with B = {b}"
                 )
-        model_obs = {"proprio": state} if frames is None else {"proprio": state, "rgb": frames}
+            images[camera] = frames
+        model_obs = {"proprio": state, "images": images}
         rows = self._instruction_rows(prompts)
         actions = np.asarray(self.model.sample_actions(model_obs, rows), np.float32)
         return {"actions": actions if batched else actions[0]}  # (B, H, A) or (H, A)
@@ -217,7 +227,7 @@ def load_served_policy(checkpoint: str, **paths: Any) -> ServedPolicy:
     from sedino_jax.policies.model import PolicyModel
 
     model = PolicyModel.load(checkpoint, **{k: v for k, v in paths.items() if v})
-    return ServedPolicy(model, name=model.policy().name)
+    return ServedPolicy(model, name=f"policy-{model.config.encoder}")
 
 
 def warm_up(policy: ServedPolicy, batch_sizes: tuple[int, ...] = (1,)) -> None:
@@ -225,6 +235,6 @@ def warm_up(policy: ServedPolicy, batch_sizes: tuple[int, ...] = (1,)) -> None:
     cfg = policy.config
     for b in batch_sizes:
         obs = {STATE_KEY: np.zeros((b, cfg.proprio_size), np.float32), PROMPT_KEY: ["warm up"] * b}
-        if cfg.encoder != "none":
-            obs[IMAGE_KEYS[cfg.camera]] = np.zeros((b, cfg.image_size, cfg.image_size, 3), np.uint8)
+        for camera in policy.cameras:
+            obs[IMAGE_KEYS[camera]] = np.zeros((b, cfg.image_size, cfg.image_size, 3), np.uint8)
         policy.infer(obs)

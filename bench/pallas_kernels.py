@@ -4,7 +4,7 @@
     PYTHONPATH=. python3 bench/pallas_kernels.py --rows 65792 --k 768 --n 3072 --tiles 128x256x64w8s3
 
 dense_gelu: gelu(x @ W + b) for x (rows, K) bf16. XLA: the GEMM (cuBLAS) and a fusion for bias + GELU.
-residual_layer_norm: the step DINOv2's blocks run after each matmul (`dinov2._add_and_norm`), with the
+residual_layer_norm: the step DINOv2's blocks run after each matmul (`dinov2_block._add_and_norm`), with the
 kernel and with XLA. Figures: median ms per call over chains of async calls, TFLOP/s of the matmul or
 TB/s moved, and the max error against a reference on the same inputs, relative to its largest value.
 """
@@ -20,7 +20,7 @@ import numpy as np
 from benchutil import median_seconds, rel_err
 
 from sedino_jax.towers import kernels
-from sedino_jax.towers.dinov2 import _add_and_norm, gelu
+from sedino_jax.towers.dinov2_block import _add_and_norm, gelu
 
 DEFAULT_TILES = "128x256x64w8s3,128x256x64w8s4,128x128x64w4s4,128x128x64w8s3,256x128x64w8s3,64x256x64w4s4"
 

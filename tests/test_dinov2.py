@@ -19,7 +19,8 @@ from PIL import Image
 from sedino_jax import load_dinov2
 from sedino_jax.cli import main as sedino_main
 from sedino_jax.errors import ConversionError, ImageError, SedinoError
-from sedino_jax.towers.dinov2 import Dinov2Model, gelu
+from sedino_jax.towers.dinov2 import Dinov2Model
+from sedino_jax.towers.dinov2_block import gelu
 from sedino_jax.towers.preprocessing import preprocess
 from weights_conversion.dinov2 import convert
 from weights_conversion.dinov2_reference import FacebookDinoVisionTransformer

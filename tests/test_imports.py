@@ -102,7 +102,7 @@ def graph() -> dict[str, set[str]]:
 
 def test_the_graph_is_drawn_from_the_code(graph):
     # a few edges this test must see, so that a parser that finds nothing cannot pass the checks below
-    assert "sedino_jax.towers.kernels" in graph["sedino_jax.towers.dinov2"]  # from sedino_jax.towers import
+    assert "sedino_jax.towers.layers" in graph["sedino_jax.towers.dinov2"]  # from sedino_jax.towers import
     assert "weights_conversion.dinov2" in graph["sedino_jax.loading"]  # inside a function
     assert "sedino_jax.towers.clip" in graph["weights_conversion.clip"]  # under TYPE_CHECKING
     assert {"sedino_jax.towers", "sedino_jax.encoder", "weights_conversion"} <= set(graph)

@@ -19,160 +19,29 @@ Numerics follow the checkpoint's origin, kept in the config:
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import os
-from typing import Any, ClassVar
+from typing import Any
 
 import flax.linen as nn
 import flax.struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from sedino_jax.checkpoint import ModelConfig, read_model_checkpoint
+from sedino_jax.checkpoint import read_model_checkpoint
 from sedino_jax.errors import ImageError, SedinoError
-from sedino_jax.towers import kernels, layers
-from sedino_jax.towers.variants import decode_variant
+from sedino_jax.towers import layers
+from sedino_jax.towers.dinov2_block import block, dense, layer_norm
 
-# width, depth, heads; head_dim is 64 in every released DINOv2
-VARIANTS = {"S": (384, 12, 6), "B": (768, 12, 12), "L": (1024, 24, 16), "g": (1536, 40, 24)}
-
-# origin -> (antialias, offset) of the position-embedding interpolation; offset > 0 means PyTorch gets
-# scale_factor=(n + offset) / grid instead of size=n
-INTERPOLATION_RULES = {
-    "hf": (False, 0.0),
-    "hf-registers": (True, 0.0),
-    "facebookresearch": (False, 0.1),
-    "facebookresearch-registers": (True, 0.0),
-}
-
-
-def swiglu_hidden_dim(hidden_size: int, mlp_ratio: float = 4.0) -> int:
-    """DINOv2's SwiGLU width: two thirds of the MLP width, rounded up to a multiple of 8 (4096 for g/14)."""
-    return (int(int(hidden_size * mlp_ratio) * 2 / 3) + 7) // 8 * 8
-
-
-@dataclasses.dataclass(frozen=True)
-class Dinov2Config(ModelConfig):
-    """What a DINOv2 checkpoint is: sizes, FFN kind, and the numerics rules of where it came from."""
-
-    family: ClassVar[str] = "dinov2"
-    title: ClassVar[str] = "DINOv2"
-
-    hidden_size: int = 768
-    num_layers: int = 12
-    num_heads: int = 12
-    mlp_dim: int = 3072  # hidden width of the FFN (per branch for SwiGLU)
-    ffn: str = "mlp"  # "mlp" (Linear-GELU-Linear) or "swiglu" (g/14)
-    patch_size: int = 14
-    num_channels: int = 3
-    num_register_tokens: int = 0
-    pos_grid: int = 37  # the learned position embeddings form a pos_grid × pos_grid grid (518 / 14)
-    interpolate_antialias: bool = False
-    interpolate_offset: float = 0.0
-    layer_norm_eps: float = 1e-6
-    origin: str = "hf"  # a key of INTERPOLATION_RULES; kept for the record
-
-    def __post_init__(self):
-        if self.ffn not in ("mlp", "swiglu"):
-            raise SedinoError(f"Dinov2Config.ffn must be 'mlp' or 'swiglu', got {self.ffn!r}")
-        if self.num_heads <= 0 or self.hidden_size % self.num_heads:
-            raise SedinoError(
-                f"hidden_size {self.hidden_size} is not divisible by num_heads {self.num_heads}"
-            )
-
-    @property
-    def head_dim(self) -> int:
-        return self.hidden_size // self.num_heads
-
-    @classmethod
-    def from_variant(
-        cls, variant: str, *, registers: int = 0, origin: str | None = None, **overrides
-    ) -> Dinov2Config:
-        """ "S/14", "B/14", "L/14", "g/14" (SwiGLU; "ViT-B/14" too); `registers=4` for the register models;
-        overrides win."""
-        name = decode_variant(variant, family="DINOv2", sizes=VARIANTS, patches=(14,),
-                              examples="S/14, B/14, L/14, g/14").size
-        width, depth, heads = VARIANTS[name]
-        origin = origin or ("hf-registers" if registers else "hf")
-        if origin not in INTERPOLATION_RULES:
-            raise SedinoError(f"unknown origin {origin!r}; expected one of {', '.join(INTERPOLATION_RULES)}")
-        antialias, offset = INTERPOLATION_RULES[origin]
-        fields = dict(
-            hidden_size=width,
-            num_layers=depth,
-            num_heads=heads,
-            mlp_dim=swiglu_hidden_dim(width) if name == "g" else 4 * width,
-            ffn="swiglu" if name == "g" else "mlp",
-            num_register_tokens=registers,
-            interpolate_antialias=antialias,
-            interpolate_offset=offset,
-            origin=origin,
-        )
-        fields.update(overrides)
-        return cls(**fields)
-
-
-def _dtype(value: Any) -> Any:
-    return None if value is None else jnp.dtype(value)
-
-
-@dataclasses.dataclass(frozen=True)
-class Dinov2Compute:
-    """How a DINOv2 runs (not what it is): the numbers it computes in and the kernels it uses.
-
-    Named presets are in `PRESETS`; `Dinov2Compute.preset("throughput", norm_impl="xla")` takes one and
-    overrides fields. Every option keeps the checkpoint; all but `residual_dtype` keep the float32 numerics
-    within rounding (see the README for the measured errors).
-    """
-
-    dtype: Any = jnp.float32  # compute dtype of matmuls and attention (LayerNorm/softmax stay float32)
-    param_dtype: Any = None  # dtype the matmul kernels are stored in; None: `dtype`
-    scan_layers: bool = False  # lax.scan over blocks (faster compile) instead of unrolled
-    attention_impl: str | None = None  # None: cuDNN on NVIDIA GPUs for 16-bit compute, XLA otherwise
-    residual_dtype: Any = jnp.float32  # bfloat16 halves the residual stream's memory traffic (less exact)
-    split_qkv: bool = False  # q, k, v from three matmuls, k/v biases folded (see _split_attention_params)
-    mlp_impl: str | None = None  # "pallas": fc1 + bias + GELU in one Pallas kernel; None/"xla": XLA (faster)
-    # bias + residual + LayerNorm: "pallas" (one Pallas kernel) or "xla"; None: Pallas for 16-bit compute on
-    # NVIDIA GPUs at >= 16,384 rows (batch >= 64 at 224), where it is faster (kernels.norm_implementation)
-    norm_impl: str | None = None
-
-    def __post_init__(self):
-        for name in ("dtype", "param_dtype", "residual_dtype"):  # hashable, comparable dtypes
-            object.__setattr__(self, name, _dtype(getattr(self, name)))
-        if self.attention_impl not in (None, "xla", "cudnn"):
-            raise SedinoError(f"attention_impl must be 'cudnn', 'xla' or None, got {self.attention_impl!r}")
-        kernels.mlp_implementation(self.mlp_impl)  # raises on an unknown name
-        kernels.norm_implementation(self.norm_impl)
-
-    @property
-    def kernel_dtype(self) -> Any:
-        return self.dtype if self.param_dtype is None else self.param_dtype
-
-    @classmethod
-    def preset(cls, name: str | Dinov2Compute = "default", **overrides) -> Dinov2Compute:
-        """A preset by name (or a Dinov2Compute), with `overrides` replacing its fields; None values are
-        skipped, so callers can pass optional arguments straight through."""
-        if isinstance(name, Dinov2Compute):
-            base = name
-        elif name in PRESETS:
-            base = PRESETS[name]
-        else:
-            raise SedinoError(f"unknown DINOv2 compute preset {name!r}; expected one of {', '.join(PRESETS)}")
-        fields = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(overrides) - fields)
-        if unknown:
-            raise SedinoError(f"unknown DINOv2 compute options {unknown}; known: {sorted(fields)}")
-        return dataclasses.replace(base, **{k: v for k, v in overrides.items() if v is not None})
-
-
-PRESETS = {
-    # float32 everywhere: the reference numerics
-    "default": Dinov2Compute(),
-    # large batches on a GPU: bf16 matmuls and residual stream, split q/k/v (README: Throughput settings)
-    "throughput": Dinov2Compute(dtype=jnp.bfloat16, residual_dtype=jnp.bfloat16, split_qkv=True),
-}
+# what a checkpoint is and how it runs live beside this module; their names are this module's too
+from sedino_jax.towers.dinov2_config import (  # noqa: F401
+    INTERPOLATION_RULES,
+    PRESETS,
+    VARIANTS,
+    Dinov2Compute,
+    Dinov2Config,
+    swiglu_hidden_dim,
+)
 
 
 @flax.struct.dataclass
@@ -199,142 +68,6 @@ def check_images(images: Any, config: Dinov2Config) -> None:
     if bad:
         what = ", ".join(f"{name} {n} (nearest: {max(p, n // p * p)} or {n // p * p + p})" for name, n in bad)
         raise ImageError(f"image height and width must be multiples of the patch size {p}; got {what}")
-
-
-def _layer_norm(x: jax.Array, p: dict, eps: float) -> jax.Array:
-    """LayerNorm over the last axis in float32, whatever the compute dtype."""
-    x = x.astype(jnp.float32)
-    mean = x.mean(-1, keepdims=True)
-    var = jnp.square(x - mean).mean(-1, keepdims=True)
-    return (x - mean) * jax.lax.rsqrt(var + eps) * p["scale"] + p["bias"]
-
-
-def _dense(x: jax.Array, p: dict, dtype: Any) -> jax.Array:
-    return jnp.dot(x.astype(dtype), p["kernel"].astype(dtype)) + p["bias"].astype(dtype)
-
-
-def gelu(x: jax.Array) -> jax.Array:
-    """Exact GELU in float32 as PyTorch writes it, x/2 · (1 + erf(x/√2)), returned in x's dtype.
-
-    jax.nn.gelu's exact form goes through erfc, which XLA splits into two passes over the activations on a
-    GPU; this form fuses with the bias add into one pass and is as fast as the tanh approximation.
-    """
-    y = x.astype(jnp.float32)
-    return (0.5 * y * (1.0 + jax.lax.erf(y * np.float32(1 / np.sqrt(2))))).astype(x.dtype)
-
-
-def _ffn(
-    x: jax.Array, p: dict, ffn: str, dtype: Any, mlp_impl: str | None = None
-) -> tuple[jax.Array, jax.Array]:
-    """The FFN's output before its last bias, and that bias (added with the residual, see _add_and_norm)."""
-    if ffn == "swiglu":
-        gate, up = jnp.split(_dense(x, p["w12"], dtype), 2, axis=-1)  # (B, T, F) each; the gate comes first
-        last, hidden = p["w3"], jax.nn.silu(gate) * up
-    else:
-        fc1, last = p["fc1"], p["fc2"]
-        if kernels.mlp_implementation(mlp_impl) == "pallas" and kernels.dense_gelu_supported(
-            *fc1["kernel"].shape
-        ):
-            hidden = kernels.dense_gelu(x.astype(dtype), fc1["kernel"], fc1["bias"])  # (B, T, F), one pass
-        else:
-            hidden = gelu(_dense(x, fc1, dtype))  # (B, T, F)
-    return jnp.dot(hidden.astype(dtype), last["kernel"].astype(dtype)), last["bias"]  # (B, T, D), (D,)
-
-
-def _split_attention_params(p: dict, *, keep_k_bias: bool = False) -> tuple[dict, dict, dict, dict]:
-    """(q, k, v, output) dense params with the v bias (and, unless `keep_k_bias`, the k bias) folded away.
-
-    softmax(q·(k + b_k)) = softmax(q·k): b_k adds a constant to each query's row of logits. Softmax rows
-    sum to one, so b_v passes through the attention unchanged and joins the output projection's bias:
-    (a + b_v) W_o + b_o = a W_o + (b_v W_o + b_o). What is left is one bias pass, on q, and three
-    matmuls whose outputs are contiguous, instead of a fused qkv matmul and a copy of each strided slice.
-    The last block returns its logits, which b_k does shift, so it keeps b_k (`keep_k_bias`).
-    """
-    kernel, bias, out = p["qkv"]["kernel"], p["qkv"]["bias"], p["out"]
-    w_q, w_k, w_v = jnp.split(kernel, 3, axis=1)
-    b_q, b_k, b_v = jnp.split(bias, 3)
-    hi = jax.lax.Precision.HIGHEST
-    out_bias = out["bias"] + jnp.dot(b_v.astype(jnp.float32), out["kernel"].astype(jnp.float32), precision=hi)
-    k = {"kernel": w_k, "bias": b_k} if keep_k_bias else {"kernel": w_k}
-    return {"kernel": w_q, "bias": b_q}, k, {"kernel": w_v}, {"kernel": out["kernel"], "bias": out_bias}
-
-
-def _project(x: jax.Array, p: dict, dtype: Any) -> jax.Array:
-    """x·W (+ b where `p` has a bias) in `dtype`."""
-    return _dense(x, p, dtype) if "bias" in p else jnp.dot(x.astype(dtype), p["kernel"].astype(dtype))
-
-
-def _add_and_norm(
-    x: jax.Array,
-    branch: jax.Array,
-    bias: jax.Array,
-    gamma: jax.Array,
-    norm: dict | None,
-    *,
-    eps: float,
-    dtype: Any,
-    fused: bool,
-) -> tuple[jax.Array, jax.Array | None]:
-    """x + γ·(branch + bias) in x's dtype, and its LayerNorm under `norm` in `dtype` (the next matmul's
-    input; None without `norm`). `branch` is a matmul's output before its bias, so that the bias, the
-    residual add and the LayerNorm are one pass (one Pallas kernel when `fused`, one XLA fusion otherwise)."""
-    if fused and norm is not None:
-        return kernels.residual_layer_norm(x, branch, gamma, norm, bias=bias, eps=eps, out_dtype=dtype)
-    branch = branch + bias.astype(branch.dtype)
-    x = x + (branch.astype(jnp.float32) * gamma).astype(x.dtype)
-    return x, None if norm is None else _layer_norm(x, norm, eps).astype(dtype)
-
-
-def block(
-    p: dict,
-    x: jax.Array,
-    h: jax.Array,
-    *,
-    config: Dinov2Config,
-    compute: Dinov2Compute,
-    next_norm: dict | None = None,
-    explicit_logits: bool = False,
-) -> tuple[jax.Array, jax.Array | None, dict]:
-    """One pre-norm ViT block with LayerScale: (x, h = norm1(x)) -> (x, next_norm(x), out), out holding
-    {"attn_logits": (B, H, T, T)} when `explicit_logits`. x (B, T, D); h in `dtype`; None without next_norm.
-
-    Each LayerNorm is formed with the residual add before it (one Pallas kernel where
-    `kernels.norm_implementation` picks "pallas"), so a block hands the next one its normalised input.
-    The matmuls run in `dtype`; the residual stream keeps x's dtype (float32 by default, as under PyTorch
-    autocast, where LayerScale's float32 gamma promotes each branch back to float32).
-    """
-    dtype, attention_impl = compute.dtype, compute.attention_impl
-    batch, tokens, width = x.shape
-    heads, head_dim = config.num_heads, config.head_dim
-    heads_shape = (batch, tokens, heads, head_dim)
-    eps = config.layer_norm_eps
-    norm_choice = kernels.norm_implementation(compute.norm_impl, dtype=dtype, rows=batch * tokens)
-    fused_norm = norm_choice == "pallas" and width % 64 == 0
-    out, out_proj = {}, p["attn"]["out"]
-    if compute.split_qkv:
-        q_proj, k_proj, v_proj, out_proj = _split_attention_params(p["attn"], keep_k_bias=explicit_logits)
-        q, k, v = (_project(h, proj, dtype).reshape(heads_shape) for proj in (q_proj, k_proj, v_proj))
-    else:
-        qkv = _dense(h, p["attn"]["qkv"], dtype).reshape(batch, tokens, 3, heads, head_dim)
-        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]  # (B, T, H, Dh) each
-    if explicit_logits:
-        logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32)
-        logits = logits * head_dim**-0.5  # (B, H, T, T), like PyTorch: (q @ k^T) * scale
-        out["attn_logits"] = logits
-        if layers.attention_implementation(dtype, attention_impl) == "cudnn":
-            # the fused kernel beats a softmax and a second einsum over (B, H, T, T)
-            attn = layers.dot_product_attention(q, k, v, implementation="cudnn")
-        else:
-            probs = jax.nn.softmax(logits, axis=-1).astype(dtype)
-            attn = jnp.einsum("bhqk,bkhd->bqhd", probs, v)  # (B, T, H, Dh)
-    else:
-        attn = layers.dot_product_attention(q, k, v, implementation=attention_impl)
-    attn = jnp.dot(attn.reshape(batch, tokens, width).astype(dtype), out_proj["kernel"].astype(dtype))
-    add_norm = functools.partial(_add_and_norm, eps=eps, dtype=dtype, fused=fused_norm)
-    x, h = add_norm(x, attn, out_proj["bias"], p["ls1"], p["norm2"])  # (B, T, D) each
-    mlp, mlp_bias = _ffn(h, p["mlp"], config.ffn, dtype, compute.mlp_impl)  # (B, T, D), (D,)
-    x, h = add_norm(x, mlp, mlp_bias, p["ls2"], next_norm)
-    return x, h, out
 
 
 def interpolated_pos_embed(pos_embed: jax.Array, config: Dinov2Config, grid_hw: tuple[int, int]) -> jax.Array:
@@ -414,7 +147,7 @@ class Dinov2(nn.Module):
         patches = images.reshape(batch, gh, p, gw, p, c.num_channels).transpose(0, 1, 3, 2, 4, 5)
         patches = patches.reshape(batch, gh * gw, p * p * c.num_channels)  # (B, N, p*p*C), (y, x, c) order
         kernel = patch_kernel["kernel"].reshape(p * p * c.num_channels, d)
-        x = _dense(patches, {"kernel": kernel, "bias": patch_kernel["bias"]}, compute.dtype)
+        x = dense(patches, {"kernel": kernel, "bias": patch_kernel["bias"]}, compute.dtype)
         x = x.astype(jnp.float32)
         x = jnp.concatenate([jnp.broadcast_to(cls_token.astype(jnp.float32), (batch, 1, d)), x], axis=1)
         x = x + interpolated_pos_embed(pos_embed, c, (gh, gw))  # (B, 1 + N, D)
@@ -426,7 +159,7 @@ class Dinov2(nn.Module):
         wanted = sorted({i % (c.num_layers + 1) for i in hidden_layers})
         hidden = {0: x} if 0 in wanted else {}
         run_block = functools.partial(block, config=c, compute=compute)
-        h = _layer_norm(x, _take_layer(blocks["norm1"], 0), c.layer_norm_eps)
+        h = layer_norm(x, _take_layer(blocks["norm1"], 0), c.layer_norm_eps)
         h = h.astype(compute.dtype)  # (B, T, D)
         body_layers = c.num_layers - 1  # all but the last, which forms explicit logits
         if compute.scan_layers and body_layers > 0:
@@ -453,7 +186,7 @@ class Dinov2(nn.Module):
         if c.num_layers in wanted:
             hidden[c.num_layers] = x
 
-        x = _layer_norm(x, final_norm, c.layer_norm_eps)  # (B, T, D) float32
+        x = layer_norm(x, final_norm, c.layer_norm_eps)  # (B, T, D) float32
         return Dinov2Output(
             cls_token=x[:, 0],
             patch_tokens=x[:, 1 + r :].reshape(batch, gh, gw, d),

@@ -8,7 +8,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-__version__ = "0.1.0"
+from sedino_jax._version import __version__ as __version__  # re-exported
 
 # public name -> module that defines it
 _LAZY = {

@@ -23,6 +23,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from sedino_jax._version import __version__
 from sedino_jax.errors import OutputError
 
 MAX_NAME_BYTES = 120  # well under the 255 bytes of common file systems, leaving room for temp suffixes
@@ -145,8 +146,6 @@ def set_command(command: str) -> None:
 
 
 def owner_record(kind: str) -> dict:
-    from sedino_jax import __version__
-
     return {"kind": kind, "command": _command or " ".join(sys.argv[:2]), "version": __version__,
             "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "pid": os.getpid()}
 

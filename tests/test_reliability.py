@@ -835,3 +835,97 @@ def test_random_corruptions_of_a_checkpoint_are_caught(tmp_path, small_checkpoin
         assert victim.suffix == ".json" and config == {"family": "aligner"}
         np.testing.assert_array_equal(params["a"], np.arange(12, dtype=np.float32).reshape(3, 4))
     shutil.rmtree(target)
+
+
+# ------------------------------------------------------------------------------------------ command outputs
+def _user_folder(path: Path, *names: str) -> Path:
+    """A user's folder (no owner marker) holding sub-folders and files named like a command's outputs."""
+    path.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        if "." in name:
+            (path / name).write_text("the user's")
+        else:
+            (path / name).mkdir()
+            (path / name / "thesis.tex").write_text("the user's")
+    return path
+
+
+def test_demo_never_deletes_folders_it_did_not_make(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("SEDINO_HOME", str(tmp_path / "home"))
+    user = _user_folder(tmp_path / "user", "aligner", "policy", "demos", "summary.json")
+    before = snapshot(user)
+    rc, _, err = run_cli(["demo", "--quick", "--out", user], capsys)
+    assert_one_line_error(rc, err, "demo", "no .sedino-owner.json marker")
+    assert snapshot(user) == before
+    # an earlier demo's folder (marked) whose 'policy' the user replaced by a folder of their own
+    demo = tmp_path / "demo"
+    claim_output_dir(demo, "demo")
+    claim_output_dir(demo / "aligner", "train-aligner")
+    _user_folder(demo, "policy")
+    before = snapshot(demo)
+    rc, _, err = run_cli(["demo", "--quick", "--out", demo], capsys)
+    assert_one_line_error(rc, err, "demo", "'policy'")
+    assert snapshot(demo) == before  # checked first: not even the demo's own aligner is gone
+
+
+def test_collect_never_deletes_shards_of_an_unmarked_folder(tmp_path, capsys):
+    user = _user_folder(tmp_path / "user", "episodes-00000.npz")
+    before = snapshot(user)
+    for extra in ([], ["--overwrite"]):
+        rc, _, err = run_cli(["collect", "--suite", "spatial", "--out", user, "--episodes-per-task", "1",
+                              *extra], capsys)
+        assert_one_line_error(rc, err, "collect", "no .sedino-owner.json marker")
+        assert snapshot(user) == before
+    rc, _, err = run_cli(["collect", "--suite", "spatial", "--out", tmp_path / "new", "--num-envs", "0"],
+                         capsys)
+    assert_one_line_error(rc, err, "collect", "--num-envs must be >= 1")
+    assert not (tmp_path / "new").exists()
+
+
+def test_trainers_never_replace_metrics_they_did_not_write(towers, tmp_path, capsys):
+    weights = ["--dinov2", towers / "dino", "--clip", towers / "clip"]
+    user = _user_folder(tmp_path / "user", "metrics.jsonl", "report.json")
+    before = snapshot(user)
+    rc, _, err = run_cli(["train", "aligner", "--data", tmp_path / "none.jsonl", "--out", user, *weights],
+                         capsys)
+    assert_one_line_error(rc, err, "train", "no .sedino-owner.json marker")
+    rc, _, err = run_cli(["train", "aligner", "--data", tmp_path / "none.jsonl", "--out", user, "--resume",
+                          *weights], capsys)
+    assert_one_line_error(rc, err, "train", "no .sedino-owner.json marker")
+    rc, _, err = run_cli(["train", "policy", "--demos", tmp_path / "d", "--encoder", "state", "--out", user,
+                          *weights], capsys)
+    assert_one_line_error(rc, err, "train", "no .sedino-owner.json marker")
+    assert snapshot(user) == before
+    # another command's output is not this one's either
+    other = claim_output_dir(tmp_path / "other", "train-policy")
+    (other / "metrics.jsonl").write_text("{}")
+    rc, _, err = run_cli(["train", "aligner", "--data", tmp_path / "none.jsonl", "--out", other, *weights],
+                         capsys)
+    assert_one_line_error(rc, err, "train", "'train-policy' output")
+
+
+def test_the_cli_names_its_command_in_the_markers(tmp_path, capsys):
+    import sedino_jax.io as io
+
+    before = io._command
+    try:
+        run_cli(["collect", "--suite", "spatial", "--out", tmp_path / "d", "--num-envs", "0"], capsys)
+        assert io.owner_record("x")["command"] == "sedino collect"
+    finally:
+        io.set_command(before)
+    from sedino_jax._version import __version__
+
+    assert io.owner_record("x")["version"] == __version__
+
+
+def test_a_demo_rerun_replaces_only_its_marked_parts(tmp_path):
+    from sedino_jax.demo.inputs import claim_demo_dir
+
+    demo = claim_demo_dir(tmp_path / "demo")
+    for name, kind in (("aligner", "train-aligner"), ("policy", "train-policy"), ("demos", "collect")):
+        (claim_output_dir(demo / name, kind) / "metrics.jsonl").write_text("{}")
+    (demo / "summary.json").write_text("{}")
+    (demo / "notes.txt").write_text("the user's")
+    claim_demo_dir(demo)
+    assert sorted(os.listdir(demo)) == [OWNER_FILE, "notes.txt"]
+    assert read_owner(demo)["kind"] == "demo"

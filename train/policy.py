@@ -36,9 +36,11 @@ from typing import Any
 import numpy as np
 
 from sedino_jax.errors import SedinoError
+from sedino_jax.io import check_replaceable, check_writable, claim_output_dir
 from sedino_jax.policies.encoders import NAMES as ENCODER_CHOICES
 
 BEST_DIR = "policy_best"
+POLICY_RUN_KIND = "train-policy"  # the owner marker of a `sedino train policy` --out
 
 
 @dataclasses.dataclass
@@ -525,7 +527,8 @@ def _check(config: PolicyTrainConfig, resume: bool) -> Path:
         )
     if not 0.0 <= config.ema < 1.0:
         raise SedinoError(f"--ema must be in [0, 1), got {config.ema}")
-    out = Path(config.out).absolute()
+    out = check_writable(config.out, "--out", directory=True)
+    check_replaceable(out, POLICY_RUN_KIND, what="--out")  # a user's folder: refused, nothing touched
     state_dir = out / "state"
     if not resume and state_dir.exists() and any(state_dir.iterdir()):
         raise SedinoError(
@@ -560,7 +563,7 @@ def train_policy(
     ]
     if missing:
         raise SedinoError(f"the demonstrations have cameras {ds.cameras}, not {missing[0]!r}")
-    out.mkdir(parents=True, exist_ok=True)
+    claim_output_dir(out, POLICY_RUN_KIND, resume=True)  # marked before anything is written inside
     towers = towers if towers is not None else _towers(config, encoder)
     devices = jax.devices()
     if config.batch_size % len(devices):

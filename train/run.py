@@ -34,11 +34,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from sedino_jax.errors import SedinoError
+from sedino_jax.io import check_replaceable, check_writable, claim_output_dir
 from sedino_jax.log import get_logger
 from train.config import AlignerTrainConfig, validate
 from train.metrics_log import plot_curves, truncate_metrics, write_line
 
 log = get_logger(__name__)
+ALIGNER_RUN_KIND = "train-aligner"  # the owner marker of a `sedino train aligner` --out
 
 
 @dataclasses.dataclass
@@ -195,7 +197,8 @@ def _prepare_run(config: AlignerTrainConfig, resume: bool) -> tuple[Path, jax.sh
 
     validate(config)
     _validate_paths(config)
-    out = Path(config.out).absolute()
+    out = check_writable(config.out, "--out", directory=True)
+    check_replaceable(out, ALIGNER_RUN_KIND, what="--out")  # a user's folder: refused, nothing touched
     ckpt_dir = out / "checkpoints"
     if not resume and ckpt_dir.is_dir() and any(p.name.isdigit() for p in ckpt_dir.iterdir()):
         raise SedinoError(f"{out} already holds a run's checkpoints; pass --resume to continue it or choose "
@@ -204,7 +207,8 @@ def _prepare_run(config: AlignerTrainConfig, resume: bool) -> tuple[Path, jax.sh
     devices = mesh.devices.size
     if config.batch_size % devices:
         raise SedinoError(f"batch size {config.batch_size} is not a multiple of the {devices} devices")
-    return out, mesh
+    # marked before anything is written: the metrics and report inside are this command's to replace
+    return claim_output_dir(out, ALIGNER_RUN_KIND, resume=True, what="--out"), mesh
 
 
 def _load_splits(config: AlignerTrainConfig, out: Path, mesh, progress: bool, towers

@@ -76,6 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     import os
     import warnings
 
+    from sedino_jax.io import set_command
     from sedino_jax.log import StreamsHandler, configured
 
     parser = build_parser()
@@ -83,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.quiet and args.verbose:
         parser.error("give -q/--quiet or -v/--verbose, not both")
     name = " ".join(p for p in (args.command, getattr(args, "family", None)) if isinstance(p, str))
+    set_command(f"sedino {name}")  # owner markers name the command that made the folder
     debug = os.environ.get("SEDINO_DEBUG", "") not in ("", "0")
     level = logging.WARNING if args.quiet else logging.DEBUG if args.verbose else logging.INFO
 

@@ -12,6 +12,11 @@ from typing import Any
 HELD_OUT_RENDER_SEED = 1_000_000  # eval.datasets.SimDataset's default: clear of the training renders
 HELD_OUT_EPISODE_SEED = 10_000  # eval.policy.DEFAULT_SEED: clear of the demonstrations' seeds
 RANDOM_SOURCE = "random (sedino demo)"
+DEMO_KIND = "demo"  # the owner marker of a demo's --out
+# the sub-folders a re-run replaces, with the owner kind of the stage that writes each
+DEMO_PARTS = {"aligner": "train-aligner", "policy": "train-policy", "policy_state": "train-policy",
+              "demos": "collect"}
+DEMO_FILES = ("summary.json", "report.html", "rollout.gif")
 # The small random towers (width, depth, heads): fast on a CPU, the real architectures' code paths.
 RANDOM_DINOV2 = dict(
     hidden_size=96,
@@ -129,21 +134,23 @@ def check_inputs(args: DemoOptions) -> tuple[Settings, Path, Weights]:
     _check_int("--num-envs", args.num_envs, 1, 4096)
     _check_int("--seed", args.seed, 0, 2**31 - 1 - HELD_OUT_RENDER_SEED - 10_000)
     weights = resolve_weights(args)
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise SedinoError(f"--out {out} is a file; expected a folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise SedinoError(f"cannot create --out {out} ({error.strerror or error})") from None
-    if not os.access(out, os.W_OK):
-        raise SedinoError(f"--out {out} is not writable")
-    for stale in ("aligner", "policy", "demos"):  # a re-run replaces the previous run's parts
-        if (out / stale).exists():
-            import shutil
-
-            shutil.rmtree(out / stale)
+    out = claim_demo_dir(args.out)
     return dataclasses.replace(base, **changes), out, weights
+
+
+def claim_demo_dir(path: str | os.PathLike) -> Path:
+    """--out as the demo's folder (owner kind "demo"), checked before any work: absent or empty, created
+    and marked; marked by an earlier demo, its parts replaced, each sub-folder only when it carries the
+    marker of the command that made it. A user's folder (no marker) or an unmarked sub-folder is refused,
+    naming it, and nothing is deleted."""
+    from sedino_jax.io import check_replaceable, check_writable, claim_output_dir, owned
+
+    out = check_writable(path, "--out", directory=True)
+    if owned(out, DEMO_KIND):
+        for name, kind in DEMO_PARTS.items():  # every check first, so a refusal deletes nothing
+            check_replaceable(out / name, kind, what=f"--out's {name!r}")
+    out = claim_output_dir(out, DEMO_KIND, overwrite=True, outputs=(*DEMO_PARTS, *DEMO_FILES), what="--out")
+    return out
 
 
 def resolve_weights(args: DemoOptions) -> Weights:

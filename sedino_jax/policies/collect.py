@@ -17,7 +17,7 @@ import numpy as np
 
 from sedino_jax.errors import SedinoError
 from sedino_jax.log import get_logger
-from sedino_jax.policies.data import EpisodeWriter
+from sedino_jax.policies.data import EpisodeWriter, claim_demos_dir
 from sedino_jax.sim import tasks
 
 log = get_logger(__name__)
@@ -57,6 +57,10 @@ def collect(
 
     if episodes_per_task < 1:
         raise SedinoError(f"--episodes-per-task must be >= 1, got {episodes_per_task}")
+    if num_envs < 1:
+        raise SedinoError(f"--num-envs must be >= 1, got {num_envs}")
+    # the folder is claimed before any work: a user's folder is refused with nothing deleted
+    claim_demos_dir(out, overwrite=overwrite)
     # no camera at all is allowed: the privileged state (for `--encoder state`) is always stored
     cameras, image_size = rollout.check_cameras(cameras, image_size)
     writer = None
@@ -87,7 +91,8 @@ def collect(
             )
         )
         if writer is None:
-            writer = EpisodeWriter(out, cameras, image_size, env.config.ctrl_dt, shard_steps, overwrite)
+            # ours now (claimed above): the writer empties what this run replaces
+            writer = EpisodeWriter(out, cameras, image_size, env.config.ctrl_dt, shard_steps, overwrite=True)
         per_task = {
             str(t): {"instruction": env.instructions[t], "collected": 0, "kept": 0, "failed": 0}
             for t in chosen

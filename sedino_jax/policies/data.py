@@ -26,9 +26,20 @@ from pathlib import Path
 import numpy as np
 
 from sedino_jax.errors import SedinoError
+from sedino_jax.io import claim_output_dir
 
 FORMAT = "sedino-episodes/1"
 INDEX = "index.json"
+COLLECT_KIND = "collect"  # the owner marker of a folder of demonstrations
+
+
+def claim_demos_dir(out: str | os.PathLike, *, overwrite: bool = False) -> Path:
+    """`out` as a folder of demonstrations (owner kind "collect"): created and marked, or, when it carries
+    the marker and `overwrite` is given, emptied of its index and shards; a folder without the marker (a
+    user's, even holding episodes-*.npz) is refused and nothing in it deleted."""
+    path = Path(out)
+    shards = tuple(sorted(p.name for p in path.glob("episodes-*.npz"))) if path.is_dir() else ()
+    return claim_output_dir(path, COLLECT_KIND, overwrite=overwrite, outputs=(INDEX, *shards))
 
 
 def shard_name(i: int) -> str:
@@ -47,12 +58,7 @@ class EpisodeWriter:
         shard_steps: int = 1000,
         overwrite: bool = False,
     ):
-        self.out = Path(out)
-        if (self.out / INDEX).exists() and not overwrite:
-            raise SedinoError(f"{self.out} already holds demonstrations; pass --overwrite to replace them")
-        self.out.mkdir(parents=True, exist_ok=True)
-        for old in self.out.glob("episodes-*.npz"):
-            old.unlink()
+        self.out = claim_demos_dir(out, overwrite=overwrite)
         self.cameras, self.image_size, self.control_dt = tuple(cameras), int(image_size), float(control_dt)
         self.shard_steps = max(1, int(shard_steps))
         self.episodes: list[dict] = []

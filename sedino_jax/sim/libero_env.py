@@ -100,6 +100,8 @@ class LiberoEnv(TabletopEnv):
             "drawer" if "drawer" in j else "door" if "door" in j else "knob" for j in self.joint_names
         )
         self.geom_object = self._geom_objects(m)
+        grips = libero_scene.grip_geoms(sc.fixtures)
+        self.handle_geom = m.geom(grips[0]).id if grips else 0
         self.base_rgb = np.array(m.geom_rgba[:, :3], np.float32)
         mat = m.geom_matid >= 0
         self.base_rgb[mat] = m.mat_rgba[m.geom_matid[mat], :3]
@@ -462,6 +464,23 @@ class LiberoEnv(TabletopEnv):
         pos = data.xpos[self.obj_bodies]
         vel = data.qvel[self.obj_dofs[:, None] + np.arange(3)]
         return pos, jnp.linalg.norm(vel, axis=-1)
+
+    # the readers of the hand-written env that the rollout's privileged state (policies.encoders) reads: the
+    # objects, the fixtures' positions, the first articulated joint and its grip geom
+    def slot_state(self, data) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """(M, 3) positions, (M,) yaws, (M, 3) linear velocities of the movable objects."""
+        from sedino_jax.sim.env import quat_yaw
+
+        vel = data.qvel[self.obj_dofs[:, None] + np.arange(3)]
+        return data.xpos[self.obj_bodies], quat_yaw(data.xquat[self.obj_bodies]), vel
+
+    def receptacle_xy(self, data) -> jax.Array:
+        """(F, 2) the fixtures' positions."""
+        return data.xpos[self.fix_bodies, :2]
+
+    def drawer_opening(self, data) -> jax.Array:
+        """() the first articulated joint's position (0 when the suite has none)."""
+        return data.qpos[self.joint_qpos[0]] if len(self.joint_qpos) else jnp.zeros(())
 
     def joint_state(self, data) -> jax.Array:
         """(J,) articulated joint positions (drawer openings in m, door and knob angles in rad)."""

@@ -1,4 +1,5 @@
-"""The Segmenter end to end against an independent PyTorch re-statement of the Talk2DINO pipeline.
+"""The Segmenter, and the evaluation under its protocol, end to end against an independent PyTorch
+re-statement of the Talk2DINO pipeline.
 
 The reference below is written from the method, not from the package: PIL bicubic resizing and ImageNet
 normalisation; mmseg's slide-window rule (a grid of crops, the last flush with the edge, zero-padded when
@@ -21,6 +22,8 @@ import torch.nn.functional as F
 from PIL import Image
 from tiny_towers import hf_towers
 
+from eval.datasets import Sample, SegDataset
+from eval.segmentation import EvalConfig, build_method, evaluate, scored_classes
 from sedino_jax.encoder.segmentation import Segmenter
 
 SIZE = 56  # window side: a 4×4 patch grid
@@ -149,6 +152,16 @@ def _normalised(image: np.ndarray, height: int, width: int) -> torch.Tensor:
     return torch.from_numpy(x).permute(2, 0, 1)  # (3, h, w)
 
 
+_REFERENCES: dict[str, np.ndarray] = {}
+
+
+def reference_for(towers, image, case) -> np.ndarray:
+    """reference_scores of CASES[case] on the module's image, computed once per case."""
+    if case not in _REFERENCES:
+        _REFERENCES[case] = reference_scores(towers, image, CLASSES, **CASES[case])
+    return _REFERENCES[case]
+
+
 def reference_scores(towers, image, classes, *, slide=False, stride=None, activation="sigmoid",
                      background=0.55, bg_clean=False, pamr=False) -> np.ndarray:
     encoder, model = towers
@@ -200,7 +213,7 @@ def test_segmenter_scores_equal_the_reference(towers, image, case):
     encoder, _ = towers
     segmenter = Segmenter(encoder, size=SIZE, templates=list(TEMPLATES), **options)
     result = segmenter(image, CLASSES)
-    expected = reference_scores(towers, image, CLASSES, **options)
+    expected = reference_for(towers, image, case)
     assert result.scores.shape == expected.shape
     # measured on the CPU: 1.4e-7 (sigmoid) to 2.2e-6 (softmax at temperature 0.01, PAMR)
     np.testing.assert_allclose(result.scores, expected, atol=2e-5, rtol=0)
@@ -208,3 +221,37 @@ def test_segmenter_scores_equal_the_reference(towers, image, case):
     spread = expected[-len(CLASSES):]
     assert (spread.max(0) - spread.min(0)).mean() > 1e-3
     np.testing.assert_array_equal(result.labels, expected.argmax(0))
+
+
+class _OneImage(SegDataset):
+    """The module's image as a dataset; its ground truth all ignored (only the saved labels are read)."""
+
+    name = "one"
+
+    def __init__(self, image, class_names, has_background):
+        self.image, self.class_names, self.has_background = image, class_names, has_background
+        self.ids = ["image"]
+
+    def size(self, index):
+        return self.image.shape[:2]
+
+    def load(self, index):
+        return Sample("image", self.image, np.full(self.image.shape[:2], 255, np.uint8))
+
+
+@pytest.mark.parametrize("case", ["slide_bg_clean_pamr", "whole_softmax_no_background"])
+def test_evaluation_labels_equal_the_reference(towers, image, case, tmp_path):
+    """`eval.segmentation.evaluate` (the batched, sharded loop of `sedino eval seg`) under the segmenter's
+    protocol: its saved label map is the reference's argmax."""
+    options = CASES[case]
+    encoder, _ = towers
+    background = options.get("background", 0.55)
+    cfg = EvalConfig(size=SIZE, templates=list(TEMPLATES), rescale="shortest-edge", resize_method="bicubic",
+                     antialias=True, round_uint8=True, **options)
+    names = ([["background"]] if background is not None else []) + CLASSES
+    dataset = _OneImage(image, names, background is not None)
+    method = build_method("dino-aligner", scored_classes(dataset, cfg), cfg, dinov2=encoder.dinov2,
+                          clip=encoder.clip, aligner=encoder.aligner)
+    evaluate(dataset, method, cfg, save_predictions=str(tmp_path), progress=False)
+    labels = np.asarray(Image.open(tmp_path / "image.png"))
+    np.testing.assert_array_equal(labels, reference_for(towers, image, case).argmax(0))

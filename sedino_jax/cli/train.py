@@ -68,8 +68,11 @@ def build_config(args: argparse.Namespace):
 
 
 def _train_aligner(args: argparse.Namespace) -> int:
+    from sedino_jax.io import check_writable
     from train.run import train_aligner
 
+    if args.json:  # before any work, not after the training
+        check_writable(args.json, "--json")
     report = train_aligner(build_config(args), resume=args.resume, progress=not args.quiet)
     r1, r5 = report["recall@1"], report["recall@5"]
     fmt = lambda x: "n/a" if x is None else f"{x:.3f}"  # noqa: E731
@@ -133,12 +136,52 @@ def _register_policy(trainers: argparse._SubParsersAction) -> None:
     p.add_argument("--cameras", metavar="CAM,CAM",
                    help="cameras a trained image encoder reads (e.g. agentview,wrist)")
     p.add_argument("--image-size", type=int, default=0, help="frame side of a trained image encoder")
+    p.add_argument("--augment", metavar="shift:N",
+                   help="random shift of the training frames by up to N pixels, per image (cnn default "
+                   "shift:4; 'none' for none)")
+    p.add_argument("--finetune-blocks", type=int, default=0, metavar="K",
+                   help="dino, sedino: train the last K DINOv2 blocks (and φ for sedino) instead of caching "
+                   "frozen features")
+    p.add_argument("--encoder-lr", type=float, default=0.0,
+                   help="learning rate of a trained encoder's params (cnn, fine-tuned blocks; 0: --lr)")
+    p.add_argument("--encoder-options", metavar="JSON",
+                   help='sizes of the cnn encoder, e.g. \'{"width": 0.25, "blocks": [1, 1, 1, 1]}\' '
+                   "(fields of policies.cnn.CnnConfig; default ResNet-18)")
     p.set_defaults(func=_train_policy)
+
+
+def _encoder_options(args: argparse.Namespace) -> dict:
+    """encoder_options of a trained encoder from --encoder-options, --augment and --finetune-blocks."""
+    from sedino_jax.errors import SedinoError
+
+    try:
+        options = json.loads(args.encoder_options) if args.encoder_options else {}
+    except json.JSONDecodeError:
+        options = None
+    if not isinstance(options, dict):
+        raise SedinoError(f"--encoder-options must be a JSON object, got {args.encoder_options!r}")
+    augment = args.augment or ("shift:4" if args.encoder == "cnn" else None)
+    if augment and augment != "none":
+        from sedino_jax.policies.cnn import parse_augment
+
+        parse_augment(augment)  # a clear error before anything loads
+        options["augment"] = augment
+    if args.finetune_blocks < 0:
+        raise SedinoError(f"--finetune-blocks must be >= 0, got {args.finetune_blocks}")
+    if args.finetune_blocks:
+        if args.encoder not in ("dino", "sedino"):
+            raise SedinoError(f"--finetune-blocks applies to --encoder dino or sedino, not {args.encoder}")
+        options["finetune_blocks"] = args.finetune_blocks
+    return options
 
 
 def _train_policy(args: argparse.Namespace) -> int:
     from sedino_jax.home import fill_defaults
+    from sedino_jax.io import check_writable
     from train.policy import PolicyTrainConfig, train_policy
+
+    if args.json:  # before any work, not after the training
+        check_writable(args.json, "--json")
 
     fill_defaults(args, required=("clip",))  # installed checkpoints for unset --dinov2/--clip/--aligner
     config = PolicyTrainConfig(
@@ -166,6 +209,8 @@ def _train_policy(args: argparse.Namespace) -> int:
         noise=args.noise,
         cameras=tuple(c for c in (args.cameras or "").split(",") if c),
         image_size=args.image_size,
+        encoder_options=_encoder_options(args),
+        encoder_lr=args.encoder_lr,
     )
     report = train_policy(config, resume=args.resume, progress=not args.quiet)
     print(

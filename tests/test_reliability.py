@@ -929,3 +929,161 @@ def test_a_demo_rerun_replaces_only_its_marked_parts(tmp_path):
     claim_demo_dir(demo)
     assert sorted(os.listdir(demo)) == [OWNER_FILE, "notes.txt"]
     assert read_owner(demo)["kind"] == "demo"
+
+
+# ------------------------------------------------------------------------------------------ train states
+def _state_manager(root: Path):
+    """An Orbax CheckpointManager as the trainers make theirs, with steps 10 and 20 saved and sealed."""
+    import orbax.checkpoint as ocp
+
+    from train.train_state import seal
+
+    manager = ocp.CheckpointManager(root, options=ocp.CheckpointManagerOptions(max_to_keep=5, create=True))
+    for step in (10, 20):
+        state = {"params": {"w": np.full((64,), float(step), np.float32)},
+                 "step": np.full((1,), step, np.int32)}
+        manager.save(step, args=ocp.args.StandardSave(state), force=True)
+        seal(manager, step)
+    return manager
+
+
+def _restore_latest(manager):
+    import orbax.checkpoint as ocp
+
+    from train.train_state import restore_verified
+
+    target = {"params": {"w": np.zeros((64,), np.float32)}, "step": np.zeros((1,), np.int32)}
+    return restore_verified(manager, lambda s: manager.restore(s, args=ocp.args.StandardRestore(target)),
+                            params_of=lambda state: state["params"])
+
+
+def _largest_file(step_dir: Path) -> Path:
+    from train.train_state import STATE_MANIFEST
+
+    return max((p for p in step_dir.rglob("*") if p.is_file() and p.name != STATE_MANIFEST),
+               key=lambda p: p.stat().st_size)
+
+
+@pytest.mark.parametrize("damage", ["flip", "delete", "no-manifest"])
+def test_a_damaged_train_state_falls_back_to_the_previous_step(tmp_path, damage, caplog):
+    from train.train_state import DAMAGED_DIR, STATE_MANIFEST
+
+    manager = _state_manager(tmp_path / "run" / "state")
+    step, state = _restore_latest(manager)
+    assert step == 20 and float(state["params"]["w"][0]) == 20.0  # undamaged: the latest
+    target = _largest_file(tmp_path / "run" / "state" / "20")
+    if damage == "flip":
+        data = bytearray(target.read_bytes())
+        data[len(data) // 2] ^= 0x01
+        target.write_bytes(bytes(data))
+    elif damage == "delete":
+        target.unlink()
+    else:
+        (tmp_path / "run" / "state" / "20" / STATE_MANIFEST).unlink()
+    with caplog.at_level("WARNING"):
+        step, state = _restore_latest(manager)
+    assert step == 10 and float(state["params"]["w"][0]) == 10.0
+    assert "step 20 is damaged" in caplog.text and "resumed from step 10" in caplog.text
+    assert [p.name.startswith("state-20-") for p in (tmp_path / "run" / DAMAGED_DIR).iterdir()] == [True]
+    assert manager.all_steps() == [10]  # kept aside, not deleted, and step 20 can be saved again
+
+
+def test_a_train_state_with_no_complete_step_is_one_line(tmp_path):
+    manager = _state_manager(tmp_path / "state")
+    for step in (10, 20):
+        target = _largest_file(tmp_path / "state" / str(step))
+        data = bytearray(target.read_bytes())
+        data[-1] ^= 0x80
+        target.write_bytes(bytes(data))
+    with pytest.raises(SedinoError, match=r"train state at step 20 is damaged .*20/.* changed after it was "
+                       r"saved.*no earlier step is complete") as error:
+        _restore_latest(manager)
+    assert "\n" not in str(error.value)
+    assert manager.all_steps() == [10, 20]  # nothing moved or deleted
+
+
+def test_a_run_that_never_finished_a_save_starts_anew(tmp_path, caplog):
+    from train.train_state import STATE_MANIFEST
+
+    manager = _state_manager(tmp_path / "run" / "state")
+    for step in (10, 20):
+        (tmp_path / "run" / "state" / str(step) / STATE_MANIFEST).unlink()
+    with caplog.at_level("WARNING"):
+        assert _restore_latest(manager) is None
+    assert "starting the run from step 0" in caplog.text and manager.all_steps() == []
+
+
+# ------------------------------------------------------------------------------------------ checks first
+def _late_case(name: str, tmp: Path, towers: Path) -> tuple[list[str], str, str]:
+    """(argv, the command's name, expected message) of a flag that must be refused before any work."""
+    weights = ["--dinov2", towers / "dino", "--clip", towers / "clip"]
+    aligner = ["train", "aligner", "--data", tmp / "none.jsonl", "--out", tmp / "run", *weights]
+    policy = ["train", "policy", "--demos", tmp / "none", "--encoder", "state", "--out", tmp / "run",
+              *weights]
+    seg = ["eval", "seg", "--dataset", "sim", "--method", "maskclip", *weights]
+    read_only = tmp / "ro"
+    read_only.mkdir(exist_ok=True)
+    read_only.chmod(0o555)
+    cases = {
+        "aligner-lr-inf": (aligner + ["--lr", "inf"], "lr inf"),
+        "aligner-lr-negative": (aligner + ["--lr", "-1"], "lr -1"),
+        "aligner-warmup-negative": (aligner + ["--set", "warmup_steps=-5"], "warmup_steps -5"),
+        "aligner-json-missing-folder": (aligner + ["--json", tmp / "missing" / "deeper" / "r.json"],
+                                        "--json"),
+        "aligner-json-a-directory": (aligner + ["--json", tmp], "is a directory"),
+        "policy-lr-inf": (policy + ["--lr", "inf"], "--lr must be a finite number > 0"),
+        "policy-horizon-0": (policy + ["--horizon", "0"], "--horizon >= 1"),
+        "policy-json-a-directory": (policy + ["--json", tmp], "is a directory"),
+        "seg-stride-0": (seg + ["--slide", "--stride", "0"], "--stride must be at least 1"),
+        "seg-background-nan": (seg + ["--background", "nan"], "--background must be a finite number"),
+        "rollout-video-proc": (["env", "rollout", "--suite", "spatial", "--video", "/proc/x.gif"],
+                               "/proc/x.gif"),
+        "eval-policy-plots-read-only": (["eval", "policy", "--suite", "spatial", "--policy", "expert",
+                                         "--plots", read_only / "plots"], "not writable"),
+    }
+    argv, match = cases[name]
+    return argv, argv[0], match
+
+
+LATE_CASES = ["aligner-lr-inf", "aligner-lr-negative", "aligner-warmup-negative",
+              "aligner-json-missing-folder", "aligner-json-a-directory", "policy-lr-inf", "policy-horizon-0",
+              "policy-json-a-directory",
+              "seg-stride-0", "seg-background-nan", "rollout-video-proc", "eval-policy-plots-read-only"]
+
+
+@pytest.mark.parametrize("case", LATE_CASES)
+def test_bad_flags_and_unwritable_outputs_fail_before_any_work(case, towers, tmp_path, capsys, monkeypatch):
+    if case == "eval-policy-plots-read-only" and os.geteuid() == 0:
+        pytest.skip("root writes into a 0555 folder")
+    if case == "aligner-json-missing-folder":
+        (tmp_path / "missing").write_text("a file where a folder is expected")
+    import train.run
+
+    def no_work(*args, **kwargs):  # reached only when the checks let a bad flag through
+        raise AssertionError("the work started before the flags were checked")
+
+    monkeypatch.setattr(train.run, "_load_splits", no_work)
+    argv, command, match = _late_case(case, tmp_path, towers)
+    rc, _, err = run_cli(argv, capsys)
+    assert_one_line_error(rc, err, command, match)
+    assert not (tmp_path / "run").exists() or not any((tmp_path / "run").iterdir())
+
+
+def test_corrupt_demonstrations_name_the_file(tmp_path):
+    from sedino_jax.policies.data import DemoDataset, EpisodeWriter
+
+    writer = EpisodeWriter(tmp_path / "d", [], 0, 0.05, shard_steps=4)
+    for i in range(3):
+        writer.add({"proprio": np.zeros((3, 2), np.float32), "action": np.zeros((3, 2), np.float32)},
+                   suite="goal", task_id=0, instruction="open it", success=True, seed=i)
+    writer.close()
+    shard = tmp_path / "d" / "episodes-00000.npz"
+    shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
+    with pytest.raises(SedinoError, match="episodes-00000.npz is corrupt or truncated"):
+        DemoDataset(tmp_path / "d").arrays("action")
+    shard.unlink()
+    with pytest.raises(SedinoError, match="episodes-00000.npz is missing"):
+        DemoDataset(tmp_path / "d").arrays("action")
+    (tmp_path / "d" / "index.json").write_bytes(b'{"format": 1, "episodes": [')
+    with pytest.raises(SedinoError, match="index.json is corrupt"):
+        DemoDataset(tmp_path / "d")

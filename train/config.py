@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import math
 import os
 import types
 import typing
@@ -193,8 +194,10 @@ def validate(config: AlignerTrainConfig) -> None:
          "negatives)"),
         (config.steps is None or config.steps >= 1, f"steps {config.steps}: expected at least 1"),
         (config.epochs >= 1, f"epochs {config.epochs}: expected at least 1"),
-        (config.lr > 0, f"lr {config.lr}: expected > 0"),
-        (config.temperature > 0, f"temperature {config.temperature}: expected > 0"),
+        (math.isfinite(config.lr) and config.lr > 0, f"lr {config.lr}: expected a finite number > 0"),
+        (config.warmup_steps >= 0, f"warmup_steps {config.warmup_steps}: expected >= 0"),
+        (math.isfinite(config.temperature) and config.temperature > 0,
+         f"temperature {config.temperature}: expected a finite number > 0"),
         (config.hidden_layers >= 0, f"hidden_layers {config.hidden_layers}: expected >= 0"),
         (config.image_size >= 1, f"image_size {config.image_size}: expected >= 1"),
         (0 <= config.val_fraction < 1, f"val_fraction {config.val_fraction}: expected in [0, 1)"),

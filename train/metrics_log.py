@@ -9,7 +9,7 @@ from pathlib import Path
 
 def write_line(metrics_file, writer, line: dict, step: int) -> None:
     """One line to metrics.jsonl (flushed) and its scalars to TensorBoard."""
-    metrics_file.write(json.dumps(line) + "\n")
+    metrics_file.write(json.dumps(line, allow_nan=False) + "\n")  # never a bare NaN in the log
     metrics_file.flush()
     for key, value in line.items():
         if key != "step":

@@ -29,15 +29,18 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from sedino_jax.checkpoint import check_finite
 from sedino_jax.errors import SedinoError
 from sedino_jax.io import check_replaceable, check_writable, claim_output_dir
 from sedino_jax.policies.encoders import NAMES as ENCODER_CHOICES
+from train.train_state import restore_verified, seal
 
 BEST_DIR = "policy_best"
 POLICY_RUN_KIND = "train-policy"  # the owner marker of a `sedino train policy` --out
@@ -375,8 +378,12 @@ def _restore(manager, target: dict, resume: bool, out: Path) -> tuple[int, dict,
 
     if not (resume and manager.latest_step() is not None):
         return 0, target, [], []
-    start = int(manager.latest_step())
-    state = manager.restore(start, args=ocp.args.StandardRestore(target))
+    restored = restore_verified(  # a damaged step is never loaded (verified train states)
+        manager, lambda step: manager.restore(step, args=ocp.args.StandardRestore(target)),
+        params_of=lambda state: state["params"])
+    if restored is None:  # no save ever finished: a fresh run
+        return 0, target, [], []
+    start, state = restored
 
     def before(name: str) -> list:
         path = out / name
@@ -432,6 +439,9 @@ def train_loop(config, model, fetch, val_rows, out: Path, resume: bool, progress
             batch = jax.device_put(fetch(s), sharded)
             params, ema, opt_state, loss = step_fn(params, ema, opt_state, batch, np.int32(s))
             loss = float(loss)
+            if not np.isfinite(loss):  # stop before a NaN reaches a checkpoint, the log or the report
+                raise SedinoError(f"the loss is not finite (NaN or inf) at step {s + 1}; stopped, nothing of "
+                                  "that step was saved (lower --lr, or check the demonstrations)")
             losses.append(loss)
             window.append(loss)
             log.write(json.dumps({"step": s, "loss": loss}) + "\n")
@@ -458,11 +468,13 @@ def train_loop(config, model, fetch, val_rows, out: Path, resume: bool, progress
                 _write_line(metrics_file, writer, line)
                 bar.set_postfix({k: f"{v:.4f}" for k, v in line.items() if "loss" in k})
             if done % config.save_every == 0 or done == end:
-                manager.save(
+                check_finite(params, where=f"train policy at step {done}")  # no NaN checkpoint
+                if manager.save(
                     done,
                     args=ocp.args.StandardSave({"params": params, "ema": ema, "opt_state": opt_state}),
                     force=done == end,
-                )
+                ):
+                    seal(manager, done)  # the step's manifest, once its files are all written
             bar.update(1)
     bar.close()
     writer.close()
@@ -527,6 +539,12 @@ def _check(config: PolicyTrainConfig, resume: bool) -> Path:
         )
     if not 0.0 <= config.ema < 1.0:
         raise SedinoError(f"--ema must be in [0, 1), got {config.ema}")
+    if not (math.isfinite(config.lr) and config.lr > 0):
+        raise SedinoError(f"--lr must be a finite number > 0, got {config.lr}")
+    if not (math.isfinite(config.encoder_lr) and config.encoder_lr >= 0):
+        raise SedinoError(f"--encoder-lr must be a finite number >= 0 (0: --lr), got {config.encoder_lr}")
+    if config.warmup < 0 or config.horizon < 1:
+        raise SedinoError(f"warm-up must be >= 0 and --horizon >= 1 (got {config.warmup}, {config.horizon})")
     out = check_writable(config.out, "--out", directory=True)
     check_replaceable(out, POLICY_RUN_KIND, what="--out")  # a user's folder: refused, nothing touched
     state_dir = out / "state"

@@ -33,11 +33,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sedino_jax.checkpoint import check_finite
 from sedino_jax.errors import SedinoError
-from sedino_jax.io import check_replaceable, check_writable, claim_output_dir
+from sedino_jax.io import check_writable, claim_output_dir
 from sedino_jax.log import get_logger
 from train.config import AlignerTrainConfig, validate
 from train.metrics_log import plot_curves, truncate_metrics, write_line
+from train.train_state import restore_verified, seal
 
 log = get_logger(__name__)
 ALIGNER_RUN_KIND = "train-aligner"  # the owner marker of a `sedino train aligner` --out
@@ -187,7 +189,7 @@ def train_aligner(config: AlignerTrainConfig, *, resume: bool = False, progress:
         "checkpoint": str(out / "aligner"),
         "seconds": time.perf_counter() - started,
     }
-    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
     return report
 
 
@@ -198,7 +200,6 @@ def _prepare_run(config: AlignerTrainConfig, resume: bool) -> tuple[Path, jax.sh
     validate(config)
     _validate_paths(config)
     out = check_writable(config.out, "--out", directory=True)
-    check_replaceable(out, ALIGNER_RUN_KIND, what="--out")  # a user's folder: refused, nothing touched
     ckpt_dir = out / "checkpoints"
     if not resume and ckpt_dir.is_dir() and any(p.name.isdigit() for p in ckpt_dir.iterdir()):
         raise SedinoError(f"{out} already holds a run's checkpoints; pass --resume to continue it or choose "
@@ -207,7 +208,7 @@ def _prepare_run(config: AlignerTrainConfig, resume: bool) -> tuple[Path, jax.sh
     devices = mesh.devices.size
     if config.batch_size % devices:
         raise SedinoError(f"batch size {config.batch_size} is not a multiple of the {devices} devices")
-    # marked before anything is written: the metrics and report inside are this command's to replace
+    # a user's folder is refused, nothing touched; ours is marked before anything is written inside
     return claim_output_dir(out, ALIGNER_RUN_KIND, resume=True, what="--out"), mesh
 
 
@@ -282,10 +283,15 @@ def _restore(manager, model: _Model, metrics_path: Path, ckpt_dir: Path, total: 
     """The train state of the latest checkpoint; metric lines past it are dropped."""
     import orbax.checkpoint as ocp
 
-    restored_step = manager.latest_step()
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=model.replicated),
                             model.state)
-    state = manager.restore(restored_step, args=ocp.args.StandardRestore(abstract))
+    restored = restore_verified(  # a damaged step is never loaded
+        manager, lambda step: manager.restore(step, args=ocp.args.StandardRestore(abstract)),
+        params_of=lambda state: state.params)
+    if restored is None:  # no save ever finished: a fresh run
+        metrics_path.unlink(missing_ok=True)
+        return model.state
+    restored_step, state = restored
     truncate_metrics(metrics_path, restored_step)
     log.info(f"resumed from {ckpt_dir / str(restored_step)} (step {restored_step} of {total})")
     return state
@@ -323,6 +329,10 @@ def _train_steps(config: AlignerTrainConfig, model: _Model, train: Split, val: S
             model.state, losses = model.chunk_fn(model.state, model.heads_table, model.text_table, image_idx,
                                                  text_idx)
             losses = np.asarray(losses)
+            if not np.isfinite(losses).all():  # stop before a NaN reaches a checkpoint or the report
+                bad = run.step + int(np.flatnonzero(~np.isfinite(losses))[0]) + 1
+                raise SedinoError(f"the loss is not finite (NaN or inf) at step {bad}; stopped, nothing of "
+                                  "those steps was saved (lower --lr, or check the data)")
             run.window.extend(losses.tolist())
             run.step += count
             step = run.step
@@ -343,9 +353,11 @@ def _train_steps(config: AlignerTrainConfig, model: _Model, train: Split, val: S
                 write_line(metrics_file, writer, line, step)
                 run.last_line = {**run.last_line, **line}
             if step % config.save_every == 0 or step == total:
+                check_finite(model.state.params, where=f"train aligner at step {step}")  # no NaN saved
                 manager.save(step, args=ocp.args.StandardSave(model.state), force=True)
                 if after_save is not None:
                     after_save(step)
+                seal(manager, step)  # the step's manifest, once its files are all written
     bar.close()
     manager.wait_until_finished()
     best_manager.wait_until_finished()

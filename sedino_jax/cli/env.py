@@ -124,16 +124,14 @@ def _picture(args: argparse.Namespace) -> int:
 def _check_output(path: str | None) -> None:
     """Before any work: OUT must be a writable file path (not a folder) in an existing folder."""
     from sedino_jax.errors import SedinoError
+    from sedino_jax.io import check_writable
 
     if not path:
         return
     folder = os.path.dirname(path) or "."
-    if os.path.isdir(path):
-        raise SedinoError(f"output {path!r} is a folder; expected a file path")
     if not os.path.isdir(folder):
         raise SedinoError(f"output folder {folder!r} does not exist")
-    if not os.access(folder, os.W_OK) or (os.path.exists(path) and not os.access(path, os.W_OK)):
-        raise SedinoError(f"output {path!r} is not writable")
+    check_writable(path, "output")  # a real try: read-only mounts and /proc are refused too
 
 
 def _rollout(args: argparse.Namespace) -> int:

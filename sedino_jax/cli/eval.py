@@ -4,6 +4,7 @@ the parsers and the printed results; the evaluations are eval/."""
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -101,6 +102,11 @@ def _eval_seg(args: argparse.Namespace) -> int:
 
     if args.limit is not None and args.limit < 1:
         raise SedinoError(f"--limit must be at least 1, got {args.limit}")
+    if args.stride is not None and args.stride < 1:
+        raise SedinoError(f"--stride must be at least 1, got {args.stride}")
+    for flag, value in (("--background", args.background), ("--threshold", args.threshold)):
+        if not math.isfinite(value):
+            raise SedinoError(f"{flag} must be a finite number, got {value}")
     outputs = (("--json", args.json, False), ("--markdown", args.markdown, False),
                ("--save-predictions", args.save_predictions, True), ("--panels", args.panels, True))
     for flag, path, folder in outputs:  # checked (and made) before any work
@@ -218,10 +224,15 @@ def _eval_policy(args: argparse.Namespace) -> int:
     from eval.policy import evaluate_policy, save_video, write_outputs
     from eval.tables import fmt as _fmt
     from sedino_jax.errors import SedinoError
+    from sedino_jax.io import check_writable
 
-    for path in (args.json, args.video):
+    for flag, path in (("--json", args.json), ("--video", args.video)):
         if path and not Path(path).absolute().parent.is_dir():
             raise SedinoError(f"output folder {Path(path).parent} does not exist")
+        if path:
+            check_writable(path, flag)  # before any rollout: read-only mounts and /proc too
+    if args.plots:
+        check_writable(args.plots, "--plots", directory=True)
     if args.remote:
         result = _eval_remote(args)
     else:

@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
+import zlib
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -155,7 +157,14 @@ class DemoDataset:
             raise SedinoError(
                 f"{self.path} holds no demonstrations (no {INDEX}; make them with `sedino collect`)"
             )
-        self.index = json.loads((self.path / INDEX).read_text())
+        try:
+            self.index = json.loads((self.path / INDEX).read_text(encoding="utf-8"))
+        except (UnicodeDecodeError, ValueError) as error:
+            raise SedinoError(f"{self.path / INDEX} is corrupt ({error}); collect the demonstrations "
+                              "again") from None
+        if not isinstance(self.index, dict) or not isinstance(self.index.get("episodes"), list):
+            raise SedinoError(f"{self.path / INDEX} is corrupt (not an index of episodes); collect the "
+                              "demonstrations again")
         if self.index.get("format") != FORMAT:
             raise SedinoError(
                 f"{self.path / INDEX}: format {self.index.get('format')!r}, expected {FORMAT!r}"
@@ -177,10 +186,18 @@ class DemoDataset:
             self._arrays = {}
         parts: dict[str, list] = {k: [] for k in keys}
         for i in range(self.index["num_shards"]):
-            with np.load(self.path / shard_name(i)) as shard:
-                for k in keys:
-                    if k in shard.files:
-                        parts[k].append(shard[k])
+            path = self.path / shard_name(i)
+            try:
+                with np.load(path) as shard:
+                    for k in keys:
+                        if k in shard.files:
+                            parts[k].append(shard[k])
+            except FileNotFoundError:
+                raise SedinoError(f"{path} is missing (listed in {INDEX}); collect the demonstrations "
+                                  "again") from None
+            except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as error:
+                raise SedinoError(f"{path} is corrupt or truncated ({type(error).__name__}: {error}); "
+                                  "collect the demonstrations again") from None
         for k, p in parts.items():
             if p:
                 self._arrays[k] = np.concatenate(p)

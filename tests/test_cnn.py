@@ -170,6 +170,19 @@ def test_streamed_batches_are_the_npz_frames_in_the_order_of_the_step_rows(tmp_p
     assert (tmp_path / "cache" / "image_wrist-00000.npy").stat().st_mtime_ns == stamp
     with pytest.raises(SedinoError, match="sideview"):
         FrameCache(ds, ["sideview"], tmp_path / "cache")
+    # the trainer's source: the in-memory gather of the step's rows plus their frames, any step order
+    from sedino_jax.policies.stream import StreamingSource
+
+    def rows_of_step(step):
+        return ds.batch_indices(step, 4, 7)
+
+    source = StreamingSource(cache, rows_of_step, 4, lambda r: {"obs": {"rows": r}}, end=9)
+    for step in (2, 3, 6, 4):
+        batch = source(step)
+        np.testing.assert_array_equal(batch["obs"]["rows"], rows_of_step(step))
+        np.testing.assert_array_equal(batch["obs"]["images"]["wrist"], ref["image_wrist"][rows_of_step(step)])
+    direct = source.gather(np.asarray([9, 0, 30]))
+    np.testing.assert_array_equal(direct["obs"]["images"]["agentview"], ref["image_agentview"][[9, 0, 30]])
 
 
 # ------------------------------------------------------------------------------------------ fine-tuning
@@ -262,3 +275,37 @@ def test_finetuning_updates_only_the_last_blocks_and_phi_at_their_own_rate():
             zip(jax.tree.leaves(params), jax.tree.leaves(after["encoder"]), strict=True)]
     np.testing.assert_allclose(max(fast) / max(delta), 100.0, rtol=0.05)
     np.testing.assert_array_equal(np.asarray(slow["head"]["w"]), np.asarray(after["head"]["w"]))
+
+
+# ------------------------------------------------------------------------------------------ the trainer
+@pytest.mark.slow
+def test_cnn_policy_trains_on_streamed_frames_resumes_exactly_and_loads(tmp_path):
+    from sedino_jax.policies.features import Towers
+    from sedino_jax.policies.model import PolicyModel
+    from train.policy import PolicyTrainConfig, train_policy
+
+    _demos(tmp_path / "demos")
+    text_only = Towers("none", clip=_tiny_sedino_towers().clip, max_tags=2)
+
+    def config(out):
+        return PolicyTrainConfig(
+            demos=str(tmp_path / "demos"), out=str(tmp_path / out), encoder="cnn", steps=4, batch_size=4,
+            lr=1e-3, horizon=2, width=16, mlp_dim=16, save_every=2, val_fraction=0.0, ema=0.5,
+            cameras=("agentview", "wrist"),
+            encoder_options={"width": 0.125, "blocks": [1, 1, 1, 1], "keypoints": 4, "dim": 8,
+                             "augment": "shift:2"},
+        )
+
+    full = train_policy(config("a"), towers=text_only, progress=False)
+    first = train_policy(config("b"), towers=text_only, progress=False, stop_after=2)
+    second = train_policy(config("b"), towers=text_only, progress=False, resume=True)
+    assert second["start_step"] == 2
+    np.testing.assert_allclose(first["losses"] + second["losses"], full["losses"], rtol=1e-6, atol=1e-7)
+    assert (tmp_path / "a" / "frames" / "image_wrist-00000.npy").is_file()  # streamed, not loaded whole
+    model = PolicyModel.load(tmp_path / "a", towers=text_only)
+    assert model.config.all_cameras == ("agentview", "wrist")
+    rng = np.random.default_rng(0)
+    frames = {c: rng.integers(0, 255, (3, SIZE, SIZE, 3)).astype(np.uint8) for c in ("agentview", "wrist")}
+    obs = {"images": frames, "proprio": np.zeros((3, 12), np.float32)}
+    chunks = np.asarray(model.sample_actions(obs, ["task 0", "task 1", "task 0"]))
+    assert chunks.shape == (3, 2, 5) and np.isfinite(chunks).all()

@@ -160,12 +160,11 @@ def _encoder_options(args: argparse.Namespace) -> dict:
         options = None
     if not isinstance(options, dict):
         raise SedinoError(f"--encoder-options must be a JSON object, got {args.encoder_options!r}")
-    augment = args.augment or ("shift:4" if args.encoder == "cnn" else None)
-    if augment and augment != "none":
+    if args.augment:  # the cnn encoder's default is shift:4
         from sedino_jax.policies.cnn import parse_augment
 
-        parse_augment(augment)  # a clear error before anything loads
-        options["augment"] = augment
+        parse_augment(args.augment)  # a clear error before anything loads
+        options["augment"] = args.augment
     if args.finetune_blocks < 0:
         raise SedinoError(f"--finetune-blocks must be >= 0, got {args.finetune_blocks}")
     if args.finetune_blocks:

@@ -213,6 +213,7 @@ def parse_cameras(spec: str | Sequence[str]) -> tuple[str, ...]:
 
 # ------------------------------------------------------------------------------------------ the seam
 DEFAULT_CAMERAS = ("agentview", "wrist")  # what `sedino collect` records
+DEFAULT_AUGMENT = "shift:4"  # encoder_options["augment"] when absent ("none" turns it off)
 CNN_OPTIONS = tuple(f.name for f in dataclasses.fields(CnnConfig) if f.name != "cameras") + ("augment",)
 
 
@@ -232,14 +233,16 @@ def cnn_config(policy_config) -> CnnConfig:
 class CnnPolicyEncoder:
     """ "cnn" in `policies.encoders`: `CnnEncoder` trained with the head; tokens (B, cameras, dim). Frames
     of another side than the policy's `image_size` are resized to it (bilinear, antialiased) first; in
-    training (`train=True`) every camera's batch is randomly shifted by `encoder_options["augment"]`."""
+    training (`train=True`) every camera's batch is randomly shifted by `encoder_options["augment"]`
+    (default `DEFAULT_AUGMENT`)."""
 
     name, trainable, privileged, frozen = "cnn", True, False, False
 
     def __init__(self, config=None):
         self.config = cnn_config(config)
         self.image_size = int(getattr(config, "image_size", 0) or 0)
-        self.pad = parse_augment((getattr(config, "encoder_options", None) or {}).get("augment"))
+        options = getattr(config, "encoder_options", None) or {}
+        self.pad = parse_augment(options.get("augment", DEFAULT_AUGMENT))
         self.module = CnnEncoder(self.config)
 
     def cameras(self, config) -> tuple[str, ...]:

@@ -19,6 +19,7 @@ value and passes gradients through a softmax over the heads instead (`straight_t
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -88,6 +89,15 @@ def finetune_blocks(config: Any) -> int:
     return int(options.get("finetune_blocks", 0) or 0)
 
 
+@functools.lru_cache(maxsize=2)  # the registry builds an encoder per question; the towers load once
+def _load_towers(name, clip, dinov2, aligner, tower_size, grid, max_tags) -> Any:
+    from sedino_jax.policies.features import load_towers
+
+    return load_towers(
+        name, clip=clip, dinov2=dinov2, aligner=aligner, tower_size=tower_size, grid=grid, max_tags=max_tags
+    )
+
+
 class FinetunedTowers:
     """ "dino" / "sedino" with K > 0 trainable blocks, in `policies.encoders` (built there when
     encoder_options["finetune_blocks"] > 0). The towers come from the config's checkpoint paths (dinov2, clip,
@@ -113,19 +123,17 @@ class FinetunedTowers:
     @property
     def towers(self) -> Any:
         if self._towers is None:
-            from sedino_jax.policies.features import load_towers
-
             c = self.config
             if c is None or getattr(c, "dinov2", None) is None or getattr(c, "clip", None) is None:
                 raise SedinoError(f"fine-tuning {self.name!r} needs --dinov2 CKPT and --clip CKPT")
-            self._towers = load_towers(
+            self._towers = _load_towers(
                 self.name,
-                clip=c.clip,
-                dinov2=c.dinov2,
-                aligner=getattr(c, "aligner", None),
-                tower_size=getattr(c, "tower_size", 224),
-                grid=getattr(c, "grid", 4),
-                max_tags=getattr(c, "max_tags", 8),
+                str(c.clip),
+                str(c.dinov2),
+                getattr(c, "aligner", None),
+                int(getattr(c, "tower_size", 224)),
+                int(getattr(c, "grid", 4)),
+                int(getattr(c, "max_tags", 8)),
             )
         return self._towers
 

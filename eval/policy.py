@@ -34,7 +34,7 @@ from sedino_jax.policies import metrics
 
 log = get_logger(__name__)
 
-SUITE_CHOICES = ("spatial", "object", "goal", "long", "all")
+SUITE_CHOICES = ("spatial", "object", "goal", "long", "libero_spatial", "libero_object", "all")  # = collect's
 DEFAULT_SEED = 10_000  # held out from `sedino collect`'s default seeds 0, 1, ...
 PATH_POINTS = 32  # mean TCP paths are resampled to this many points over each episode's own duration
 
@@ -62,6 +62,56 @@ def mean_paths(task_id: np.ndarray, tcp_path: np.ndarray, length: np.ndarray) ->
         rows = np.flatnonzero(task_id == t)
         mean = np.mean([resample_path(tcp_path[i], length[i]) for i in rows], 0)
         out[str(int(t))] = np.round(mean, 5).tolist()
+    return out
+
+
+FAILURES = ("grasp", "carry", "placement", "drawer")
+
+
+def failure_modes(env: Any, task_id: np.ndarray, success: np.ndarray, initial: np.ndarray,
+                  final: np.ndarray) -> list[str | None]:
+    """How each failed episode failed, from the privileged state at reset and at the end (None when it
+    succeeded), judged on its first goal that does not hold at the end:
+    - "grasp": the object to place is still within 2 cm of where it started (never picked up);
+    - "carry": it is held above the table at the end (picked up, not set down in time);
+    - "placement": it was moved and set down outside its region, or lies in it but not at rest;
+    - "drawer": an open/close goal whose drawer is not far enough."""
+    from sedino_jax.sim import scene, tasks
+
+    tb = env.tables
+    kinds, objs, refs = np.asarray(tb.goal_kind), np.asarray(tb.goal_obj), np.asarray(tb.goal_ref)
+    offsets, halves = np.asarray(tb.goal_offset), np.asarray(tb.goal_half)
+    rest_z = np.asarray([h[2] for _, h, _ in scene.MOVABLE.values()])
+    out: list[str | None] = []
+    for i, t in enumerate(np.asarray(task_id)):
+        if success[i]:
+            out.append(None)
+            continue
+        mode = "placement"
+        for g in range(tasks.MAX_GOALS):
+            kind, obj = int(kinds[t, g]), int(objs[t, g])
+            if kind in (tasks.OPEN, tasks.CLOSE):
+                opening = final[i, 8, 5]
+                if (kind == tasks.OPEN and opening <= tasks.DRAWER_OPEN) or (
+                    kind == tasks.CLOSE and opening >= tasks.DRAWER_CLOSED
+                ):
+                    mode = "drawer"
+                    break
+            elif kind == tasks.PLACE:
+                pos = final[i, obj, :3]
+                centre = final[i, 5 + refs[t, g], :2] + offsets[t, g]  # receptacle tokens 5..7
+                inside = np.all(np.abs(pos[:2] - centre) <= halves[t, g])
+                resting = abs(pos[2] - rest_z[obj]) < tasks.REST_TOLERANCE
+                if inside and resting:
+                    continue  # this goal holds: judge the next one
+                moved = np.linalg.norm(pos[:2] - initial[i, obj, :2]) > 0.02
+                held = pos[2] > rest_z[obj] + 0.02
+                if not moved:
+                    mode = "grasp"
+                    break
+                mode = "carry" if held else "placement"
+                break
+        out.append(mode)
     return out
 
 
@@ -95,6 +145,9 @@ def _finish(records: list[dict], paths: dict, steps: int, seconds: float, name: 
     for suite, block in suites.items():
         for t, row in block["per_task"].items():
             row["mean_tcp_path"] = paths.get(suite, {}).get(t)
+            modes = [r.get("failure") for r in records if r["suite"] == suite and str(r["task_id"]) == t]
+            if any(m is not None for m in modes):  # failed episodes by how they failed (failure_modes)
+                row["failures"] = {m: modes.count(m) for m in FAILURES if m in modes}
     return {
         "policy": policy_info(name, model),
         "suites": suites,
@@ -170,6 +223,11 @@ def evaluate_policy(
             env.instructions,
             env.config.ctrl_dt,
         )
+        if result.final_state is not None and hasattr(env, "tables"):
+            ends = (result.initial_state, result.final_state)
+            modes = failure_modes(env, result.task_id, result.success, *ends)
+            for row, mode in zip(records[-len(modes) :], modes, strict=True):
+                row["failure"] = mode
         paths[s] = mean_paths(result.task_id, result.tcp_path, result.length)
         run_steps = math.ceil(len(result.success) / result.num_envs) * result.num_envs * result.episode_steps
         steps += run_steps

@@ -177,8 +177,8 @@ def test_ema_is_a_numpy_ema_of_the_trained_weights(tmp_path, clip_towers):
 
 
 def test_normalisation_is_applied_to_inputs_and_undone_on_actions(clip_towers):
-    """PolicyModel.apply = the head module on hand-standardised proprio, state and text, its output times
-    the action std plus the action mean."""
+    """PolicyModel.apply = the head module on hand-standardised proprio, state and text (and the objects'
+    positions relative to the TCP), its output times the action std plus the action mean."""
     from sedino_jax.policies.model import PolicyConfig, PolicyModel, init_params
 
     towers, _ = clip_towers
@@ -199,7 +199,8 @@ def test_normalisation_is_applied_to_inputs_and_undone_on_actions(clip_towers):
     rows = towers.instruction_table(["open the drawer", "close the drawer"])
     out = np.asarray(model.sample_actions({"proprio": proprio, "state": state}, rows))  # (2, 3, 5)
     s = (state - sm.reshape(state.shape[1:])) / ss.reshape(state.shape[1:])
-    tokens = np.concatenate([s, np.broadcast_to(np.eye(10), (2, 10, 10))], -1)
+    rel = (state[..., :3] - proprio[:, None, :3]) / 0.1  # positions relative to the TCP, in 10 cm
+    tokens = np.concatenate([s, rel, np.broadcast_to(np.eye(10), (2, 10, 10))], -1)
     text = (rows[:, :16] - tm) / ts
     raw = model.module.apply({"params": model.params["head"]}, tokens, (proprio - pm) / ps, text)
     np.testing.assert_allclose(out, np.asarray(raw) * as_ + am, rtol=1e-4, atol=1e-5)
@@ -246,3 +247,29 @@ def test_a_policy_needing_a_camera_the_env_lacks_is_a_one_line_error(clip_towers
         model.policy(TabletopEnv(EnvConfig(suite="goal")))
     with pytest.raises(SedinoError, match="reads the env State"):
         model.policy()
+
+
+def test_failure_modes_from_the_start_and_end_states():
+    """Grasp / carry / placement / drawer, judged by hand-made end states of goal-suite tasks."""
+    from eval.policy import failure_modes
+    from sedino_jax.sim import scene, tasks
+    from sedino_jax.sim.env import EnvConfig, TabletopEnv
+
+    env = TabletopEnv(EnvConfig(suite="goal"))
+    start = np.zeros((encoders.STATE_TOKENS, encoders.STATE_FIELDS), np.float32)
+    rest = {k: v[1][2] for k, v in scene.MOVABLE.items()}
+    for k, name in enumerate(tasks.SLOTS):
+        start[k, :3] = (-0.1 + 0.05 * k, 0.1, rest[name])
+    start[5, :2], start[8, 5] = (0.0, -0.2), 0.07  # the plate; the drawer 7 cm open
+    bowl = tasks.SLOTS.index("bowl_1")
+    on_plate = start.copy()
+    on_plate[bowl, :2] = start[5, :2]  # task 2: the black bowl on the plate
+    carried, dropped = start.copy(), start.copy()
+    carried[bowl, :3] = (0.0, 0.0, 0.12)
+    dropped[bowl, :2] = (0.05, 0.3)
+    finals = [start, carried, dropped, on_plate, start, start]
+    task = [2, 2, 2, 2, 0, 2]  # 0: open the drawer
+    success = [False, False, False, False, False, True]
+    modes = failure_modes(env, np.asarray(task), np.asarray(success), np.stack([start] * 6), np.stack(finals))
+    # an object that reached its region at rest is not a failure of that goal: here none is left -> placement
+    assert modes == ["grasp", "carry", "placement", "placement", "drawer", None]

@@ -6,9 +6,10 @@ Sources (`parse_source(spec)`), each a `CaptionSet` of unique images and (image,
                         (or ROOT/images/{split}/); split train2014 (default; else train2017), val2014, ...;
                         one pair per caption, as Talk2DINO trains
     jsonl:FILE          one {"image": path, "text": caption} object per line, paths relative to FILE
-    sim[:suite]         captioned renders of the MJX tabletop (suite "goal" by default): each object in
-                        view is cropped from the renderer's exact segmentation and captioned by what it is
-                        ("a black bowl", "a wooden cabinet with a drawer"); built in memory, needs no files
+    sim[:suite[:captions]]  captioned renders of the MJX tabletop (suite "goal" by default): each object
+                        in view is cropped from the renderer's exact segmentation and captioned by what it
+                        is ("a black bowl", "a wooden cabinet with a drawer"), or with `:templates` by its
+                        benchmark class name in Talk2DINO's templates ("itap of a bowl."); in memory
 
 `image_batches` decodes images in a grain pipeline with worker threads (PIL releases the GIL), in a
 deterministic order, and the Talk2DINO resize (shortest edge to `size`, PIL bicubic, then a center crop).
@@ -123,8 +124,9 @@ def parse_source(spec: str, config=None) -> CaptionSet:
         from train.config import AlignerTrainConfig
 
         config = config or AlignerTrainConfig()
-        return sim_source(rest or "goal", worlds=config.sim_worlds, size=config.sim_image_size,
-                          min_pixels=config.sim_min_pixels, seed=config.seed)
+        suite, _, style = rest.partition(":")
+        return sim_source(suite or "goal", worlds=config.sim_worlds, size=config.sim_image_size,
+                          min_pixels=config.sim_min_pixels, seed=config.seed, captions=style or "objects")
     raise SedinoError(f"bad data source {spec!r}; expected {SOURCE_SYNTAX}")
 
 
@@ -262,29 +264,44 @@ def region_crop(rgb: np.ndarray, mask: np.ndarray, margin: float = 0.25) -> np.n
 
 
 def sim_source(suite: str, *, worlds: int, size: int, min_pixels: int, seed: int,
-               renders: tuple | None = None) -> CaptionSet:
+               renders: tuple | None = None, captions: str = "objects") -> CaptionSet:
     """Region crops of the objects covering at least `min_pixels` pixels; `renders` = `sim_captions`'s
-    output, when already rendered."""
+    output, when already rendered. `captions`: "objects" ("a black bowl") or "templates": the object's
+    class names in the sim benchmark's class-name file written with Talk2DINO's templates ("itap of a
+    bowl."), crop k taking template k % 7 and synonym k // 7 (so that φ learns the text the evaluation
+    embeds its classes with: the mean over those templates of each class name)."""
     from sedino_jax.sim import scene
 
+    if captions not in ("objects", "templates"):
+        raise SedinoError(f"sim:{suite}:{captions}: unknown captions; expected objects or templates")
+    if captions == "templates":
+        from eval.datasets import SIM_CLASS_OF_OBJECT, dataset_class_names
+        from sedino_jax.towers.prompts import TALK2DINO_TEMPLATES
+
+        synonyms = {names[0]: names for names in dataset_class_names("sim")}
+
     rgb, seg, names = renders if renders is not None else sim_captions(suite, worlds, size, seed)
-    crops, image_names, captions = [], [], []
+    crops, image_names, texts = [], [], []
     for w in range(worlds):
         for obj, caption in names[w].items():
             mask = seg[w] == scene.OBJECT_NAMES.index(obj)
             if mask.sum() < min_pixels:  # out of view or hidden behind something
                 continue
+            if captions == "templates":
+                k, names_of = len(crops), synonyms[SIM_CLASS_OF_OBJECT[obj]]
+                caption = TALK2DINO_TEMPLATES[k % len(TALK2DINO_TEMPLATES)].format(
+                    names_of[k // len(TALK2DINO_TEMPLATES) % len(names_of)])
             crops.append(np.array(region_crop(rgb[w], mask)))
             image_names.append(f"sim:{suite}:world{w}:{obj}")
-            captions.append(caption)
+            texts.append(caption)
     if not crops:
         raise SedinoError(f"sim:{suite}: no object covers {min_pixels} pixels in {worlds} renders")
     return CaptionSet(
         source=f"sim:{suite}",
         image_names=image_names,
         pair_image=np.arange(len(crops), dtype=np.int64),
-        captions=captions,
-        identity=_digest("sim", suite, worlds, size, min_pixels, seed,
+        captions=texts,
+        identity=_digest("sim", suite, worlds, size, min_pixels, seed, captions,
                          hashlib.sha256(rgb.tobytes() + seg.tobytes()).hexdigest()),
         load=lambda k: crops[k],
     )

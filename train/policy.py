@@ -61,6 +61,7 @@ class PolicyTrainConfig:
     warmup: int = 100
     horizon: int = 8
     execution: str = "first"
+    pool: str = ""  # "attention" / "flatten" ("": flatten for the state encoder, attention otherwise)
     width: int = 256
     mlp_dim: int = 512
     grid: int = 4
@@ -205,6 +206,7 @@ def policy_config(config: PolicyTrainConfig, ds, towers, arrays: dict, train_row
         width=config.width,
         mlp_dim=config.mlp_dim,
         execution=config.execution,
+        pool=config.pool or ("flatten" if config.encoder == "state" else "attention"),
         camera=config.camera,
         cameras=tuple(config.cameras),
         image_size=config.image_size or ds.image_size,
@@ -262,6 +264,7 @@ def make_batch_source(config: PolicyTrainConfig, ds, arrays: dict, rows: np.ndar
         from sedino_jax.policies.stream import FrameCache, StreamingSource
 
         cache = FrameCache(ds, cameras, Path(config.out) / "frames")
+
         def rows_of_step(step: int) -> np.ndarray:  # the in-memory source's rows of the step
             return ds.batch_indices(step, config.batch_size, config.seed, rows=rows)
 

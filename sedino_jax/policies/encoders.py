@@ -138,11 +138,14 @@ class NoImage:
         return jnp.zeros((obs["proprio"].shape[0], 0, 0), jnp.float32)
 
 
+RELATIVE_SCALE = 0.1  # metres: object positions relative to the TCP are given in units of 10 cm
+
+
 class StateEncoder:
-    """ "state": the privileged object state as tokens, one per object: its fields (already standardised
-    by the policy with the demonstrations' per-field mean and std, `PolicyConfig.state_mean/std`)
-    concatenated with a one-hot of the object's identity, so that the head's attention can find the
-    objects an instruction names. No parameters of its own: the head projects the tokens."""
+    """ "state": the privileged object state as tokens, one per object: its fields standardised by the
+    policy with the demonstrations' per-field mean and std (`PolicyConfig.state_mean/std`), its position
+    relative to the TCP (in RELATIVE_SCALE units: where to move is a difference the head need not learn to
+    take), and a one-hot of the object's identity. No parameters of its own: the head reads the tokens."""
 
     name, trainable, privileged, frozen = "state", True, True, False
 
@@ -153,16 +156,18 @@ class StateEncoder:
         return ()
 
     def token_shape(self, config: Any) -> tuple[int, int]:
-        return STATE_TOKENS, STATE_FIELDS + STATE_TOKENS
+        return STATE_TOKENS, STATE_FIELDS + 3 + STATE_TOKENS
 
     def init(self, rng: jax.Array, config: Any) -> dict:
         return {}
 
     def apply(self, params, obs, train, rng):
         x = obs["state"].astype(jnp.float32)  # (B, 10, 6) standardised
+        raw = obs.get("state_raw", obs["state"]).astype(jnp.float32)
+        rel = (raw[..., :3] - obs["proprio"][:, None, :3]) / RELATIVE_SCALE  # (B, 10, 3)
         eye = jnp.eye(STATE_TOKENS, dtype=jnp.float32)
         ident = jnp.broadcast_to(eye, (x.shape[0], STATE_TOKENS, STATE_TOKENS))
-        return jnp.concatenate([x, ident], -1)  # (B, 10, 16)
+        return jnp.concatenate([x, rel, ident], -1)  # (B, 10, 19)
 
 
 # ------------------------------------------------------------------------------------------ registry

@@ -34,6 +34,7 @@ from sedino_jax.policies.encoders import NAMES as ENCODERS
 from sedino_jax.policies.features import Towers
 
 EXECUTIONS = ("first", "ensemble")
+POOLS = ("attention", "flatten")
 POLICY_DIR = "policy"  # inside a `sedino train policy` output directory
 
 
@@ -49,6 +50,7 @@ class PolicyConfig:
     num_heads: int = 4
     mlp_dim: int = 512
     execution: str = "first"  # "first" or "ensemble"
+    pool: str = "attention"  # how the head reads the tokens: "attention" or "flatten" (see PolicyHead)
     ensemble_decay: float = 0.01  # m in exp(-m i)
     camera: str = "agentview"
     cameras: tuple = ()  # every camera a trainable encoder reads (() = (camera,) for image encoders)
@@ -86,6 +88,8 @@ class PolicyConfig:
             )
         if self.horizon < 1:
             raise SedinoError(f"horizon must be >= 1, got {self.horizon}")
+        if self.pool not in POOLS:
+            raise SedinoError(f"unknown pool {self.pool!r}; expected one of {', '.join(POOLS)}")
 
     @property
     def all_cameras(self) -> tuple[str, ...]:
@@ -140,6 +144,9 @@ class PolicyHead(nn.Module):
     width: int = 256
     num_heads: int = 4
     mlp_dim: int = 512
+    pool: str = (
+        "attention"  # "attention": a query attends over the tokens; "flatten": all tokens, concatenated
+    )
 
     @nn.compact
     def __call__(self, tokens: jax.Array, proprio: jax.Array, text: jax.Array) -> jax.Array:
@@ -147,7 +154,12 @@ class PolicyHead(nn.Module):
         c = nn.gelu(nn.Dense(self.width, name="cond_in")(jnp.concatenate([text, proprio], -1)))
         c = nn.Dense(self.width, name="cond_out")(c)  # (B, W)
         parts = [c]
-        if tokens.shape[1] > 0:
+        if (
+            tokens.shape[1] > 0 and self.pool == "flatten"
+        ):  # few tokens (object states): the MLP sees them all
+            x = nn.LayerNorm(name="token_norm")(tokens)  # (B, N, D)
+            parts.append(x.reshape(x.shape[0], -1))
+        elif tokens.shape[1] > 0:
             x = nn.Dense(self.width, name="token_proj")(nn.LayerNorm(name="token_norm")(tokens))  # (B, N, W)
             x = x + self.param("positions", nn.initializers.normal(0.02), (tokens.shape[1], self.width))
             query = (
@@ -163,7 +175,9 @@ class PolicyHead(nn.Module):
 
 
 def make_head(config: PolicyConfig) -> PolicyHead:
-    return PolicyHead(config.horizon, config.action_size, config.width, config.num_heads, config.mlp_dim)
+    return PolicyHead(
+        config.horizon, config.action_size, config.width, config.num_heads, config.mlp_dim, config.pool
+    )
 
 
 def token_shape(config: PolicyConfig) -> tuple[int, int]:
@@ -356,7 +370,9 @@ class PolicyModel:
             return self.towers.features(params["towers"], frames, rows)
         if "state" in obs and "state_mean" in params["norm"]:
             norm = params["norm"]
-            obs = dict(obs, state=(obs["state"] - norm["state_mean"]) / norm["state_std"])
+            obs = dict(
+                obs, state_raw=obs["state"], state=(obs["state"] - norm["state_mean"]) / norm["state_std"]
+            )
         return self.encoder.apply(params["encoder"], dict(obs, rows=rows), train, rng)  # rows: sedino's tags
 
     def apply(self, params: dict, obs: dict, rows: jax.Array) -> jax.Array:

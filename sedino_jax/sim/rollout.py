@@ -81,6 +81,8 @@ class RolloutResult:
     tcp_path: np.ndarray  # (E, T + 1, 3) float32 end-effector (TCP) position at reset and after each step
     tcp_valid: np.ndarray  # (E, T + 1) bool: position t belongs to the episode (t <= length)
     frames: np.ndarray | None = None  # (F, record, H, W, 3) uint8 agentview frames of the first worlds
+    initial_state: np.ndarray | None = None  # (E, 10, 6) privileged state at reset (policies.encoders)
+    final_state: np.ndarray | None = None  # (E, 10, 6) ... after the scan's last step
     demos: Demos | None = None
     suite: str = struct.field(pytree_node=False, default="")
     policy: str = struct.field(pytree_node=False, default="")
@@ -198,6 +200,8 @@ def episode_fn(
     if max_steps is not None:
         limits = jnp.minimum(limits, max_steps)
     camera_ids = {cam: env.mj_model.camera(cam).id for cam in cameras}
+    # the tabletop suites' privileged state (policies.encoders.state_tokens); other scenes record none
+    has_state = all(hasattr(env, a) for a in ("slot_state", "receptacle_xy", "drawer_opening", "handle_geom"))
 
     def one_world(rng, task_id):
         k_reset, k_init, k_act = jax.random.split(rng, 3)
@@ -217,7 +221,7 @@ def episode_fn(
         act = jax.vmap(policy.act, in_axes=(None, 0, 0, 0, 0))
         camera = env.mj_model.camera("agentview").id
 
-        def body(carry, t):
+        def live(carry, t):
             states, pstates, keys, finished, success, length = carry
             keys, k_act = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
             obs = states.obs
@@ -228,7 +232,8 @@ def episode_fn(
             out = {}
             if demos:
                 out.update(proprio=states.obs["proprio"], action=actions)
-                out["state"] = jax.vmap(lambda st: state_tokens(env, st))(states)  # (N, 10, 6) privileged
+                if has_state:
+                    out["state"] = jax.vmap(lambda st: state_tokens(env, st))(states)  # (N, 10, 6) privileged
                 for cam, cid in camera_ids.items():
                     out[f"image_{cam}"] = draw(states, cid, image_size)  # (N, S, S, 3) uint8
             states = jax.vmap(env.step)(states, actions)
@@ -245,9 +250,26 @@ def episode_fn(
                 )
             return (states, pstates, keys, finished, success, length), out
 
+        def body(carry, t):
+            """`live`, or nothing once every world's episode has ended (what a step would write after an
+            episode's end is masked anyway): a round whose worlds all succeed early skips the physics."""
+            if record:  # the recorded frames hold the last step instead
+                return live(carry, t)
+            shapes = jax.eval_shape(live, carry, t)[1]
+
+            def idle(c):
+                out = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+                out["tcp"] = c[0].obs["proprio"][:, :3]
+                return c, out
+
+            return jax.lax.cond(jnp.all(carry[3]), idle, lambda c: live(c, t), carry)
+
         tcp0 = states.obs["proprio"][:, :3]  # (N, 3)
         init_carry = (states, pstates, keys, jnp.zeros(n, bool), jnp.zeros(n, bool), jnp.zeros(n, jnp.int32))
-        (_, _, _, _, success, length), out = jax.lax.scan(body, init_carry, jnp.arange(num_steps))
+        (last, _, _, _, success, length), out = jax.lax.scan(body, init_carry, jnp.arange(num_steps))
+        if has_state:  # the privileged state at reset and after the last step (a failed episode's end)
+            out["initial_state"] = jax.vmap(lambda st: state_tokens(env, st))(states)  # (N, 10, 6)
+            out["final_state"] = jax.vmap(lambda st: state_tokens(env, st))(last)
         out["tcp"] = jnp.concatenate([tcp0[None], out["tcp"]])  # (T + 1, N, 3)
         if record:
             out["frames"] = out["frames"][::record_every]
@@ -344,6 +366,9 @@ def evaluate(
             "length": np.asarray(out["length"])[keep],
             "tcp_path": np.swapaxes(out["tcp"], 0, 1)[keep],  # (n, T + 1, 3)
         }
+        for k in ("initial_state", "final_state"):  # (n, 10, 6), when the scene has the privileged state
+            if k in out:
+                per_episode[k] = np.asarray(out[k])[keep]
         if demos:  # (T, N, ...) per step -> (n, T, ...)
             for k, v in out.items():
                 if k in ("proprio", "action", "state") or k.startswith("image_"):
@@ -377,6 +402,8 @@ def evaluate(
         tcp_path=cat["tcp_path"].astype(np.float32),
         tcp_valid=steps[None] <= length[:, None],
         frames=frames,
+        initial_state=cat.get("initial_state"),
+        final_state=cat.get("final_state"),
         demos=demo_struct,
         suite=env.config.suite,
         policy=name,

@@ -292,6 +292,7 @@ def main() -> int:
     p.add_argument("--episodes", type=int, help="held-out episodes per task (default: the setting's)")
     p.add_argument("--steps", type=int, help="training steps of the state policy")
     p.add_argument("--no-curve", action="store_true")
+    p.add_argument("--images-only", action="store_true", help="only the image policies (cnn, dino, sedino)")
     p.add_argument("--image-policies", action=argparse.BooleanOptionalAction, default=None)
     p.add_argument("--work", help="folder for demonstrations and runs (default: a temporary one)")
     p.add_argument("--json", help="write the results here")
@@ -325,8 +326,11 @@ def main() -> int:
               "date": time.strftime("%Y-%m-%d"), "suites": {}}  # fmt: skip
     t_all = time.perf_counter()
     for i, suite in enumerate(s["suites"]):
-        block = suite_run(suite, s, work, clip, towers, curve=(i == 0 and not args.no_curve))
-        if s["image_policies"]:
+        if args.images_only:
+            block = {"suite": suite, "results": {}}
+        else:
+            block = suite_run(suite, s, work, clip, towers, curve=(i == 0 and not args.no_curve))
+        if s["image_policies"] or args.images_only:
             weights = {"clip": clip, "dinov2": dinov2, "aligner": default_checkpoint("aligner")}
             block["results"].update(image_policies(suite, s, work, weights))
         report["suites"][suite] = block

@@ -75,6 +75,16 @@ STAGES = {
     "remote_policy": Stage(
         "bench/remote_policy.py", ("--worlds", "1,8,64", "--steps", "20"), 300, needs_wheels=True
     ),
+    # policies that learn: expert, random and the privileged state policy on three suites + the curve
+    "policy_learning": Stage(
+        "bench/policy_learning.py", ("--setting", "gpu", "--no-image-policies", "--plot", "curve.png"), 600,
+        needs_wheels=True,
+    ),
+    # ... and the image policies (cnn, dino, sedino) on one suite
+    "policy_learning_images": Stage(
+        "bench/policy_learning.py", ("--setting", "gpu", "--suites", "spatial", "--images-only"), 600,
+        needs_wheels=True,
+    ),
 }
 
 

@@ -136,9 +136,17 @@ def test_quick_demo_segmentation_numbers(quick_demo):
                 ours = _miou(out / result["predictions"], gt, len(seg["classes"]))
                 assert result["mIoU"] == pytest.approx(ours, abs=1e-3), (phi, vocab, method)
                 assert f"{result['mIoU']:.2f}" in html
-    # the captions vocabulary: per class the trainer's captions, in the dataset's label order
+    # the captions vocabulary: per class the trainer's captions, in the dataset's label order: the class's
+    # benchmark names written with Talk2DINO's templates (the headline's own text)
+    from eval.datasets import dataset_class_names
+    from sedino_jax.towers.prompts import TALK2DINO_TEMPLATES
+
     classes = seg["vocabularies"]["captions"]["classes"]
-    assert ["a black bowl", "a white bowl"] in classes and len(classes) == len(seg["classes"]) - 1
+    assert len(classes) == len(seg["classes"]) - 1
+    bowl = next(names for names in dataset_class_names("sim") if names[0] == "bowl")
+    written = {t.format(n) for t in TALK2DINO_TEMPLATES for n in bowl}
+    assert "itap of a bowl." in classes[[c[0] in written for c in classes].index(True)]
+    assert any(set(c) <= written for c in classes)
 
 
 @pytest.mark.slow
@@ -150,7 +158,8 @@ def test_quick_demo_policies_against_a_separate_rollout(quick_demo):
     out, summary, html = quick_demo["out"], quick_demo["summary"], quick_demo["html"]
     policy = summary["policy"]
     per_task = summary["settings"]["eval_per_task"]
-    for name in ("expert", "cloned", "random"):
+    assert policy["state"]["privileged"] and not policy["cloned"]["privileged"]
+    for name in ("expert", "cloned", "state", "random"):
         block = policy[name]
         rows = block["episode_results"]
         assert sorted(r["task_id"] for r in rows) == sorted(list(range(10)) * per_task)  # every task covered

@@ -57,7 +57,10 @@ def _aligner_config(args, settings: Settings, weights: Weights, out: Path):
 
     steps = settings.train_steps
     return AlignerTrainConfig(
-        data=f"sim:{args.suite}",
+        # captions = the benchmark's class names in Talk2DINO's templates ("itap of a bowl."): the very text
+        # the headline segmentation embeds its classes with, so φ is trained on what it is scored on (with
+        # random towers the text tower cannot carry φ from "a black bowl" to the class name "bowl")
+        data=f"sim:{args.suite}:templates",
         dinov2=weights.dinov2,
         clip=weights.clip,
         out=str(out / "aligner"),

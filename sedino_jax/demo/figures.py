@@ -221,8 +221,10 @@ def success_bars(results: dict[str, dict], random_label: bool) -> bytes:
     lo = [max(0.0, results[n]["success_rate"] - results[n]["ci95"][0]) for n in names]
     hi = [max(0.0, results[n]["ci95"][1] - results[n]["success_rate"]) for n in names]
     fig, ax = plt.subplots(figsize=(6, 3.8))
-    colours = ["#4c72b0", "#dd8452", "#8c8c8c"]
-    bars = ax.bar(names, rates, yerr=[lo, hi], capsize=5, color=colours[: len(names)])
+    four = len(names) == 4  # expert, cloned, state, random: the state bar green
+    colours = ["#4c72b0", "#dd8452", "#55a868", "#8c8c8c"] if four else ["#4c72b0", "#dd8452", "#8c8c8c"]
+    ticks = [f"{n}\n(privileged)" if results[n].get("privileged") else n for n in names]
+    bars = ax.bar(ticks, rates, yerr=[lo, hi], capsize=5, color=colours[: len(names)])
     ax.bar_label(
         bars,
         labels=[f"{results[n]['successes']}/{results[n]['episodes']}" for n in names],

@@ -48,6 +48,7 @@ class Settings:
     policy_image: int
     bc_steps: int
     max_steps: int | None  # cap on every task's step budget
+    state_steps: int = 1500  # training steps of the privileged state policy
 
 
 QUICK = Settings(
@@ -62,6 +63,7 @@ QUICK = Settings(
     policy_image=56,
     bc_steps=200,
     max_steps=90,
+    state_steps=600,
 )
 FULL = Settings(
     size=224,
@@ -75,6 +77,7 @@ FULL = Settings(
     policy_image=56,
     bc_steps=800,
     max_steps=120,
+    state_steps=2000,
 )
 
 

@@ -1,6 +1,8 @@
-"""Stage 4 of the demo: the scripted expert collects demonstrations, a SeDINO policy is cloned from them, and
-the expert, the cloned policy and uniform random actions run the same held-out episodes of every task, all
-through one compiled rollout program (`SwitchPolicy`)."""
+"""Stage 4 of the demo: the scripted expert collects demonstrations, a SeDINO policy and a `state` policy
+(PRIVILEGED: it reads the simulator's object poses) are cloned from them, and the expert, both cloned policies
+and uniform random actions run the same held-out episodes of every task, all through one compiled rollout
+program (`SwitchPolicy`). The state policy shows that the chain learns where random-weight towers cannot
+see."""
 
 from __future__ import annotations
 
@@ -13,49 +15,59 @@ from sedino_jax.demo.inputs import HELD_OUT_EPISODE_SEED, Settings
 
 
 class SwitchPolicy:
-    """The scripted expert (params["mode"] 0), the cloned policy (1) or uniform random actions (2), so one
-    compiled rollout program collects the demonstrations and evaluates all three. The branches are
-    `ExpertPolicy`'s, `LearnedPolicy`'s and `RandomPolicy`'s acts; the learned branch runs with
-    params["policy"], a `PolicyModel`'s rollout_params (its head, towers and normalisation), so the branch
-    compiled with the untrained model runs the cloned one."""
+    """The scripted expert (params["mode"] 0), the cloned SeDINO policy (1), uniform random actions (2) or
+    the cloned state policy (3), so one compiled rollout program collects the demonstrations and evaluates
+    all four. The branches are `ExpertPolicy`'s, `LearnedPolicy`'s and `RandomPolicy`'s acts; a learned
+    branch runs with params["policy"] (params["state"]), a `PolicyModel`'s rollout_params (its head, towers
+    and normalisation), so the branch compiled with an untrained model runs the cloned one. The SeDINO
+    policy sees only the camera and proprioception; the state policy also the env State."""
 
     name = "switch"
     privileged = True
 
-    def __init__(self, env, learned):
+    def __init__(self, env, learned, state_policy):
         from sedino_jax.sim.policy import ExpertPolicy, RandomPolicy
 
         self.expert, self.random, self.learned = ExpertPolicy(env), RandomPolicy(env.action_size), learned
+        self.state_policy = state_policy
 
     def init(self, rng, obs_spec):
         return (
             self.expert.init(rng, obs_spec),
             self.learned.init(rng, obs_spec),
             self.random.init(rng, obs_spec),
+            self.state_policy.init(rng, obs_spec),
         )
 
     def act(self, params, state, obs, features, rng):
         import jax
 
-        expert_state, learned_state, random_state = state
+        expert_state, learned_state, random_state, state_state = state
 
         def expert(_):
             action, s = self.expert.act(None, expert_state, obs, features, rng)
-            return action, (s, learned_state, random_state)
+            return action, (s, learned_state, random_state, state_state)
 
         def learned(_):
             seen = {k: v for k, v in obs.items() if k in ("rgb", "proprio")}
             action, s = self.learned.act(params["policy"], learned_state, seen, features, rng)
-            return action, (expert_state, s, random_state)
+            return action, (expert_state, s, random_state, state_state)
 
         def random(_):
             action, s = self.random.act(None, random_state, obs, features, rng)
-            return action, (expert_state, learned_state, s)
+            return action, (expert_state, learned_state, s, state_state)
 
-        return jax.lax.switch(params["mode"], [expert, learned, random], None)
+        def privileged(_):
+            action, s = self.state_policy.act(params["state"], state_state, obs, features, rng)
+            return action, (expert_state, learned_state, random_state, s)
+
+        return jax.lax.switch(params["mode"], [expert, learned, random, privileged], None)
 
 
-MODES = {"expert": 0, "cloned": 1, "random": 2}
+MODES = {"expert": 0, "cloned": 1, "random": 2, "state": 3}
+POLICIES = ("expert", "cloned", "state", "random")  # the order of the summary, tables and figures
+# the state policy's head: all 10 object tokens read at once, 8-step chunks (bench/policy_learning.py's)
+STATE_HEAD = dict(encoder="state", horizon=8, width=128, mlp_dim=256, pool="flatten")
 
 
 def run_episodes(program, env, params, table, episodes, seed: int, worlds: int) -> dict:
@@ -84,6 +96,7 @@ def run_episodes(program, env, params, table, episodes, seed: int, worlds: int) 
                 "proprio": np.swapaxes(out["proprio"], 0, 1)[:n],
                 "action": np.swapaxes(out["action"], 0, 1)[:n],
                 "image": np.swapaxes(out["image_agentview"], 0, 1)[:n],
+                "state": np.swapaxes(out["state"], 0, 1)[:n],
             }
         )
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -108,6 +121,8 @@ class _Rollouts:
     towers: Any  # policies.features.Towers (frozen, SeDINO)
     head: dict  # the policy head's settings, shared by the model and the trainer
     untrained: Any  # PolicyModel with the seed's initial head
+    state_towers: Any  # text-only towers of the state policy (the same CLIP and instruction rows)
+    untrained_state: Any  # the state PolicyModel before training
     program: Any  # jitted (rngs, task_ids, params, instruction features) -> episode arrays
     table: Any  # (tasks, F) instruction features
     num_steps: int
@@ -123,13 +138,17 @@ def stage_policies(
     rollouts = _rollout_program(args, settings, dino, clip, phi)
     demonstrations, demos = _collect(args, settings, out, rollouts)
     bc, trained = _clone(args, settings, out, rollouts)
-    results, runs = _evaluate(args, settings, rollouts, trained)
+    state_bc, state_trained = _clone_state(args, settings, out, rollouts)
+    results, runs = _evaluate(args, settings, rollouts, trained, state_trained)
     summary["policy"] = {
         **results,
         "demonstrations": demonstrations,
         "training": {
             k: bc[k]
             for k in ("steps", "first_loss", "final_loss", "seconds", "demo_steps", "episodes", "checkpoint")
+        },
+        "state_training": {
+            k: state_bc[k] for k in ("steps", "first_loss", "final_loss", "seconds", "episodes", "checkpoint")
         },
         "encoder": "sedino",
         "image_size": rollouts.size,
@@ -143,7 +162,7 @@ def stage_policies(
 
     figures["success"] = figs.success_bars(results, random_label)
     figures["bc_loss"] = figs.bc_curve(out / "policy" / "losses.jsonl", random_label)
-    gif = figs.rollout_gif({name: runs[name] for name in ("expert", "cloned", "random")}, random_label)
+    gif = figs.rollout_gif({name: runs[name] for name in POLICIES}, random_label)
     (out / "rollout.gif").write_bytes(gif)
     figures["rollout_gif"] = gif
 
@@ -155,7 +174,7 @@ def _rollout_program(args, settings: Settings, dino, clip, phi) -> _Rollouts:
     import numpy as np
 
     from sedino_jax.policies.features import Towers
-    from sedino_jax.policies.model import PolicyConfig, PolicyModel, init_head_params
+    from sedino_jax.policies.model import PolicyConfig, PolicyModel, init_head_params, init_params
     from sedino_jax.sim import rollout, xla
     from sedino_jax.sim.env import EnvConfig, TabletopEnv
 
@@ -167,13 +186,16 @@ def _rollout_program(args, settings: Settings, dino, clip, phi) -> _Rollouts:
         **head, image_size=s, max_tags=towers.max_tags, dim=towers.dim, text_dim=towers.text_dim
     )
     untrained = PolicyModel(config, init_head_params(config, args.seed), towers)
+    state_towers = Towers("none", clip=clip, max_tags=towers.max_tags)  # the same packed instruction rows
+    state_config = PolicyConfig(**STATE_HEAD, text_dim=towers.text_dim, max_tags=towers.max_tags)
+    untrained_state = PolicyModel(state_config, init_params(state_config, args.seed), state_towers)
     limits = np.asarray(env.tables.max_steps)
     num_steps = int(limits.max() if settings.max_steps is None else min(limits.max(), settings.max_steps))
     worlds = worlds_per_round(args.num_envs, jax.default_backend())
     program = xla.jit(
         rollout.episode_fn(
             env,
-            SwitchPolicy(env, untrained.policy(env)),
+            SwitchPolicy(env, untrained.policy(env), untrained_state.policy(env)),
             num_steps,
             demos=True,
             cameras=("agentview",),
@@ -182,7 +204,9 @@ def _rollout_program(args, settings: Settings, dino, clip, phi) -> _Rollouts:
         )
     )
     table = towers.instruction_table(env.instructions)  # (tasks, F)
-    return _Rollouts(env, towers, head, untrained, program, table, num_steps, worlds, s)
+    return _Rollouts(
+        env, towers, head, untrained, state_towers, untrained_state, program, table, num_steps, worlds, s
+    )
 
 
 def _collect(args, settings: Settings, out: Path, r: _Rollouts) -> tuple[dict, dict]:
@@ -201,7 +225,11 @@ def _collect(args, settings: Settings, out: Path, r: _Rollouts) -> tuple[dict, d
         "rollout program"
     )
     t0 = time.perf_counter()
-    params = {"mode": jnp.int32(MODES["expert"]), "policy": r.untrained.rollout_params}
+    params = {
+        "mode": jnp.int32(MODES["expert"]),
+        "policy": r.untrained.rollout_params,
+        "state": r.untrained_state.rollout_params,
+    }
     demos = run_episodes(r.program, env, params, r.table, demo_ids, args.seed, r.worlds)
     collect_seconds = time.perf_counter() - t0
     writer = EpisodeWriter(out / "demos", ["agentview"], s, env.config.ctrl_dt, shard_steps=2000)
@@ -213,6 +241,7 @@ def _collect(args, settings: Settings, out: Path, r: _Rollouts) -> tuple[dict, d
                 "proprio": demos["proprio"][i, :n],
                 "action": demos["action"][i, :n],
                 "image_agentview": demos["image"][i, :n],
+                "state": demos["state"][i, :n],
             },
             suite=args.suite,
             task_id=t,
@@ -273,8 +302,39 @@ def _clone(args, settings: Settings, out: Path, r: _Rollouts) -> tuple[dict, Any
     return bc, trained
 
 
-def _evaluate(args, settings: Settings, r: _Rollouts, trained) -> tuple[dict[str, dict], dict[str, dict]]:
-    """The same held-out episodes for the expert, the cloned policy and random actions: per policy the
+def _clone_state(args, settings: Settings, out: Path, r: _Rollouts) -> tuple[dict, Any]:
+    """Behaviour cloning of the privileged state policy on the same demonstrations."""
+    from sedino_jax.policies.model import PolicyModel
+    from train.policy import PolicyTrainConfig, train_policy
+
+    t0 = time.perf_counter()
+    bc = train_policy(
+        PolicyTrainConfig(
+            demos=str(out / "demos"),
+            out=str(out / "policy_state"),
+            steps=settings.state_steps,
+            batch_size=128,
+            lr=1e-3,
+            warmup=50,
+            save_every=settings.state_steps,
+            seed=args.seed,
+            **{k: v for k, v in STATE_HEAD.items()},
+        ),
+        towers=r.state_towers,
+        progress=True,
+    )
+    trained = PolicyModel.load(out / "policy_state", towers=r.state_towers)
+    print(
+        f"      cloned a state policy (privileged): BC loss {bc['first_loss']:.4f} -> {bc['final_loss']:.4f} "
+        f"in {bc['steps']} steps ({time.perf_counter() - t0:.0f} s)"
+    )
+    return bc, trained
+
+
+def _evaluate(
+    args, settings: Settings, r: _Rollouts, trained, state_trained
+) -> tuple[dict[str, dict], dict[str, dict]]:
+    """The same held-out episodes for the expert, the cloned policies and random actions: per policy the
     summary's block (success, Wilson interval, per task, per episode) and the episodes' arrays."""
     import jax.numpy as jnp
     import numpy as np
@@ -283,10 +343,14 @@ def _evaluate(args, settings: Settings, r: _Rollouts, trained) -> tuple[dict[str
 
     env = r.env
     eval_ids = np.arange(settings.eval_per_task * env.num_tasks)
-    cloned_params = {"mode": jnp.int32(MODES["cloned"]), "policy": trained.rollout_params}
+    cloned_params = {
+        "mode": jnp.int32(MODES["cloned"]),
+        "policy": trained.rollout_params,
+        "state": state_trained.rollout_params,
+    }
     results: dict[str, dict] = {}
     runs: dict[str, dict] = {}
-    for name in ("expert", "cloned", "random"):
+    for name in POLICIES:
         t0 = time.perf_counter()
         p = dict(cloned_params, mode=jnp.int32(MODES[name]))
         run = run_episodes(r.program, env, p, r.table, eval_ids, HELD_OUT_EPISODE_SEED, r.worlds)
@@ -302,6 +366,7 @@ def _evaluate(args, settings: Settings, r: _Rollouts, trained) -> tuple[dict[str
         )
         block = metrics.summarise(records)[args.suite]
         block["seconds"] = round(time.perf_counter() - t0, 1)
+        block["privileged"] = name in ("expert", "state")  # they read the simulator's state
         block["episode_results"] = [
             {k: rec[k] for k in ("task_id", "seed", "success", "length")} for rec in records
         ]

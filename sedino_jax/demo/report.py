@@ -72,14 +72,19 @@ def commands(lines: Sequence[str]) -> str:
     return '<p class="muted">At full scale:</p><pre>' + _esc("\n".join(lines)) + "</pre>"
 
 
+# the demo's policies; "state" reads the simulator's object poses (privileged), the others what a robot sees
+POLICY_ROWS = ("expert", "cloned", "state", "random")
+LABELS = {"expert": "expert (privileged)", "state": "state (privileged)"}
+
+
 def _policy_rows(policy: dict) -> list[list[str]]:
     rows = []
-    for name in ("expert", "cloned", "random"):
+    for name in POLICY_ROWS:
         b = policy[name]
         lo, hi = b["ci95"]
         rows.append(
             [
-                name,
+                LABELS.get(name, name),
                 f"{b['success_rate']:.3f}",
                 f"[{lo:.3f}, {hi:.3f}]",
                 f"{b['successes']}/{b['episodes']}",
@@ -95,7 +100,7 @@ def _per_task_rows(policy: dict) -> list[list[str]]:
     rows = []
     for t, row in tasks.items():
         cells = [t, row["instruction"]]
-        for name in ("expert", "cloned", "random"):
+        for name in POLICY_ROWS:
             b = policy[name]["per_task"].get(t)
             cells.append(f"{b['successes']}/{b['episodes']}" if b else "n/a")
         rows.append(cells)
@@ -145,10 +150,13 @@ def _summary_section(summary: dict) -> list[str]:
             head_rows.append(
                 [f"segmentation mIoU (%), sedino, {phi.replace('_aligner', ' φ')}, {title}", _fmt(value)]
             )
-    for name in ("expert", "cloned", "random"):
+    for name in POLICY_ROWS:
         b = policy[name]
         head_rows.append(
-            [f"policy success, {name}", f"{b['success_rate']:.3f} [{b['ci95'][0]:.3f}, {b['ci95'][1]:.3f}]"]
+            [
+                f"policy success, {LABELS.get(name, name)}",
+                f"{b['success_rate']:.3f} [{b['ci95'][0]:.3f}, {b['ci95'][1]:.3f}]",
+            ]
         )
     return ["<h2>Summary</h2>", table(["what", "value"], head_rows, [False, True])]
 
@@ -234,7 +242,9 @@ def _segmentation_section(summary: dict, figures: dict[str, bytes]) -> list[str]
     return [
         "<h2>2. Aligner φ: training and segmentation</h2>",
         f"<p>φ ({_esc(cfg['act'])} MLP) trained for {tr['steps']} steps of symmetric InfoNCE (batch "
-        f"{cfg['batch_size']}, lr {cfg['lr']}) on <code>{_esc(cfg['data'])}</code> captions: object crops "
+        f"{cfg['batch_size']}, lr {cfg['lr']}) on <code>{_esc(cfg['data'])}</code> captions (each crop's "
+        "benchmark class name written with one of Talk2DINO's 7 templates, the text the headline "
+        "segmentation embeds its classes with): object crops "
         f"of {cfg['sim_worlds']} renders at {cfg['sim_image_size']} px, resized to {cfg['image_size']} px. "
         f"Final training loss {_fmt(tr['final_loss'], '.4f')}, validation loss "
         f"{_fmt(tr['val_loss'], '.4f')}, validation recall@1 image→text "
@@ -248,8 +258,8 @@ def _segmentation_section(summary: dict, figures: dict[str, bytes]) -> list[str]
         "φ. <code>sedino</code> weights each class's cosine map by the head its text selects; "
         "<code>dino-aligner</code> is the plain cos(v_p, φ(t)) of Talk2DINO. Two vocabularies: the "
         "benchmark's class names with Talk2DINO's templates (the standard protocol, the headline number), "
-        "and per class the captions φ was trained on. The first needs a text tower that carries what φ "
-        "learned to new words; with random towers only the second can show it.</p>",
+        "and per class the captions φ was trained on. φ is trained on the first one's own text, so it can "
+        "show what φ learned even when the text tower is random and carries nothing to new words.</p>",
         *_segmentation_tables(seg),
         image(figures.get("miou"), "mIoU per vocabulary, method and aligner."),
         image(figures.get("segmentation"), "Held-out renders: ground truth and the sedino method's labels."),
@@ -294,8 +304,13 @@ def _policies_section(summary: dict, figures: dict[str, bytes]) -> list[str]:
         f"{demos['kept']} successful ones ({demos['steps']} steps, agentview {policy['image_size']} px). A "
         f"SeDINO policy (frozen towers, trained φ, 2×2 pooled tokens, a small attention head predicting "
         f"4-step action chunks) was cloned for {training['steps']} steps (loss "
-        f"{_fmt(training['first_loss'], '.4f')} → {_fmt(training['final_loss'], '.4f')}). The expert, the "
-        f"cloned policy and uniform random actions then ran the same {policy['expert']['episodes']} "
+        f"{_fmt(training['first_loss'], '.4f')} → {_fmt(training['final_loss'], '.4f')}). A state policy "
+        "(PRIVILEGED: it reads every object's position and yaw and the drawer from the simulator, as a "
+        "robot cannot) was cloned from the same demonstrations "
+        f"({policy.get('state_training', {}).get('steps', 'n/a')} steps): it shows whether the "
+        "demonstrations and the trainer can teach the tasks at all, apart from what the towers can see. "
+        "The expert, both cloned policies and uniform random actions then ran the same "
+        f"{policy['expert']['episodes']} "
         f"held-out episodes ({policy['episodes_per_task']} per task, seeds from {policy['held_out_seed']}, "
         f"{policy['episode_steps']}-step budget) in rounds of {policy['worlds_per_round']} parallel worlds "
         "through one compiled rollout program.</p>",
@@ -304,7 +319,7 @@ def _policies_section(summary: dict, figures: dict[str, bytes]) -> list[str]:
             _policy_rows(policy),
             [False, True, False, True, True, True],
         ),
-        table(["task", "instruction", "expert", "cloned", "random"], _per_task_rows(policy)),
+        table(["task", "instruction", *(LABELS.get(n, n) for n in POLICY_ROWS)], _per_task_rows(policy)),
         image(figures.get("success"), "Success per policy with 95% Wilson intervals."),
         image(figures.get("bc_loss"), "Behaviour-cloning loss."),
         image(

@@ -272,12 +272,3 @@ class CnnPolicyEncoder:
         if train and self.pad and rng is not None:
             frames = augment_frames(jax.random.fold_in(rng, 2), frames, self.pad)
         return self.module.apply({"params": params}, frames)
-
-
-def _register() -> None:
-    from sedino_jax.policies import encoders
-
-    encoders.register("cnn", CnnPolicyEncoder)
-
-
-_register()

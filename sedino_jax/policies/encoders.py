@@ -23,12 +23,11 @@ Flags of an encoder:
 - `frozen`: its tokens come from `features.Towers` (cached at training).
 
 A new encoder registers itself with `register(name, factory)` where `factory(config) -> Encoder`;
-`get(name, config)` builds one (modules listed in `LAZY` are imported on first use).
+`get(name, config)` builds one (the cnn encoder's module is imported on first use).
 """
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -38,46 +37,11 @@ import numpy as np
 
 from sedino_jax.errors import SedinoError
 
-# ------------------------------------------------------------------------------------------ the state
-# One token per object the tasks act on: the 5 movable slots (tasks.SLOTS), the 3 receptacles
-# (tasks.RECEPTACLES), the drawer handle, then the controller's end-effector target.
-# Fields per token: x, y, z, sin(yaw), cos(yaw), extra (the drawer's opening on the drawer token, the
-# gripper command's last value is not state and is not stored; 0 elsewhere).
-STATE_TOKENS = 10
-STATE_FIELDS = 6
-STATE_NAMES = (
-    "bowl_1",
-    "bowl_2",
-    "mug",
-    "box_1",
-    "box_2",
-    "plate",
-    "basket",
-    "cabinet",
-    "drawer_handle",
-    "tcp_target",
-)
-
-
-def state_tokens(env: Any, state: Any) -> jax.Array:
-    """(STATE_TOKENS, STATE_FIELDS) privileged state of one world, read from the env `State`: each movable
-    object's position and yaw, the receptacles' positions (z 0, yaw 0), the drawer handle's position and the
-    drawer's opening, and the controller's end-effector target (position, yaw)."""
-    data, info = state.data, state.info
-    pos, yaw, _ = env.slot_state(data)  # (5, 3), (5,)
-    rec = env.receptacle_xy(data)  # (3, 2)
-    handle = data.geom_xpos[env.handle_geom]  # (3,)
-    opening = env.drawer_opening(data)
-
-    def row(p, y, extra):
-        return jnp.concatenate([p, jnp.stack([jnp.sin(y), jnp.cos(y), extra])])
-
-    zero = jnp.zeros((), jnp.float32)
-    rows = [row(pos[k], yaw[k], zero) for k in range(pos.shape[0])]
-    rows += [row(jnp.concatenate([rec[k], zero[None]]), zero, zero) for k in range(rec.shape[0])]
-    rows.append(row(handle, zero, opening))
-    rows.append(row(info["target_pos"], info["target_yaw"], zero))
-    return jnp.stack(rows).astype(jnp.float32)  # (10, 6)
+# the privileged state is the simulator's (sim/privileged.py), re-exported for the encoder's users
+from sedino_jax.sim.privileged import STATE_FIELDS as STATE_FIELDS
+from sedino_jax.sim.privileged import STATE_NAMES as STATE_NAMES
+from sedino_jax.sim.privileged import STATE_TOKENS as STATE_TOKENS
+from sedino_jax.sim.privileged import state_tokens as state_tokens
 
 
 # ------------------------------------------------------------------------------------------ protocol
@@ -171,6 +135,13 @@ class StateEncoder:
 
 
 # ------------------------------------------------------------------------------------------ registry
+def _cnn_encoder(config: Any) -> Encoder:
+    """The cnn encoder (policies/cnn.py), imported on first use: flax's conv stack is not needed otherwise."""
+    from sedino_jax.policies.cnn import CnnPolicyEncoder
+
+    return CnnPolicyEncoder(config)
+
+
 def _towers_encoder(name: str, config: Any) -> Encoder:
     """Frozen towers, or with encoder_options["finetune_blocks"] = K > 0 their last K blocks trained
     (policies/finetune.py)."""
@@ -185,9 +156,8 @@ _FACTORIES: dict[str, Callable[[Any], Encoder]] = {
     "sedino": lambda c: _towers_encoder("sedino", c),
     "none": NoImage,
     "state": StateEncoder,
+    "cnn": _cnn_encoder,
 }
-# encoders defined in modules of their own, imported (and so registered) on first use
-LAZY = {"cnn": "sedino_jax.policies.cnn"}
 NAMES = ("clip", "dino", "sedino", "none", "state", "cnn")
 
 
@@ -198,11 +168,6 @@ def register(name: str, factory: Callable[[Any], Encoder]) -> None:
 
 def get(name: str, config: Any = None) -> Encoder:
     """The encoder `name` for a `PolicyConfig` (SedinoError for an unknown or not yet available one)."""
-    if name not in _FACTORIES and name in LAZY:
-        try:
-            importlib.import_module(LAZY[name])
-        except ModuleNotFoundError as e:
-            raise SedinoError(f"encoder {name!r} is not available in this install ({e})") from None
     if name not in _FACTORIES:
         raise SedinoError(f"unknown encoder {name!r}; expected one of {', '.join(NAMES)}")
     return _FACTORIES[name](config)

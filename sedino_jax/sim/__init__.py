@@ -29,3 +29,6 @@ def _import_mjx_quietly() -> None:
 
 
 _import_mjx_quietly()
+
+# LIBERO's suites register their env class with TabletopEnv
+from sedino_jax.sim import libero_env  # noqa: E402, F401

@@ -89,17 +89,18 @@ def quat_yaw(quat: jax.Array) -> jax.Array:
     return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
+# suite -> the TabletopEnv subclass that builds its worlds; LIBERO's suites are registered by
+# sim/libero_env.py (imported with the package), so this module needs no import of its subclasses
+SUITE_ENVS: dict[str, type] = {}
+
+
 class TabletopEnv:
     """A suite of language-instructed tabletop tasks. Per-world functions; compose with jax.vmap / jax.jit.
     A LIBERO suite (`libero_spatial`, ...) builds a `libero_env.LiberoEnv`, a subclass read from BDDL."""
 
     def __new__(cls, config: EnvConfig = EnvConfig()):
-        from sedino_jax.sim import libero
-
-        if cls is TabletopEnv and config.suite in libero.LIBERO_SUITES:
-            from sedino_jax.sim.libero_env import LiberoEnv
-
-            return super().__new__(LiberoEnv)
+        if cls is TabletopEnv and config.suite in SUITE_ENVS:
+            return super().__new__(SUITE_ENVS[config.suite])
         return super().__new__(cls)
 
     def __init__(self, config: EnvConfig = EnvConfig()):

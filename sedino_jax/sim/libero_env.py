@@ -18,7 +18,7 @@ import numpy as np
 
 from sedino_jax.errors import SedinoError
 from sedino_jax.sim import bddl, goals, libero, libero_scene, render, scene
-from sedino_jax.sim.env import EnvConfig, State, TabletopEnv, yaw_quat
+from sedino_jax.sim.env import SUITE_ENVS, EnvConfig, State, TabletopEnv, yaw_quat
 
 MAX_GOALS = 3
 CANDIDATES = 16  # rejection sampling: candidate positions drawn per instance
@@ -508,3 +508,6 @@ class LiberoEnv(TabletopEnv):
                 )
             )
         return jnp.stack(out)
+
+
+SUITE_ENVS.update(dict.fromkeys(libero.LIBERO_SUITES, LiberoEnv))  # TabletopEnv(config) builds these

@@ -22,10 +22,10 @@ from flax import struct
 
 from sedino_jax.errors import SedinoError
 from sedino_jax.log import get_logger
-from sedino_jax.policies.encoders import state_tokens
 from sedino_jax.sim import render, xla
 from sedino_jax.sim.env import CAMERAS, TabletopEnv
 from sedino_jax.sim.policy import PRIVILEGED, ExpertPolicy, Policy, RandomPolicy, is_privileged, policy_name
+from sedino_jax.sim.privileged import state_tokens
 
 log = get_logger(__name__)
 
@@ -81,7 +81,7 @@ class RolloutResult:
     tcp_path: np.ndarray  # (E, T + 1, 3) float32 end-effector (TCP) position at reset and after each step
     tcp_valid: np.ndarray  # (E, T + 1) bool: position t belongs to the episode (t <= length)
     frames: np.ndarray | None = None  # (F, record, H, W, 3) uint8 agentview frames of the first worlds
-    initial_state: np.ndarray | None = None  # (E, 10, 6) privileged state at reset (policies.encoders)
+    initial_state: np.ndarray | None = None  # (E, 10, 6) privileged state at reset (sim.privileged)
     final_state: np.ndarray | None = None  # (E, 10, 6) ... after the scan's last step
     demos: Demos | None = None
     suite: str = struct.field(pytree_node=False, default="")
@@ -200,7 +200,7 @@ def episode_fn(
     if max_steps is not None:
         limits = jnp.minimum(limits, max_steps)
     camera_ids = {cam: env.mj_model.camera(cam).id for cam in cameras}
-    # the tabletop suites' privileged state (policies.encoders.state_tokens); other scenes record none
+    # the tabletop suites' privileged state (sim.privileged.state_tokens); other scenes record none
     has_state = all(hasattr(env, a) for a in ("slot_state", "receptacle_xy", "drawer_opening", "handle_geom"))
 
     def one_world(rng, task_id):

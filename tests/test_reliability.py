@@ -1087,3 +1087,68 @@ def test_corrupt_demonstrations_name_the_file(tmp_path):
     (tmp_path / "d" / "index.json").write_bytes(b'{"format": 1, "episodes": [')
     with pytest.raises(SedinoError, match="index.json is corrupt"):
         DemoDataset(tmp_path / "d")
+
+
+# ------------------------------------------------------------------------------------------ bounded decode
+def _giant_png(path: Path, width: int, height: int) -> Path:
+    """An RGB PNG of width x height written by hand, streamed (a few MB on disk: one gradient row repeated
+    compresses well), so the test itself never holds the pixels."""
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    packer = zlib.compressobj(1)
+    row = b"\x00" + (np.arange(width, dtype=np.uint8)[:, None].repeat(3, 1)).tobytes()  # filter 0 + RGB
+    body = b"".join(packer.compress(row) for _ in range(height)) + packer.flush()
+    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)  # 8-bit RGB
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", body)
+                     + chunk(b"IEND", b""))
+    return path
+
+
+_PEAK = """
+import resource, subprocess, sys
+rc = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+print(rc.returncode, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, repr(rc.stderr[-500:]))
+"""
+
+
+@pytest.mark.slow
+def test_a_giant_png_is_decoded_at_the_size_asked_for(towers, tmp_path):
+    big = _giant_png(tmp_path / "big.png", 15000, 10000)
+    assert big.stat().st_size < 20e6
+    command = [sys.executable, "-m", "sedino_jax.cli", "encode", big, "--instruction", "pick up the cat",
+               "--size", "112", "--out", tmp_path / "o", "--dinov2", towers / "dino", "--clip",
+               towers / "clip", "--aligner", towers / "phi"]
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT))
+    result = subprocess.run([sys.executable, "-c", _PEAK, *map(str, command)], capture_output=True,
+                            text=True, env=env, timeout=600)
+    rc, peak_kb, stderr = result.stdout.split(" ", 2)
+    assert rc == "0", stderr
+    assert int(peak_kb) < 1_000_000, f"peak memory {int(peak_kb) / 1e6:.2f} GB"  # ru_maxrss is in KB
+    # the limit: refused from the header, before decoding
+    result = subprocess.run([sys.executable, "-c", _PEAK, *map(str, command), "--max-pixels", "100000000"],
+                            capture_output=True, text=True, env=env, timeout=600)
+    rc, peak_kb, stderr = result.stdout.split(" ", 2)
+    assert rc == "2" and "15000x10000 = 150,000,000 pixels, more than --max-pixels 100,000,000" in stderr
+    assert int(peak_kb) < 1_000_000
+
+
+def test_decoding_at_a_reduced_scale_matches_the_full_decode(tmp_path):
+    from sedino_jax.encoder.segmentation import load_image
+
+    rng = np.random.default_rng(0)
+    blocks = rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)
+    pixels = np.repeat(np.repeat(blocks, 8, 0), 8, 1)  # (240, 320, 3): blocks of 8 x 8
+    Image.fromarray(pixels).save(tmp_path / "a.png")
+    full = load_image(tmp_path / "a.png")
+    np.testing.assert_array_equal(full, pixels)
+    small = load_image(tmp_path / "a.png", need=28)  # short side 240 // (2 * 28) = 4: reduced by 4
+    assert small.shape == (60, 80, 3)
+    np.testing.assert_array_equal(small, pixels[::4, ::4])  # blocks of 8: a box filter of 4 keeps them
+    Image.fromarray(pixels).save(tmp_path / "a.jpg", quality=95)
+    jpeg = load_image(tmp_path / "a.jpg", need=28)
+    assert min(jpeg.shape[:2]) >= 56 and jpeg.shape[0] < 240  # DCT-scaled: never below 2 x need
+    with pytest.raises(ImageError, match="320x240 = 76,800 pixels, more than --max-pixels 1,000"):
+        load_image(tmp_path / "a.png", max_pixels=1000)

@@ -62,6 +62,7 @@ def _register_encode_segment(subparsers: argparse._SubParsersAction) -> None:
     encode.add_argument("--mode", choices=("embedding", "patch"), default="embedding",
                         help="head similarity: cos(head embedding, tag) or attention-weighted patch cosine")
     encode.add_argument("--max-tags", type=int, default=8)
+    _add_max_pixels(encode)
     _add_weights(encode)
     encode.set_defaults(func=_encode)
 
@@ -83,8 +84,16 @@ def _register_encode_segment(subparsers: argparse._SubParsersAction) -> None:
     seg.add_argument("--bg-clean", action="store_true", help="Talk2DINO's background cleaning")
     seg.add_argument("--pamr", action="store_true", help="PAMR refinement (10 iterations)")
     seg.add_argument("--templates", default="talk2dino", help="prompt templates: talk2dino, imagenet, simple")
+    _add_max_pixels(seg)
     _add_weights(seg)
     seg.set_defaults(func=_segment)
+
+
+def _add_max_pixels(parser: argparse.ArgumentParser) -> None:
+    # the default is encoder.segmentation.DEFAULT_MAX_PIXELS (written out: parsing imports no jax)
+    parser.add_argument("--max-pixels", type=int, default=178_956_970, metavar="N",
+                        help="refuse images of more pixels, read from the header before decoding (default "
+                        "178956970, Pillow's decompression-bomb limit; 0: no limit)")
 
 
 def _patch_size(args: argparse.Namespace) -> int:
@@ -105,6 +114,8 @@ def _check_common(args: argparse.Namespace, patch: int) -> None:
     if args.size <= 0 or args.size % patch:
         raise SedinoError(f"--size {args.size}: expected a positive multiple of the patch size {patch} "
                           f"(e.g. {32 * patch})")
+    if args.max_pixels < 0:
+        raise SedinoError(f"--max-pixels {args.max_pixels}: expected a number of pixels >= 0 (0: no limit)")
 
 
 def _load_encoder(args: argparse.Namespace, **kwargs):
@@ -144,7 +155,8 @@ def _encode(args: argparse.Namespace) -> int:
     if args.max_tags <= 0:
         raise SedinoError(f"--max-tags {args.max_tags}: expected a positive number of tags")
     out_dir = check_writable(args.out or f"{Path(args.image).stem}_sedino", "--out", directory=True)
-    image = load_image(args.image, min_side=patch)
+    # decoded at the scale --size needs: a giant image costs memory for the size asked, not its own
+    image = load_image(args.image, min_side=patch, need=args.size, max_pixels=args.max_pixels or None)
     extract_tags(args.instruction)  # a bad instruction fails before the towers load
     encoder = _load_encoder(args, image_size=args.size, threshold=args.threshold, mode=args.mode,
                             max_tags=args.max_tags)
@@ -209,7 +221,7 @@ def _segment(args: argparse.Namespace) -> int:
     classes = parse_class_names(classes)  # a bad class list fails before the towers load
     background = None if args.background < 0 else args.background
     check_background_name(classes, background)
-    image = load_image(args.image, min_side=patch)
+    image = load_image(args.image, min_side=patch, max_pixels=args.max_pixels or None)
     encoder = _load_encoder(args)
     segmenter = Segmenter(encoder, size=args.size, slide=args.slide, stride=args.stride,
                           activation=args.activation, background=background,

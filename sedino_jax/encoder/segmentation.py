@@ -195,6 +195,9 @@ def segment(encoder: Any, image: np.ndarray, classes: Sequence[str | Sequence[st
 
 
 # ------------------------------------------------------------------------------------------ image files
+# Images larger than this are refused before decoding (--max-pixels): Pillow's own decompression-bomb
+# limit (2 x Image.MAX_IMAGE_PIXELS, about 179 MP), which at Pillow's 4 bytes a pixel decodes in ~0.7 GB.
+DEFAULT_MAX_PIXELS = 178_956_970
 def to_rgb8(image: Image.Image, *, name: str = "the image") -> tuple[np.ndarray, str | None]:
     """A decoded PIL image -> (uint8 RGB (H, W, 3), a note saying what was converted, or None).
 
@@ -243,20 +246,50 @@ def to_rgb8(image: Image.Image, *, name: str = "the image") -> tuple[np.ndarray,
     return np.asarray(image.convert("RGB"), np.uint8), note
 
 
-def load_image(path: str | os.PathLike, *, min_side: int = 1) -> np.ndarray:
-    """Decode an image file to uint8 RGB (H, W, 3); ImageError when it is not an image or a side is below
-    `min_side` (e.g. the patch size: such an image holds less than one patch). Conversions (16-bit,
-    palette, grayscale, alpha; see `to_rgb8`) are reported with a warning."""
+def _decode_scaled(image: Image.Image, need: int | None) -> Image.Image:
+    """`image` decoded at the smallest scale that keeps its short side >= 2 * `need` (a margin, so the
+    model's antialiased resize sees what it would see from the full image): JPEG through `draft` (the
+    decoder's DCT scaling: the full image is never decoded), others through `reduce` (box filter by an
+    integer factor, right after decoding). None: full size."""
+    factor = min(image.size) // (2 * need) if need else 0
+    if factor < 2:
+        return image
+    if image.format == "JPEG" and image.mode in ("RGB", "L", "CMYK", "YCbCr"):
+        image.draft(image.mode, (image.width // factor, image.height // factor))
+        return image
     try:
+        return image.reduce(factor)
+    except ValueError:  # a mode reduce does not support (palette, 16-bit): decoded at full size
+        return image
+
+
+def load_image(path: str | os.PathLike, *, min_side: int = 1, need: int | None = None,
+               max_pixels: int | None = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """Decode an image file to uint8 RGB (H, W, 3); ImageError when it is not an image, holds more than
+    `max_pixels` pixels (read from its header, before decoding; None: no limit) or a side is below
+    `min_side` (e.g. the patch size: such an image holds less than one patch). `need`: the short side the
+    caller resizes to; larger images are decoded at a reduced scale (`_decode_scaled`), so memory follows
+    the requested size, not the file's. Conversions (16-bit, palette, grayscale, alpha; see `to_rgb8`)
+    are reported with a warning."""
+    bomb = Image.MAX_IMAGE_PIXELS
+    try:
+        Image.MAX_IMAGE_PIXELS = None  # our limit below replaces Pillow's decompression-bomb check
         with Image.open(path) as image:
             image.seek(0)
-            rgb, note = to_rgb8(image, name=str(path))
+            pixels = image.width * image.height
+            if max_pixels and pixels > max_pixels:
+                raise ImageError(f"{path} is {image.width}x{image.height} = {pixels:,} pixels, more than "
+                                 f"--max-pixels {max_pixels:,}; pass a larger --max-pixels to read it "
+                                 "(decoding takes about 4 bytes a pixel) or shrink the image")
+            rgb, note = to_rgb8(_decode_scaled(image, need), name=str(path))
     except FileNotFoundError:
         raise ImageError(f"{path}: no such file") from None
     except IsADirectoryError:
         raise ImageError(f"{path} is a directory; expected an image file") from None
     except (OSError, ValueError, TypeError, SyntaxError, EOFError, Image.DecompressionBombError) as error:
         raise ImageError(f"cannot decode {path} as an image ({error.__class__.__name__}: {error})") from None
+    finally:
+        Image.MAX_IMAGE_PIXELS = bomb
     height, width = rgb.shape[:2]
     if min(height, width) < max(1, min_side):
         raise ImageError(f"{path} is {width}x{height} pixels; expected at least {min_side} on each side "

@@ -42,6 +42,11 @@ SETTINGS = {
         suites=("spatial", "object", "goal"), demos=50, episodes=50, curve=(5, 10, 20, 50), steps=8000,
         batch_size=256, width=256, mlp_dim=512, num_envs=250, image_policies=True, image_size=128,
     ),
+    # a quick check that the script runs (not a measurement)
+    "smoke": dict(
+        suites=("goal",), demos=2, episodes=1, curve=(), steps=60, batch_size=32, width=32, mlp_dim=32,
+        num_envs=8, image_policies=False, image_size=32,
+    ),
 }  # fmt: skip
 EXPERT, RANDOM, LEARNED = 0, 1, 2
 HELD_OUT_SEED = 10_000
@@ -287,6 +292,7 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--setting", choices=tuple(SETTINGS), default="cpu")
     p.add_argument("--gpu", action="store_const", const="gpu", dest="setting", help="= --setting gpu")
+    p.add_argument("--smoke", action="store_const", const="smoke", dest="setting", help="= --setting smoke")
     p.add_argument("--suites", help="comma-separated (default: the setting's)")
     p.add_argument("--demos", type=int, help="demonstrations per task (default: the setting's)")
     p.add_argument("--episodes", type=int, help="held-out episodes per task (default: the setting's)")

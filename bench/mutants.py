@@ -116,6 +116,10 @@ MUTANTS = [
            "            if max_pixels and pixels > max_pixels:", "            if False:",
            "--max-pixels is not enforced (and Pillow's own limit is off)",
            ("tests/test_reliability.py::test_decoding_at_a_reduced_scale_matches_the_full_decode",)),
+    Mutant("cli-strict-ignored", "sedino_jax/checkpoint.py",
+           "        if strict or _strict:", "        if strict:",
+           "sedino --strict loads a checkpoint without a manifest",
+           ("tests/test_reliability.py::test_strict_refuses_a_checkpoint_without_a_manifest",)),
     # ------------------------------------------------------------------ the examples
     Mutant("pamr-dilation-16", "sedino_jax/encoder/pamr.py",
            "PAMR_DILATIONS = (1, 2, 4, 8, 12, 24)", "PAMR_DILATIONS = (1, 2, 4, 8, 12, 16)",

@@ -62,6 +62,13 @@ _POSITIVE_FIELDS = {
     "depth", "vocab_size", "context_length", "image_size", "projection_dim", "text_dim", "vision_dim",
 }
 _HASH_CHUNK = 1 << 22
+_strict = False  # `sedino --strict`: every load refuses checkpoints without a manifest (set_strict)
+
+
+def set_strict(on: bool) -> None:
+    """Make every `load_checkpoint` of this process strict (the CLI's --strict), whatever its caller says."""
+    global _strict
+    _strict = bool(on)
 
 C = TypeVar("C", bound="ModelConfig")
 
@@ -535,7 +542,7 @@ def load_checkpoint(path: str | os.PathLike, *, verify: bool = True, strict: boo
     config = load_config(path)
     manifest = read_manifest(path)
     if manifest is None:
-        if strict:
+        if strict or _strict:
             raise CheckpointError(
                 f"{path} has no {MANIFEST_FILE} (an older checkpoint format, or it was deleted), so "
                 f"{UNVERIFIED} cannot be verified; refused under --strict (strict=True): convert or save it "

@@ -1152,3 +1152,18 @@ def test_decoding_at_a_reduced_scale_matches_the_full_decode(tmp_path):
     assert min(jpeg.shape[:2]) >= 56 and jpeg.shape[0] < 240  # DCT-scaled: never below 2 x need
     with pytest.raises(ImageError, match="320x240 = 76,800 pixels, more than --max-pixels 1,000"):
         load_image(tmp_path / "a.png", max_pixels=1000)
+
+
+def test_strict_refuses_a_checkpoint_without_a_manifest(towers, tmp_path, capsys):
+    import shutil
+
+    phi = tmp_path / "phi"
+    shutil.copytree(towers / "phi", phi)
+    (phi / MANIFEST_FILE).unlink()
+    Image.fromarray(np.zeros((56, 56, 3), np.uint8)).save(tmp_path / "cat.png")
+    argv = ["encode", tmp_path / "cat.png", "--instruction", "pick up the cat", "--size", "56", "--out",
+            tmp_path / "o", "--dinov2", towers / "dino", "--clip", towers / "clip", "--aligner", phi]
+    rc, _, err = run_cli([*argv, "--strict"], capsys)
+    assert_one_line_error(rc, err, "encode", "refused under --strict")
+    rc, _, err = run_cli(argv, capsys)  # without it: a warning naming what was not verified
+    assert rc == 0 and "no manifest.json" in err and "not verified" in err

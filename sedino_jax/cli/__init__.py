@@ -39,7 +39,18 @@ def build_parser() -> argparse.ArgumentParser:
     for module in COMMAND_MODULES:
         module.register(subparsers)
     _add_verbosity(parser, top=True)
+    _add_strict(parser, top=True)
     return parser
+
+
+def _add_strict(parser: argparse.ArgumentParser, top: bool = False) -> None:
+    """--strict on `parser` and every parser below it (SUPPRESS below the top, as -q/-v)."""
+    parser.add_argument("--strict", action="store_true", default=False if top else argparse.SUPPRESS,
+                        help="refuse checkpoints without a manifest.json (their contents cannot be verified)")
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in dict.fromkeys(action.choices.values()):
+                _add_strict(sub)
 
 
 def _add_verbosity(parser: argparse.ArgumentParser, top: bool = False) -> None:
@@ -85,6 +96,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("give -q/--quiet or -v/--verbose, not both")
     name = " ".join(p for p in (args.command, getattr(args, "family", None)) if isinstance(p, str))
     set_command(f"sedino {name}")  # owner markers name the command that made the folder
+    from sedino_jax.checkpoint import set_strict
+
+    set_strict(args.strict)
     debug = os.environ.get("SEDINO_DEBUG", "") not in ("", "0")
     level = logging.WARNING if args.quiet else logging.DEBUG if args.verbose else logging.INFO
 

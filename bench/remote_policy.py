@@ -6,7 +6,8 @@ and env steps/s of N worlds in lockstep (jitted vmapped env step + render, host 
 
 Random weights (timing does not depend on them): a "dino" policy (DINOv2-B/14-reg + CLIP B/16 text; tiny
 towers with --smoke) reading agentview at --size. Per N, each after an untimed warm-up of the same shapes:
-  in-process   `eval.policy.evaluate_host` with `ModelClient` (the jitted, vmapped policy on the host loop)
+  in-process   `eval.policy.evaluate_host` with the jitted `PolicyModel.sample_actions` called on the host
+               loop's observations (the chunk's first action: what the server computes, without the wire)
   remote       `eval.remote.evaluate_remote` against `sedino serve policy`'s server on 127.0.0.1 in this
                process (a thread): one batched request per step
   remote-each  the same, one request per world over N concurrent connections (`--remote-batch 1`)
@@ -32,8 +33,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     import jax
+    import numpy as np
 
-    from eval.policy import ModelClient, evaluate_host
+    from eval.policy import evaluate_host
     from eval.remote import evaluate_remote
     from sedino_jax.policies.features import Towers
     from sedino_jax.policies.model import PolicyConfig, PolicyModel, init_head_params
@@ -68,9 +70,13 @@ def main(argv: list[str] | None = None) -> int:
             common = dict(env=env, episode_ids=ids, num_envs=n, seed=0, max_steps=args.steps, progress=False)
             warm_up(served, tuple(sorted({1, min(n, 8) if device.platform == "cpu" else n})))
             row = {"worlds": n}
+            def in_process(obs: dict, instructions: list) -> np.ndarray:
+                chunks = model.sample_actions({"rgb": obs["rgb"], "proprio": obs["proprio"]}, instructions)
+                return np.asarray(chunks)[:, 0]  # (N, 5)
+
             def run(name: str, kw: dict) -> dict:
                 if name == "in-process":
-                    return evaluate_host(ModelClient(model), **kw)
+                    return evaluate_host(in_process, **kw)
                 return evaluate_remote(server.uri, remote_batch=int(name == "remote-each"), **kw)
 
             for name in ("in-process", "remote", "remote-each"):

@@ -340,21 +340,27 @@ def test_remote_evaluation_equals_the_local_one_and_a_killed_server_leaves_a_par
     progress = bool(os.environ.get("SEDINO_TEST_PROGRESS"))  # progress bars when debugging the slow run
     kw = dict(episodes=1, num_envs=5, seed=123, max_steps=6, progress=progress)
     local = evaluate_policy(model, "goal", **kw)
+    from sedino_jax.sim.env import EnvConfig, TabletopEnv
+
+    env = TabletopEnv(EnvConfig(suite="goal", camera="agentview", image_size=(SIZE, SIZE)))  # compiled once
     proc, uri = _serve(run)
     try:
-        remote = evaluate_remote(uri, "goal", **kw)
+        remote = evaluate_remote(uri, "goal", env=env, **kw)
         assert remote["requests"] == 12  # 2 rounds x 6 steps, one batched request each
+        killing = KillingClient(uri, proc, at=8, timeout=5, retries=1, backoff=0.1)
         with pytest.raises(RemoteEvalError, match="did not answer") as caught:
-            evaluate_remote(KillingClient(uri, proc, at=8, timeout=5, retries=1, backoff=0.1), "goal", **kw)
+            evaluate_remote(killing, "goal", env=env, **kw)
     finally:
         if proc.poll() is None:
             proc.kill()
         proc.wait(timeout=30)
     for key in ("success", "length", "seed", "task_id"):
         assert [r[key] for r in remote["episode_results"]] == [r[key] for r in local["episode_results"]]
-    for key in ("jerk", "path_length"):
+    # the server's batched head and the scan's vmapped one round floats differently: measured 1.3e-4 relative
+    # on the jerk (third differences of 6-step paths), far less on the path length
+    for key, rtol in (("jerk", 1e-3), ("path_length", 1e-4)):
         np.testing.assert_allclose([r[key] for r in remote["episode_results"]],
-                                   [r[key] for r in local["episode_results"]], rtol=1e-4)
+                                   [r[key] for r in local["episode_results"]], rtol=rtol)
     for key in ("success_rate", "ci95", "mean_length", "episodes"):
         assert remote["suites"]["goal"][key] == local["suites"]["goal"][key]
     partial = caught.value.partial

@@ -44,6 +44,12 @@ class Mutant:
 SEG = ("tests/test_segment.py", "tests/test_segment_reference.py")
 SUCCESS = ("tests/test_success_boundaries.py",)
 MUTANTS = [
+    # ------------------------------------------------------------------ the LIBERO expert
+    Mutant("libero-expert-region-world-frame", "sedino_jax/sim/libero_expert.py",
+           "    frame_pos, frame_mat = data.xpos[body], data.xmat[body]",
+           "    frame_pos, frame_mat = data.xpos[0], data.xmat[0]",
+           "the LIBERO expert places at the region's centre in the world frame, not its target's body frame",
+           ("tests/test_libero_env.py::test_the_expert_solves_a_libero_spatial_task",)),
     # ------------------------------------------------------------------ the BDDL goal predicates
     Mutant("goal-on-no-contact", "sedino_jax/sim/goals.py",
            "    return above & inside_xy & touching & (speed < REST_SPEED)",

@@ -69,6 +69,14 @@ STAGES = {
         )
         for suite in ("libero_goal", "libero_10")
     },
+    # the scripted expert on LIBERO's suites: 50 held-out layouts per task, random actions in the same program
+    **{
+        f"libero_expert_{suite}": Stage(
+            "bench/libero_expert.py", ("--suite", suite, "--per-task", "50", "--rounds", "1"), 420,
+            needs_wheels=True,
+        )
+        for suite in ("libero_spatial", "libero_object", "libero_goal", "libero_10")
+    },
     "train_aligner": Stage("bench/train_aligner.py", (), 200, needs_wheels=True),
     "eval_seg": Stage("bench/eval_seg.py", (), 200),
     "eval_policy": Stage("bench/eval_policy.py", (), 300, needs_wheels=True),

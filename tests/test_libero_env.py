@@ -141,9 +141,40 @@ def test_cli_tasks_json_of_a_hand_written_suite():
     assert rows[9]["goal"] == "(And (In box_1 basket) (On bowl_1 plate_left_region))"
 
 
-def test_the_expert_refuses_a_libero_suite(envs):
-    from sedino_jax.errors import SedinoError
+@pytest.mark.slow
+def test_the_expert_solves_a_libero_spatial_task(envs):
+    """ExpertPolicy on libero_spatial's "from table center" task from two held-out layouts: the bowl ends On
+    the plate (the env's goal test, which tests/test_goals.py checks against LIBERO's predicates by hand),
+    within the step limit; random actions from a third layout do not. One program: vmap(reset), lax.scan of
+    vmap(expert + step)."""
+    import jax.numpy as jnp
+
     from sedino_jax.sim.policy import ExpertPolicy
 
-    with pytest.raises(SedinoError, match="does not solve the LIBERO suites"):
-        ExpertPolicy(envs["libero_goal"])
+    env = envs["libero_spatial"]
+    policy = ExpertPolicy(env)
+    task = 2
+    assert "from table center" in env.instructions[task]
+    is_random = jnp.asarray([False, False, True])
+    steps = int(env.tables.max_steps[task])
+
+    def episode(rng):
+        keys = jax.random.split(rng, 4)
+        states = jax.vmap(env.reset)(keys[1:], jnp.full(3, task))
+        ps = jax.vmap(lambda k: policy.init(k, {}))(keys[1:])
+
+        def body(carry, key):
+            states, ps, ever = carry
+            obs = dict(states.obs, privileged=states)
+            act, ps = jax.vmap(lambda o, p: policy.act(None, p, o, None, None))(obs, ps)
+            act = jnp.where(is_random[:, None], jax.random.uniform(key, act.shape, minval=-1, maxval=1), act)
+            states = jax.vmap(env.step)(states, act)
+            return (states, ps, ever | states.info["success"]), None
+
+        init = (states, ps, jnp.zeros(3, bool))
+        (states, _, ever), _ = jax.lax.scan(body, init, jax.random.split(keys[0], steps))
+        return ever, states.info["success"]
+
+    ever, final = jax.device_get(xla.jit(episode)(jax.random.key(7)))
+    assert ever[:2].all() and final[:2].all()  # solved, and the bowl stays on the plate after the release
+    assert not ever[2]

@@ -8,7 +8,7 @@ import json
 import os
 
 # = sedino_jax.policies.collect.SUITE_CHOICES, written out so that `sedino --help` does not import jax
-SUITE_CHOICES = ("spatial", "object", "goal", "long", "all")
+SUITE_CHOICES = ("spatial", "object", "goal", "long", "libero_spatial", "libero_object", "all")
 
 # = sedino_jax.sim.tasks.SUITES + sedino_jax.sim.libero.LIBERO_SUITES, written out so that `sedino --help`
 # does not import jax

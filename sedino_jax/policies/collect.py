@@ -22,13 +22,16 @@ from sedino_jax.sim import tasks
 
 log = get_logger(__name__)
 
-SUITE_CHOICES = (*tasks.SUITES, "all")
+# LIBERO suites whose tasks the scripted expert solves (sim/libero_expert.py; bench/RESULTS.md has its table)
+LIBERO_EXPERT_SUITES = ("libero_spatial", "libero_object")
+SUITE_CHOICES = (*tasks.SUITES, *LIBERO_EXPERT_SUITES, "all")
 
 
 def suites_of(suite: str) -> tuple[str, ...]:
+    """The suites `suite` names: itself, or the hand-written four for "all"."""
     if suite == "all":
         return tasks.SUITES
-    if suite not in tasks.SUITES:
+    if suite not in tasks.SUITES + LIBERO_EXPERT_SUITES:
         raise SedinoError(f"unknown suite {suite!r}; expected one of {', '.join(SUITE_CHOICES)}")
     return (suite,)
 

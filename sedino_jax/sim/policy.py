@@ -28,7 +28,6 @@ from typing import Any, Protocol, runtime_checkable
 import jax
 import jax.numpy as jnp
 
-from sedino_jax.errors import SedinoError
 from sedino_jax.sim import expert as expert_lib
 
 PRIVILEGED = "privileged"  # obs key of the env State, for policies with `privileged = True`
@@ -55,28 +54,26 @@ def policy_name(policy: Policy) -> str:
 
 
 class ExpertPolicy:
-    """The scripted expert (sim/expert.py): a phase machine per goal that reads the privileged env State."""
+    """The scripted expert (sim/expert.py; sim/libero_expert.py for the LIBERO suites): a phase machine per
+    goal that reads the privileged env State."""
 
     name = "expert"
     privileged = True
 
     def __init__(self, env):
-        from sedino_jax.sim import libero
+        from sedino_jax.sim import libero, libero_expert
 
-        if env.config.suite in libero.LIBERO_SUITES:
-            raise SedinoError(
-                f"the scripted expert does not solve the LIBERO suites yet (suite {env.config.suite!r}); "
-                "expected a hand-written suite (spatial, object, goal, long) or --policy random"
-            )
         self.env = env
+        # the LIBERO suites' expert reads their BDDL goal tables (sim/libero_expert.py)
+        self._lib = libero_expert if env.config.suite in libero.LIBERO_SUITES else expert_lib
 
     def init(self, rng: jax.Array, obs_spec: dict) -> expert_lib.ExpertState:
-        return expert_lib.init()
+        return self._lib.init()
 
     def act(
         self, params: Any, policy_state: expert_lib.ExpertState, obs: dict, instruction_features, rng
     ) -> tuple[jax.Array, expert_lib.ExpertState]:
-        return expert_lib.act(self.env, obs[PRIVILEGED], policy_state)
+        return self._lib.act(self.env, obs[PRIVILEGED], policy_state)
 
 
 class RandomPolicy:

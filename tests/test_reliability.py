@@ -984,6 +984,9 @@ def test_a_damaged_train_state_falls_back_to_the_previous_step(tmp_path, damage,
         step, state = _restore_latest(manager)
     assert step == 10 and float(state["params"]["w"][0]) == 10.0
     assert "step 20 is damaged" in caplog.text and "resumed from step 10" in caplog.text
+    expected = {"flip": "changed after it was saved", "delete": f"{target} is missing",
+                "no-manifest": f"{STATE_MANIFEST} is missing"}[damage]
+    assert expected in caplog.text  # found by the manifest, before any read
     assert [p.name.startswith("state-20-") for p in (tmp_path / "run" / DAMAGED_DIR).iterdir()] == [True]
     assert manager.all_steps() == [10]  # kept aside, not deleted, and step 20 can be saved again
 

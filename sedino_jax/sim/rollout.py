@@ -221,7 +221,7 @@ def episode_fn(
         act = jax.vmap(policy.act, in_axes=(None, 0, 0, 0, 0))
         camera = env.mj_model.camera("agentview").id
 
-        def live(carry, t):
+        def body(carry, t):
             states, pstates, keys, finished, success, length = carry
             keys, k_act = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
             obs = states.obs
@@ -249,20 +249,6 @@ def episode_fn(
                     lambda: jnp.zeros((record, *record_size, 3), jnp.uint8),
                 )
             return (states, pstates, keys, finished, success, length), out
-
-        def body(carry, t):
-            """`live`, or nothing once every world's episode has ended (what a step would write after an
-            episode's end is masked anyway): a round whose worlds all succeed early skips the physics."""
-            if record:  # the recorded frames hold the last step instead
-                return live(carry, t)
-            shapes = jax.eval_shape(live, carry, t)[1]
-
-            def idle(c):
-                out = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
-                out["tcp"] = c[0].obs["proprio"][:, :3]
-                return c, out
-
-            return jax.lax.cond(jnp.all(carry[3]), idle, lambda c: live(c, t), carry)
 
         tcp0 = states.obs["proprio"][:, :3]  # (N, 3)
         init_carry = (states, pstates, keys, jnp.zeros(n, bool), jnp.zeros(n, bool), jnp.zeros(n, jnp.int32))

@@ -444,7 +444,8 @@ def test_a_config_edited_in_both_config_and_manifest_is_caught(towers, tmp_path)
     shutil.copytree(towers / "dino", tmp_path / "dino")
     for name in ("config.json", MANIFEST_FILE):
         data = json.loads((tmp_path / "dino" / name).read_text())
-        (data["config"] if name == MANIFEST_FILE else data)["num_heads"] = 8  # divides the width 32: same shapes
+        # 8 divides the width 32: the param shapes stay the same
+        (data["config"] if name == MANIFEST_FILE else data)["num_heads"] = 8
         (tmp_path / "dino" / name).write_text(json.dumps(data))
     with pytest.raises(CheckpointError, match="manifest.json was edited"):
         Dinov2Model.from_checkpoint(tmp_path / "dino")

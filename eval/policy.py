@@ -223,7 +223,8 @@ def evaluate_policy(
             env.instructions,
             env.config.ctrl_dt,
         )
-        if result.final_state is not None and hasattr(env, "tables"):
+        # failure modes read the hand-written suites' goal tables (LIBERO's goals are BDDL predicates)
+        if result.final_state is not None and hasattr(getattr(env, "tables", None), "goal_ref"):
             ends = (result.initial_state, result.final_state)
             modes = failure_modes(env, result.task_id, result.success, *ends)
             for row, mode in zip(records[-len(modes) :], modes, strict=True):

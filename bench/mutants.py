@@ -144,6 +144,10 @@ MUTANTS = [
            "        if strict or _strict:", "        if strict:",
            "sedino --strict loads a checkpoint without a manifest",
            ("tests/test_reliability.py::test_strict_refuses_a_checkpoint_without_a_manifest",)),
+    Mutant("export-replaces-foreign-dataset", "sedino_jax/policies/lerobot.py",
+           '    check_replaceable(out, EXPORT_KIND, what="OUT")\n', "",
+           "export lerobot --overwrite deletes a LeRobot dataset it did not write",
+           ("tests/test_lerobot_export.py",)),
     # ------------------------------------------------------------------ the examples
     Mutant("pamr-dilation-16", "sedino_jax/encoder/pamr.py",
            "PAMR_DILATIONS = (1, 2, 4, 8, 12, 24)", "PAMR_DILATIONS = (1, 2, 4, 8, 12, 16)",

@@ -234,6 +234,26 @@ def test_export_errors(demos, tmp_path, capsys):
     assert "no index.json" in capsys.readouterr().err
 
 
+def test_export_overwrite_replaces_only_its_own_dataset(demos, tmp_path, capsys):
+    """--overwrite replaces an export this command wrote (its owner marker), keeping what a user added
+    beside the dataset's folders; a LeRobot dataset made elsewhere (no marker) is refused untouched."""
+    out = tmp_path / "ours"
+    argv = ["export", "lerobot", str(demos), str(out), "--images", "png"]
+    assert main(argv) == 0
+    (out / "README.md").write_text("the user's notes")
+    (out / "data" / "stale.parquet").write_text("x")  # inside a folder the export writes: replaced
+    assert main([*argv, "--overwrite"]) == 0, capsys.readouterr().err
+    assert (out / "README.md").read_text() == "the user's notes"
+    assert not (out / "data" / "stale.parquet").exists() and (out / "meta" / "info.json").is_file()
+    theirs = tmp_path / "theirs"
+    (theirs / "meta").mkdir(parents=True)
+    (theirs / "meta" / "info.json").write_text("{}")
+    capsys.readouterr()
+    assert main(["export", "lerobot", str(demos), str(theirs), "--images", "png", "--overwrite"]) == 2
+    assert "nothing was deleted" in capsys.readouterr().err
+    assert (theirs / "meta" / "info.json").read_text() == "{}"
+
+
 def test_collect_format_lerobot_exports_what_collect_gathered(
     demos, tmp_path, ledataset, capsys, monkeypatch
 ):

@@ -29,13 +29,13 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from sedino_jax.errors import SedinoError
+from sedino_jax.io import check_replaceable, claim_output_dir
 
 CODEBASE_VERSION = "v3.0"
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
@@ -218,8 +218,14 @@ def _png(frame: np.ndarray) -> bytes:
 
 
 # ------------------------------------------------------------------------------------------ export
+EXPORT_KIND = "export-lerobot"  # the owner marker's kind of an exported dataset folder
+EXPORT_OUTPUTS = ("meta", "data", "videos", "images")  # what an export writes (and --overwrite replaces)
+
+
 def check_export_target(out: Path, overwrite: bool) -> bool:
-    """Whether `out` holds a LeRobot dataset to replace; a SedinoError when it must not be touched."""
+    """Whether `out` holds an export of ours to replace; a SedinoError when it must not be touched: a
+    non-empty folder without --overwrite, and with it anything but a dataset this command wrote (its owner
+    marker), such as a LeRobot dataset made elsewhere."""
     out = Path(out)
     if not (out.exists() and any(out.iterdir())):
         return False
@@ -227,6 +233,7 @@ def check_export_target(out: Path, overwrite: bool) -> bool:
         raise SedinoError(f"{out} is not empty; pass --overwrite to replace it")
     if not (out / "meta" / "info.json").is_file():
         raise SedinoError(f"{out} is not empty and holds no LeRobot dataset; refusing to replace it")
+    check_replaceable(out, EXPORT_KIND, what="OUT")
     return True
 
 
@@ -253,8 +260,8 @@ def export_lerobot(
         raise SedinoError(f"--vcodec must be one of {', '.join(VIDEO_CODECS)}, got {vcodec!r}")
     ds = DemoDataset(demos)
     out = Path(out)
-    if check_export_target(out, overwrite):
-        shutil.rmtree(out)
+    check_export_target(out, overwrite)
+    claim_output_dir(out, EXPORT_KIND, overwrite=overwrite, outputs=EXPORT_OUTPUTS, what="OUT")
     fps = int(round(1.0 / float(ds.index["control_dt"])))
     arrays = ds.arrays("proprio", "action", "episode", "step")
     cams = list(ds.cameras)

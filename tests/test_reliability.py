@@ -1171,3 +1171,20 @@ def test_strict_refuses_a_checkpoint_without_a_manifest(towers, tmp_path, capsys
     assert_one_line_error(rc, err, "encode", "refused under --strict")
     rc, _, err = run_cli(argv, capsys)  # without it: a warning naming what was not verified
     assert rc == 0 and "no manifest.json" in err and "not verified" in err
+
+
+def test_eval_seg_never_writes_predictions_into_a_users_folder(tmp_path, capsys):
+    """--save-predictions / --panels into a non-empty folder sedino-jax did not make is refused before any
+    work (no towers are even loaded here), and nothing in it changes; a new folder is claimed and reusable."""
+    user = tmp_path / "photos"
+    user.mkdir()
+    (user / "000001.png").write_bytes(b"the user's")
+    for flag in ("--save-predictions", "--panels"):
+        rc = sedino_main(["eval", "seg", "--dataset", "sim", flag, str(user)])
+        assert rc == 2 and "no .sedino-owner.json marker" in capsys.readouterr().err
+    assert sorted(os.listdir(user)) == ["000001.png"] and (user / "000001.png").read_bytes() == b"the user's"
+    ours = tmp_path / "pred"
+    claim_output_dir(ours, "eval-seg", resume=True)
+    (ours / "a.png").write_bytes(b"x")
+    claim_output_dir(ours, "eval-seg", resume=True)  # a second evaluation writes into its own folder again
+    assert (ours / "a.png").read_bytes() == b"x"

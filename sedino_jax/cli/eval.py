@@ -98,7 +98,7 @@ def _eval_seg(args: argparse.Namespace) -> int:
     from eval.metrics import markdown_table, write_json
     from eval.segmentation import METHODS, EvalConfig, build_method, evaluate, scored_classes
     from sedino_jax.errors import SedinoError
-    from sedino_jax.io import check_writable
+    from sedino_jax.io import check_writable, claim_output_dir
 
     if args.limit is not None and args.limit < 1:
         raise SedinoError(f"--limit must be at least 1, got {args.limit}")
@@ -110,9 +110,12 @@ def _eval_seg(args: argparse.Namespace) -> int:
     outputs = (("--json", args.json, False), ("--markdown", args.markdown, False),
                ("--save-predictions", args.save_predictions, True), ("--panels", args.panels, True))
     for flag, path, folder in outputs:  # checked (and made) before any work
-        if path is not None:
-            checked = check_writable(path, flag, directory=folder)
-            (checked if folder else checked.parent).mkdir(parents=True, exist_ok=True)
+        if path is None:
+            continue
+        if folder:  # ours (marked), new or empty: a user's folder is refused, its PNGs never overwritten
+            claim_output_dir(path, "eval-seg", resume=True, what=flag)
+        else:
+            check_writable(path, flag).parent.mkdir(parents=True, exist_ok=True)
     methods = list(METHODS) if args.method == "all" else [args.method]
     cfg = EvalConfig(size=args.size, slide=args.slide, crop=args.crop, stride=args.stride, pamr=args.pamr,
                      bg_clean=args.bg_clean, background=args.background, activation=args.activation,

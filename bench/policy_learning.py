@@ -176,8 +176,8 @@ def suite_run(suite: str, s: dict, work: Path, clip: str, towers, curve: bool) -
     from sedino_jax.sim.env import EnvConfig, TabletopEnv
 
     env = TabletopEnv(EnvConfig(suite=suite))
-    config = PolicyConfig(encoder="state", horizon=8, width=s["width"], mlp_dim=s["mlp_dim"], pool="flatten",
-                          text_dim=towers.text_dim)  # fmt: skip
+    config = PolicyConfig(encoder="state", horizon=8, width=s["width"], mlp_dim=s["mlp_dim"],
+                          pool="attention", text_dim=towers.text_dim)  # fmt: skip
     untrained = PolicyModel(config, init_params(config, 0), towers)
     worlds, _, _ = rollout.plan_rounds(s["num_envs"], s["episodes"] * env.num_tasks, jax.default_backend())
     budget = int(np.asarray(env.tables.max_steps).max())

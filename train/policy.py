@@ -61,7 +61,7 @@ class PolicyTrainConfig:
     warmup: int = 100
     horizon: int = 8
     execution: str = "first"
-    pool: str = ""  # "attention" / "flatten" ("": flatten for the state encoder, attention otherwise)
+    pool: str = ""  # "attention" (the default, "") or "flatten" (see PolicyHead)
     width: int = 256
     mlp_dim: int = 512
     grid: int = 4
@@ -206,7 +206,7 @@ def policy_config(config: PolicyTrainConfig, ds, towers, arrays: dict, train_row
         width=config.width,
         mlp_dim=config.mlp_dim,
         execution=config.execution,
-        pool=config.pool or ("flatten" if config.encoder == "state" else "attention"),
+        pool=config.pool or "attention",  # flatten measured far worse closed-loop (bench/RESULTS.md)
         camera=config.camera,
         cameras=tuple(config.cameras),
         image_size=config.image_size or ds.image_size,

@@ -67,7 +67,7 @@ class SwitchPolicy:
 MODES = {"expert": 0, "cloned": 1, "random": 2, "state": 3}
 POLICIES = ("expert", "cloned", "state", "random")  # the order of the summary, tables and figures
 # the state policy's head: all 10 object tokens read at once, 8-step chunks (bench/policy_learning.py's)
-STATE_HEAD = dict(encoder="state", horizon=8, width=128, mlp_dim=256, pool="flatten")
+STATE_HEAD = dict(encoder="state", horizon=8, width=128, mlp_dim=256, pool="attention")
 
 
 def run_episodes(program, env, params, table, episodes, seed: int, worlds: int) -> dict:

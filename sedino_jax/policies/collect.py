@@ -130,8 +130,9 @@ def collect(
                 steps = {
                     "proprio": res["proprio"][:length, i].astype(np.float32),
                     "action": res["action"][:length, i].astype(np.float32),
-                    "state": res["state"][:length, i].astype(np.float32),
                 }
+                if "state" in res:  # the privileged state (tabletop suites)
+                    steps["state"] = res["state"][:length, i].astype(np.float32)
                 for cam in cameras:
                     steps[f"image_{cam}"] = res[f"image_{cam}"][:length, i]
                 writer.add(

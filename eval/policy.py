@@ -274,11 +274,11 @@ class ModelClient:
     worlds and their instructions -> (N, 5) actions, keeping each world's ensemble state between calls.
     `reset(n)` starts n fresh worlds (`evaluate_host` calls it before each round)."""
 
-    def __init__(self, model: Any):
+    def __init__(self, model: Any, env: Any = None):
         import jax
 
         self.model = model
-        self.policy = model.policy()
+        self.policy = model.policy(env)  # env: for policies that read the env State (PolicyModel.policy)
         self.params = model.rollout_params
         self._act = jax.jit(jax.vmap(self.policy.act, in_axes=(None, 0, 0, 0, 0)))
         self._rows: dict[str, np.ndarray] = {}

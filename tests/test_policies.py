@@ -402,7 +402,7 @@ def program(env, untrained):
     return xla.jit(
         rollout.episode_fn(
             env,
-            ModePolicy(env, untrained.policy()),
+            ModePolicy(env, untrained.policy(env)),
             BUDGET,
             demos=True,
             cameras=("agentview",),
@@ -539,7 +539,7 @@ def test_jitted_evaluation_equals_a_host_loop_over_single_worlds(env, trained, c
         np.testing.assert_allclose(r["path_length"], metrics.path_length(path, n), rtol=1e-3)
         np.testing.assert_allclose(r["jerk"], metrics.mean_squared_jerk(path, n, dt), rtol=2e-2)
     client = evaluate_host(
-        ModelClient(trained), env=env, episode_ids=HELD_OUT[:4], num_envs=1, seed=SEED, progress=False
+        ModelClient(trained, env), env=env, episode_ids=HELD_OUT[:4], num_envs=1, seed=SEED, progress=False
     )
     np.testing.assert_array_equal([r["success"] for r in client["episode_results"]], cloned["success"][:4])
     block = host["suites"]["goal"]

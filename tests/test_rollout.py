@@ -307,7 +307,7 @@ def test_cpu_rounds_are_planned_and_announced():
         (["--episodes", "-3"], "--episodes must be >= 1"),
         (["--demos", "{tmp}/d.npz", "--cameras", "agentview,top"], "unknown camera 'top'"),
         (["--demos", "{tmp}/d.npz", "--image-size", "0"], "--image-size must be in 1..224"),
-        (["--json", "{tmp}"], "is a folder"),
+        (["--json", "{tmp}"], "is a directory"),
         (["--demos", "{tmp}/missing/d.npz"], "does not exist"),
     ],
 )

@@ -50,7 +50,8 @@ INSTRUCTIONS = ("close the drawer of the cabinet", "put the black bowl on the pl
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     """A trained "dino" policy checkpoint (tower paths recorded in it)."""
-    from tests.tiny_towers import hf_towers
+    from tiny_towers import hf_towers
+
     from train.policy import PolicyTrainConfig, train_policy
 
     root = tmp_path_factory.mktemp("serving")

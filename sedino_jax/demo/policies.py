@@ -137,8 +137,11 @@ def stage_policies(
     held-out episodes of every task, all through one compiled rollout program."""
     rollouts = _rollout_program(args, settings, dino, clip, phi)
     demonstrations, demos = _collect(args, settings, out, rollouts)
-    bc, trained = _clone(args, settings, out, rollouts)
-    state_bc, state_trained = _clone_state(args, settings, out, rollouts)
+    bc, trained = _clone_policy("SeDINO policy", "policy", rollouts.head, rollouts.towers,
+                                steps=settings.bc_steps, batch_size=64, warmup=20, seed=args.seed, out=out)
+    state_bc, state_trained = _clone_policy("state policy (privileged)", "policy_state", STATE_HEAD,
+                                            rollouts.state_towers, steps=settings.state_steps, batch_size=128,
+                                            warmup=50, seed=args.seed, out=out)
     results, runs = _evaluate(args, settings, rollouts, trained, state_trained)
     summary["policy"] = {
         **results,
@@ -272,61 +275,24 @@ def _collect(args, settings: Settings, out: Path, r: _Rollouts) -> tuple[dict, d
     return block, demos
 
 
-def _clone(args, settings: Settings, out: Path, r: _Rollouts) -> tuple[dict, Any]:
-    """Behaviour cloning (train.policy.train_policy) on the frozen towers; its report and the trained
-    model."""
+def _clone_policy(label: str, run: str, head: dict, towers: Any, *, steps: int, batch_size: int, warmup: int,
+                  seed: int, out: Path) -> tuple[dict, Any]:
+    """Behaviour cloning (train.policy.train_policy) on the demonstrations in out/demos into out/<run>;
+    its report and the trained model."""
     from sedino_jax.policies.model import PolicyModel
     from train.policy import PolicyTrainConfig, train_policy
 
     t0 = time.perf_counter()
     bc = train_policy(
-        PolicyTrainConfig(
-            demos=str(out / "demos"),
-            out=str(out / "policy"),
-            steps=settings.bc_steps,
-            batch_size=64,
-            lr=1e-3,
-            warmup=20,
-            save_every=settings.bc_steps,
-            seed=args.seed,
-            **{k: v for k, v in r.head.items()},
-        ),
-        towers=r.towers,
+        PolicyTrainConfig(demos=str(out / "demos"), out=str(out / run), steps=steps, batch_size=batch_size,
+                          lr=1e-3, warmup=warmup, save_every=steps, seed=seed, **head),
+        towers=towers,
         progress=True,
     )
-    trained = PolicyModel.load(out / "policy", towers=r.towers)
+    trained = PolicyModel.load(out / run, towers=towers)
     print(
-        f"      cloned a SeDINO policy: BC loss {bc['first_loss']:.4f} -> {bc['final_loss']:.4f} in "
+        f"      cloned a {label}: BC loss {bc['first_loss']:.4f} -> {bc['final_loss']:.4f} in "
         f"{bc['steps']} steps ({time.perf_counter() - t0:.0f} s)"
-    )
-    return bc, trained
-
-
-def _clone_state(args, settings: Settings, out: Path, r: _Rollouts) -> tuple[dict, Any]:
-    """Behaviour cloning of the privileged state policy on the same demonstrations."""
-    from sedino_jax.policies.model import PolicyModel
-    from train.policy import PolicyTrainConfig, train_policy
-
-    t0 = time.perf_counter()
-    bc = train_policy(
-        PolicyTrainConfig(
-            demos=str(out / "demos"),
-            out=str(out / "policy_state"),
-            steps=settings.state_steps,
-            batch_size=128,
-            lr=1e-3,
-            warmup=50,
-            save_every=settings.state_steps,
-            seed=args.seed,
-            **{k: v for k, v in STATE_HEAD.items()},
-        ),
-        towers=r.state_towers,
-        progress=True,
-    )
-    trained = PolicyModel.load(out / "policy_state", towers=r.state_towers)
-    print(
-        f"      cloned a state policy (privileged): BC loss {bc['first_loss']:.4f} -> {bc['final_loss']:.4f} "
-        f"in {bc['steps']} steps ({time.perf_counter() - t0:.0f} s)"
     )
     return bc, trained
 

@@ -29,6 +29,7 @@ from sedino_jax.cli import main as sedino_main
 from sedino_jax.encoder.pamr import pamr
 from sedino_jax.encoder.windows import window_starts
 from sedino_jax.errors import SedinoError
+from sedino_jax.io import OWNER_FILE
 
 SIZE = 112  # a multiple of both DINOv2's 14 and CLIP's 16
 
@@ -289,7 +290,8 @@ def reference_labels(method, cfg, sample, background):
 
 def _saved(folder, dataset, limit=None):
     ids = dataset.ids[:limit]
-    assert sorted(os.listdir(folder)) == sorted(f"{i}.png" for i in ids)
+    # the CLI claims its folders with an owner marker; the predictions are the PNGs beside it
+    assert sorted(set(os.listdir(folder)) - {OWNER_FILE}) == sorted(f"{i}.png" for i in ids)
     return {i: np.asarray(Image.open(os.path.join(folder, f"{i}.png"))) for i in ids}
 
 

@@ -88,7 +88,7 @@ MUTANTS = [
            "            if not owned(out, CHECKPOINT_KIND):", "            if False:",
            "--overwrite replaces a checkpoint folder that carries no owner marker",
            ("tests/test_reliability.py",)),
-    Mutant("manifest-digest-unchecked", "sedino_jax/checkpoint.py",
+    Mutant("manifest-digest-unchecked", "sedino_jax/checkpoint_manifest.py",
            'if manifest["format"] >= 2 and manifest.get("digest") != _manifest_digest(manifest):',
            'if manifest["format"] > 2 and manifest.get("digest") != _manifest_digest(manifest):',
            "a config edited in both config.json and manifest.json loads silently",

@@ -5,8 +5,7 @@ Layout of a checkpoint directory OUT:
     OUT/config.json     what the params are (model family, sizes, numerics rules of the source)
     OUT/params/         the Orbax (OCDBT) pytree of numpy arrays
     OUT/manifest.json   sha256 and size of every file under params/, shape and dtype of every array, the
-                        config as written (so an edited config.json is caught, naming the edited field), and
-                        a digest of all of that (so an edit of the manifest itself is caught too)
+                        config as written, and a digest of all of that (`sedino_jax.checkpoint_manifest`)
     OUT/.sedino-owner.json  the owner marker (`sedino_jax.io`): this directory is a checkpoint we wrote
 
 Writing: everything goes to a hidden sibling `.OUT.tmp-<pid>-<random>` first, its owner marker before
@@ -26,42 +25,39 @@ without a manifest (written by an older version) is refused with `strict=True`; 
 checked against the parameter shapes and it loads with an `UnverifiedCheckpointWarning` saying what could
 not be verified.
 
-Model configs (DINOv2, CLIP, the aligner) derive from `ModelConfig`: a frozen dataclass that writes itself
-as `{"family": ..., fields...}` and reads that back, checking the family and the field values here.
+Model configs (DINOv2, CLIP, the aligner) derive from `ModelConfig` (`sedino_jax.model_config`, importable
+from here too): a frozen dataclass that writes itself as `{"family": ..., fields...}` and reads that back,
+checking the family and the field values.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
 import json
-import math
 import os
 import shutil
 import tempfile
 import warnings
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, ClassVar, TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 
+from sedino_jax.checkpoint_manifest import (
+    CONFIG_FILE,
+    MANIFEST_FILE,
+    PARAMS_DIR,
+    check_arrays,
+    leaf_name,
+    make_manifest,
+    read_manifest,
+    verify_files,
+)
 from sedino_jax.errors import CheckpointError, SedinoError, UnverifiedCheckpointWarning
 from sedino_jax.io import OWNER_FILE, check_writable, owned, read_owner, write_owner
+from sedino_jax.model_config import ModelConfig, check_param_shapes
 
-CONFIG_FILE = "config.json"
-PARAMS_DIR = "params"
-MANIFEST_FILE = "manifest.json"
-MANIFEST_FORMAT = 2  # 2 adds "digest"; format 1 manifests are still read
 CHECKPOINT_KIND = "checkpoint"  # the owner marker's kind of a checkpoint directory
-# config.json keys that describe a checkpoint's provenance, not the model: kept on disk, ignored on read
-METADATA_KEYS = ("source",)
-# integer config fields that must be > 0 (the others must be >= 0)
-_POSITIVE_FIELDS = {
-    "hidden_size", "num_layers", "num_heads", "mlp_dim", "patch_size", "num_channels", "pos_grid", "width",
-    "depth", "vocab_size", "context_length", "image_size", "projection_dim", "text_dim", "vision_dim",
-}
-_HASH_CHUNK = 1 << 22
 _strict = False  # `sedino --strict`: every load refuses checkpoints without a manifest (set_strict)
 
 
@@ -70,92 +66,7 @@ def set_strict(on: bool) -> None:
     global _strict
     _strict = bool(on)
 
-C = TypeVar("C", bound="ModelConfig")
-
-
-# ------------------------------------------------------------------------------------------ model configs
-def _check_field_values(cls: type, fields: dict, where: str) -> None:
-    """Types and ranges of a config dict's values against the dataclass defaults, naming the bad field."""
-    if not isinstance(fields, dict):
-        raise CheckpointError(f"{where}: a {cls.__name__} must be a JSON object, got {type(fields).__name__}")
-    for field in dataclasses.fields(cls):
-        if field.name not in fields or field.default is dataclasses.MISSING:
-            continue
-        value, default = fields[field.name], field.default
-        if dataclasses.is_dataclass(default):
-            _check_field_values(type(default), value, f"{where} field {field.name!r}")
-            continue
-        expected = type(default)
-        ok = isinstance(value, expected) and not (expected is not bool and isinstance(value, bool))
-        if expected is float and isinstance(value, int) and not isinstance(value, bool):
-            ok = True
-        if not ok:
-            raise CheckpointError(
-                f"{where}: field {field.name!r} is {value!r}, expected a {expected.__name__}"
-            )
-        if expected is int and (value <= 0 if field.name in _POSITIVE_FIELDS else value < 0):
-            bound = "a positive integer" if field.name in _POSITIVE_FIELDS else "an integer >= 0"
-            raise CheckpointError(f"{where}: field {field.name!r} is {value}, expected {bound}")
-        if expected is float and not math.isfinite(value):
-            raise CheckpointError(f"{where}: field {field.name!r} is {value}, expected a finite number")
-
-
-class ModelConfig:
-    """Base of the model config dataclasses: the `config.json` round trip with its `family` key.
-
-    Subclasses are frozen dataclasses that set `family` and, where their JSON is not flat fields (nested
-    dataclasses, older layouts), override `_from_fields`.
-    """
-
-    family: ClassVar[str] = ""  # the config.json "family"
-    title: ClassVar[str] = ""  # the family as messages spell it ("DINOv2")
-
-    def to_dict(self) -> dict:
-        return {"family": self.family, **dataclasses.asdict(self)}
-
-    @classmethod
-    def from_dict(cls: type[C], data: dict, *, where: str = "this checkpoint") -> C:
-        """Read `to_dict`'s output (or an older layout); a different family or a bad field value is a
-        SedinoError naming the field."""
-        if not isinstance(data, dict):
-            raise CheckpointError(f"{where}: the config must be a JSON object, got {type(data).__name__}")
-        data = dict(data)
-        family = data.pop("family", cls.family)
-        if family != cls.family:
-            raise SedinoError(f"{where} holds a {family!r} model, expected {cls.family!r}")
-        for key in METADATA_KEYS:
-            data.pop(key, None)
-        _check_field_values(cls, data, where)
-        try:
-            return cls._from_fields(data)
-        except SedinoError as error:
-            if where in str(error):
-                raise
-            raise type(error)(f"{where}: {error}") from None
-        except (TypeError, ValueError, KeyError, ZeroDivisionError, AttributeError) as error:
-            title = cls.title or cls.__name__
-            raise CheckpointError(f"{where}: not a valid {title} config ({error})") from None
-
-    @classmethod
-    def _from_fields(cls: type[C], fields: dict) -> C:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(fields) - known)
-        if unknown:
-            raise SedinoError(f"unknown {cls.title} config fields {unknown}; known: {sorted(known)}")
-        return cls(**fields)
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
-
-    @classmethod
-    def from_json(cls: type[C], text: str) -> C:
-        try:
-            data = json.loads(text)
-        except ValueError as error:
-            raise CheckpointError(f"not a valid {cls.title} config: the JSON does not parse ({error})"
-                                  ) from None
-        return cls.from_dict(data)
-
+C = TypeVar("C", bound=ModelConfig)
 
 # ------------------------------------------------------------------------------------------ recognising
 def is_checkpoint(path: str | os.PathLike) -> bool:
@@ -290,55 +201,6 @@ def check_checkpoint_target(out: str | os.PathLike, *, overwrite: bool = False) 
     return out
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as file:
-        while chunk := file.read(_HASH_CHUNK):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
-def _sha256_all(paths: list[Path]) -> list[str]:
-    """sha256 of many files on threads (hashlib releases the GIL on large buffers)."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    if len(paths) < 2:
-        return [_sha256(p) for p in paths]
-    with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1, len(paths))) as pool:
-        return list(pool.map(_sha256, paths))
-
-
-def _param_files(root: Path) -> dict[str, Path]:
-    """Files under root/params by their path relative to root ("params/...")."""
-    return {p.relative_to(root).as_posix(): p for p in sorted((root / PARAMS_DIR).rglob("*")) if p.is_file()}
-
-
-def _leaf_name(path: tuple) -> str:
-    return "/".join(str(getattr(k, "key", getattr(k, "idx", getattr(k, "name", k)))) for k in path)
-
-
-def _array_table(params: Any) -> dict[str, dict]:
-    import jax
-
-    leaves = jax.tree_util.tree_flatten_with_path(params)[0]
-    return {_leaf_name(p): {"shape": list(np.shape(x)), "dtype": str(np.asarray(x).dtype)} for p, x in leaves}
-
-
-def _make_manifest(root: Path, params: Any, config: dict) -> dict:
-    paths = _param_files(root)
-    digests = _sha256_all(list(paths.values()))
-    files = {name: {"sha256": digest, "size": p.stat().st_size}
-             for (name, p), digest in zip(paths.items(), digests, strict=True)}
-    manifest = {"format": MANIFEST_FORMAT, "config": config, "files": files, "arrays": _array_table(params)}
-    return {**manifest, "digest": _manifest_digest(manifest)}
-
-
-def _manifest_digest(manifest: dict) -> str:
-    """sha256 of the manifest's content (config, files, arrays) in canonical JSON."""
-    body = {k: manifest[k] for k in ("format", "config", "files", "arrays")}
-    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
-
-
 def _chmod_tree(root: Path, mode: int) -> None:
     for directory in [root, *(p for p in root.rglob("*") if p.is_dir() and not p.is_symlink())]:
         os.chmod(directory, mode)
@@ -369,7 +231,7 @@ def save_checkpoint(out: str | os.PathLike, params: Any, config: dict, *, overwr
         checkpointer.save(staging / PARAMS_DIR, host_params)
         checkpointer.wait_until_finished()
         (staging / CONFIG_FILE).write_text(config_text, encoding="utf-8")
-        manifest = _make_manifest(staging, host_params, json.loads(config_text))
+        manifest = make_manifest(staging, host_params, json.loads(config_text))
         (staging / MANIFEST_FILE).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
         _chmod_tree(staging, 0o777 & ~_umask())
         if out.exists():
@@ -415,72 +277,6 @@ def load_config(path: str | os.PathLike) -> dict:
     return config
 
 
-def read_manifest(path: str | os.PathLike) -> dict | None:
-    """The manifest of a checkpoint, or None for a checkpoint of the older format (without one)."""
-    file = Path(path) / MANIFEST_FILE
-    if not file.exists():
-        return None
-    try:
-        manifest = json.loads(file.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as error:
-        raise CheckpointError(f"{file} is corrupt ({error}); the checkpoint cannot be verified") from None
-    ok = (isinstance(manifest, dict) and isinstance(manifest.get("files"), dict)
-          and isinstance(manifest.get("arrays"), dict) and isinstance(manifest.get("config"), dict))
-    if not ok:
-        raise CheckpointError(f"{file} is corrupt: expected an object with 'files', 'arrays' and 'config'")
-    if manifest.get("format") not in (1, MANIFEST_FORMAT):
-        raise CheckpointError(f"{file} has format {manifest.get('format')!r}; this version reads 1 to "
-                              f"{MANIFEST_FORMAT} (a newer sedino-jax wrote it?)")
-    if manifest["format"] >= 2 and manifest.get("digest") != _manifest_digest(manifest):
-        raise CheckpointError(f"{file} was edited after the checkpoint was written (its digest does not "
-                              "match its content); convert or copy the checkpoint again")
-    return manifest
-
-
-def _config_differences(written: dict, now: dict, prefix: str = "") -> list[str]:
-    diffs = []
-    for key in sorted(set(written) | set(now), key=str):
-        a, b = written.get(key, "<absent>"), now.get(key, "<absent>")
-        if isinstance(a, dict) and isinstance(b, dict):
-            diffs += _config_differences(a, b, f"{prefix}{key}.")
-        elif a != b:
-            diffs.append(f"{prefix}{key} is {b!r}, written as {a!r}")
-    return diffs
-
-
-def _verify_files(path: Path, manifest: dict, config: dict) -> None:
-    diffs = _config_differences(manifest["config"], config)
-    if diffs:
-        raise CheckpointError(
-            f"{path / CONFIG_FILE} was edited after the checkpoint was written: {'; '.join(diffs)} (the "
-            "params were made for the written values; restore them, or pass verify=False)"
-        )
-    files = _param_files(path)
-    missing = sorted(set(manifest["files"]) - set(files))
-    extra = sorted(set(files) - set(manifest["files"]))
-    if missing or extra:
-        what = f"missing {missing[:3]}" if missing else f"unexpected {extra[:3]}"
-        raise CheckpointError(f"{path} is incomplete or altered: {what} under {PARAMS_DIR}/ compared with "
-                              f"its {MANIFEST_FILE}; convert or copy it again")
-    for name, entry in manifest["files"].items():
-        file = files[name]
-        if not isinstance(entry, dict):
-            raise CheckpointError(f"{path / MANIFEST_FILE} is corrupt: bad entry for {name}")
-        if file.stat().st_size != entry.get("size"):
-            raise CheckpointError(
-                f"{path} is truncated or corrupt: {name} has {file.stat().st_size} bytes, its manifest says "
-                f"{entry.get('size')}; convert or copy it again"
-            )
-    names = list(manifest["files"])
-    for name, digest in zip(names, _sha256_all([files[n] for n in names]), strict=True):
-        entry = manifest["files"][name]
-        if digest != entry.get("sha256"):
-            raise CheckpointError(
-                f"{path} is corrupt: the sha256 of {name} differs from its manifest (the file changed after "
-                "it was written); convert or copy it again"
-            )
-
-
 def _restore(path: Path) -> Any:
     import orbax.checkpoint as ocp
 
@@ -496,20 +292,6 @@ def _restore(path: Path) -> Any:
         ) from None
 
 
-def _check_arrays(path: Path, params: Any, manifest: dict) -> None:
-    table = _array_table(params)
-    if set(table) != set(manifest["arrays"]):
-        missing = sorted(set(manifest["arrays"]) - set(table))[:3]
-        extra = sorted(set(table) - set(manifest["arrays"]))[:3]
-        raise CheckpointError(f"{path}: the params do not match its manifest (missing {missing}, "
-                              f"unexpected {extra})")
-    for name, entry in table.items():
-        if entry != manifest["arrays"][name]:
-            written = manifest["arrays"][name]
-            raise CheckpointError(f"{path}: param {name} is {entry['dtype']}{tuple(entry['shape'])}, its "
-                                  f"manifest says {written.get('dtype')}{tuple(written.get('shape', ()))}")
-
-
 def check_finite(params: Any, *, where: str) -> None:
     """Raise CheckpointError naming the first parameter with NaN or infinite values."""
     import jax
@@ -520,7 +302,7 @@ def check_finite(params: Any, *, where: str) -> None:
             finite = np.isfinite(array.astype(np.float32, copy=False))
             if not finite.all():
                 raise CheckpointError(
-                    f"{where}: param {_leaf_name(leaf_path)} holds {int((~finite).sum())} non-finite values "
+                    f"{where}: param {leaf_name(leaf_path)} holds {int((~finite).sum())} non-finite values "
                     "(NaN or inf); expected finite weights (a corrupt checkpoint, or a diverged training run)"
                 )
 
@@ -558,49 +340,13 @@ def load_checkpoint(path: str | os.PathLike, *, verify: bool = True, strict: boo
             stacklevel=2,
         )
     elif verify:
-        _verify_files(path, manifest, config)
+        verify_files(path, manifest, config)
     params = _restore(path)
     if manifest is not None:
-        _check_arrays(path, params, manifest)
+        check_arrays(path, params, manifest)
     if verify:
         check_finite(params, where=str(path))
     return params, config
-
-
-def check_param_shapes(params: Any, expected: Any, config: ModelConfig, *, where: str) -> None:
-    """Raise CheckpointError unless `params` has exactly the leaves and shapes of `expected` (a pytree of
-    anything with `.shape`, e.g. `jax.eval_shape` of the model's init), naming the config fields whose
-    values the differing dimensions point to."""
-    import jax
-
-    got = {_leaf_name(p): tuple(np.shape(x)) for p, x in jax.tree_util.tree_flatten_with_path(params)[0]}
-    want = {_leaf_name(p): tuple(x.shape) for p, x in jax.tree_util.tree_flatten_with_path(expected)[0]}
-    if got == want:
-        return
-    missing, extra = sorted(set(want) - set(got)), sorted(set(got) - set(want))
-    problems = [f"missing {name} {want[name]}" for name in missing[:2]]
-    problems += [f"unexpected {name} {got[name]}" for name in extra[:2]]
-    suspects: set[str] = set()
-    fields = _int_fields(config.to_dict())
-    for name in sorted(set(got) & set(want)):
-        if got[name] != want[name]:
-            if len(problems) < 3:
-                problems.append(f"{name} is {got[name]}, the config expects {want[name]}")
-            if len(got[name]) == len(want[name]):
-                for a, b in zip(got[name], want[name], strict=True):
-                    suspects.update(f for f, v in fields.items() if a != b and v in (b, b // 3, b // 4))
-    hint = f"; check the config fields {sorted(suspects)}" if suspects else ""
-    raise CheckpointError(f"{where}: {CONFIG_FILE} does not fit the params: {'; '.join(problems)}{hint}")
-
-
-def _int_fields(data: dict, prefix: str = "") -> dict[str, int]:
-    out = {}
-    for key, value in data.items():
-        if isinstance(value, dict):
-            out.update(_int_fields(value, f"{prefix}{key}."))
-        elif isinstance(value, int) and not isinstance(value, bool) and value > 1:
-            out[f"{prefix}{key}"] = value
-    return out
 
 
 def read_model_checkpoint(

@@ -3,7 +3,7 @@ to a higher one.
 
 Layers, low to high (a module may import its own layer and any lower one):
     base        sedino_jax._version, sedino_jax.errors, sedino_jax.log, sedino_jax.io, sedino_jax.checkpoint,
-                sedino_jax.home
+                sedino_jax.checkpoint_manifest, sedino_jax.model_config, sedino_jax.home
     towers      sedino_jax.towers.*
     encoder     sedino_jax.encoder.*
     conversion  weights_conversion.* (reads PyTorch weights into the towers' and the aligner's configs)
@@ -74,7 +74,8 @@ def layer(name: str) -> str:
     if _in(name, "sedino_jax.demo"):
         return "commands"
     if name in ("sedino_jax._version", "sedino_jax.errors", "sedino_jax.log", "sedino_jax.io",
-                "sedino_jax.checkpoint", "sedino_jax.home"):
+                "sedino_jax.checkpoint", "sedino_jax.checkpoint_manifest", "sedino_jax.model_config",
+                "sedino_jax.home"):
         return "base"
     if name in ("sedino_jax", "sedino_jax.loading"):
         return "loading"

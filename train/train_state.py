@@ -20,7 +20,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from sedino_jax.checkpoint import _sha256_all, check_finite
+from sedino_jax.checkpoint import check_finite
+from sedino_jax.checkpoint_manifest import sha256_all
 from sedino_jax.errors import CheckpointError, SedinoError
 from sedino_jax.log import get_logger
 
@@ -39,7 +40,7 @@ def seal(manager, step: int) -> Path:
     manager.wait_until_finished()
     step_dir = Path(manager.directory) / str(step)
     files = _files(step_dir)
-    digests = _sha256_all(list(files.values()))
+    digests = sha256_all(list(files.values()))
     manifest = {"step": int(step), "files": {name: {"sha256": d, "size": files[name].stat().st_size}
                                              for name, d in zip(files, digests, strict=True)}}
     (step_dir / STATE_MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
@@ -63,7 +64,7 @@ def damage(step_dir: Path) -> str | None:
     extra = sorted(set(present) - set(files))
     if extra:
         return f"{step_dir / extra[0]} is not in its manifest"
-    for name, digest in zip(files, _sha256_all([present[n] for n in files]), strict=True):
+    for name, digest in zip(files, sha256_all([present[n] for n in files]), strict=True):
         if present[name].stat().st_size != files[name].get("size") or digest != files[name].get("sha256"):
             return f"{step_dir / name} changed after it was saved (its sha256 differs from the manifest)"
     return None

@@ -19,8 +19,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from sedino_jax.checkpoint import ModelConfig, read_model_checkpoint
+from sedino_jax.checkpoint import read_model_checkpoint
 from sedino_jax.errors import SedinoError
+from sedino_jax.model_config import ModelConfig
 
 ACTIVATIONS = {
     "gelu": lambda x: jax.nn.gelu(x, approximate=False),  # PyTorch nn.GELU() is the exact erf form

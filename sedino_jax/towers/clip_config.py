@@ -7,8 +7,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, ClassVar
 
-from sedino_jax.checkpoint import ModelConfig
 from sedino_jax.errors import SedinoError
+from sedino_jax.model_config import ModelConfig
 from sedino_jax.towers.variants import decode_variant
 
 _ACTIVATIONS = ("quick_gelu", "gelu", "gelu_new", "gelu_pytorch_tanh")

@@ -9,8 +9,8 @@ from typing import Any, ClassVar
 
 import jax.numpy as jnp
 
-from sedino_jax.checkpoint import ModelConfig
 from sedino_jax.errors import SedinoError
+from sedino_jax.model_config import ModelConfig
 from sedino_jax.towers import kernels
 from sedino_jax.towers.variants import decode_variant
 

@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from PIL import Image
 
 from sedino_jax.errors import ImageError
-from sedino_jax.towers import image
+from sedino_jax.towers import resampling
 from sedino_jax.towers.image import (
     CLIP_MEAN,
     CLIP_STD,
@@ -202,7 +202,7 @@ def test_normalize_matches_transformers_rescale():
     (lambda: preprocess(jnp.zeros((1, 4, 4, 3), jnp.uint8), size=0, crop=2), "positive"),
     (lambda: normalize(jnp.zeros((1, 4, 4, 3)), (0.5, 0.5), (0.5, 0.5)), "one value per channel"),
     (lambda: normalize(jnp.zeros((1, 4, 4, 3)), IMAGENET_MEAN, (0.2, 0.0, 0.2)), "positive"),
-    (lambda: image.resize_matrix(5, 0), "positive"),
+    (lambda: resampling.resize_matrix(5, 0), "positive"),
 ])
 def test_bad_input_is_an_image_error(call, match):
     with pytest.raises(ImageError, match=match):

@@ -32,9 +32,10 @@ from sedino_jax.encoder.pamr import PAMR_DILATIONS, pamr
 from sedino_jax.encoder.scoring import METHODS, Method, build_method
 from sedino_jax.encoder.windows import Canvas, WindowMatrices, batch_arrays, plan
 from sedino_jax.errors import ImageError, SedinoError
-from sedino_jax.towers.image import METHODS as RESAMPLING
-from sedino_jax.towers.image import normalize, resize_matrix
+from sedino_jax.towers.image import normalize
 from sedino_jax.towers.prompts import parse_class_names
+from sedino_jax.towers.resampling import METHODS as RESAMPLING
+from sedino_jax.towers.resampling import resize_matrix
 
 _HIGHEST = jax.lax.Precision.HIGHEST
 RESCALES = ("shortest-edge", "mmseg")

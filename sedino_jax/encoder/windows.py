@@ -13,7 +13,7 @@ where U (crop, h) upsamples patch maps to the window and F (H0, H1) resizes back
 bilinear, align-corners); window counts are separable (rows × columns), so the overlap average folds
 into A and B. With `round_uint8` (PIL's 8-bit resampling, which rounds each pass) the source is the image
 resized on the host by PIL and R_w, C_w only select the window; otherwise the source is the image itself
-and R_w, C_w resize it in float (`towers.image.resize_matrix`).
+and R_w, C_w resize it in float (`towers.resampling.resize_matrix`).
 """
 
 from __future__ import annotations
@@ -25,7 +25,8 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from sedino_jax.towers.image import resize_matrix, shortest_edge_size
+from sedino_jax.towers.image import shortest_edge_size
+from sedino_jax.towers.resampling import resize_matrix
 
 
 def resized_size(height: int, width: int, cfg: Any) -> tuple[int, int]:

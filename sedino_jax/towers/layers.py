@@ -1,5 +1,5 @@
 """Pieces shared by the towers: attention with a fast path on NVIDIA GPUs and a portable fallback, and
-bicubic resampling that matches PyTorch (position-embedding interpolation, via `towers.image`)."""
+bicubic resampling that matches PyTorch (position-embedding interpolation, via `towers.resampling`)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sedino_jax.towers import image
+from sedino_jax.towers import image, resampling
 
 
 @functools.cache
@@ -46,16 +46,16 @@ def dot_product_attention(
 
 # ----------------------------------------------------------------------------------------------------------
 # Bicubic resampling that reproduces torch.nn.functional.interpolate(mode="bicubic", align_corners=False), for
-# position embeddings: the weight matrices and their application live in `towers.image` (one resampler).
+# position embeddings: the weight matrices live in `towers.resampling`, their application in `towers.image`.
 
 
 def bicubic_resize_matrix(
     in_size: int, out_size: int, *, scale_factor: float | None = None, antialias: bool = False
 ) -> np.ndarray:
     """(out_size, in_size) float32 matrix M with `resized = M @ signal`, as PyTorch's bicubic `interpolate`
-    resamples one axis (`image.resize_matrix`: a = -0.75 without antialias, PIL's filter with it)."""
-    return image.resize_matrix(in_size, out_size, method="bicubic", antialias=antialias,
-                               scale_factor=scale_factor)
+    resamples one axis (`resampling.resize_matrix`: a = -0.75 without antialias, PIL's filter with it)."""
+    return resampling.resize_matrix(in_size, out_size, method="bicubic", antialias=antialias,
+                                    scale_factor=scale_factor)
 
 
 def resize_bicubic(

@@ -9,7 +9,8 @@ import sys
 import pytest
 
 from sedino_jax.cli import main as sedino_main
-from sedino_jax.encoder.tags import extract_tags, spacy_available, tag_words, verb_lemma
+from sedino_jax.encoder.lexicon import verb_lemma
+from sedino_jax.encoder.tags import extract_tags, spacy_available, tag_words
 from sedino_jax.errors import SedinoError
 
 CORPUS = [

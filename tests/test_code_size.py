@@ -28,7 +28,6 @@ ALLOWED_FUNCTIONS: dict[str, str] = {
     "eval/remote.py::evaluate_remote": "the remote-policy evaluation loop, new",
 }
 ALLOWED_MODULES: dict[str, str] = {
-    "weights_conversion/dinov2.py": "HF and facebookresearch readers and --verify (patched by name in tests)",
     "sedino_jax/sim/scene.py": "the simulator's, being reworked",
     "sedino_jax/sim/rollout.py": "the simulator's, being reworked",
     "sedino_jax/sim/libero_scene.py": "the simulator's, new",

@@ -32,15 +32,17 @@ from pathlib import Path
 import numpy as np
 
 SETTINGS = {
-    # sized for the 2-core CPU: 20 demonstrations, 20 held-out episodes per task, 3 suites, curve 5/10/20
+    # the issue's protocol on the 2-core CPU: 50 demonstrations and 20 held-out episodes per task, a smaller
+    # head, curve 5/10/20/50; 12,000 steps (at 4,000 the same head solved 0.31 of spatial, at 12,000 0.81)
     "cpu": dict(
-        suites=("spatial", "object", "goal"), demos=20, episodes=20, curve=(5, 10, 20), steps=4000,
+        suites=("spatial", "object", "goal"), demos=50, episodes=20, curve=(5, 10, 20, 50), steps=12000,
         batch_size=128, width=128, mlp_dim=256, num_envs=8, image_policies=False, image_size=64,
     ),
     # the issue's protocol: 50 demonstrations and 50 held-out episodes per task, curve 5/10/20/50
     "gpu": dict(
         suites=("spatial", "object", "goal"), demos=50, episodes=50, curve=(5, 10, 20, 50), steps=8000,
         batch_size=256, width=256, mlp_dim=512, num_envs=250, image_policies=True, image_size=128,
+        image_encoders=("cnn", "dino", "sedino"), cnn_width=1.0,
     ),
     # a quick check that the script runs (not a measurement)
     "smoke": dict(
@@ -232,23 +234,25 @@ def _point(result: dict, suite: str, trained: int) -> dict:
 
 
 def image_policies(suite: str, s: dict, work: Path, weights: dict) -> dict:
-    """cnn, dino and sedino policies on 2-camera image demonstrations (the GPU setting)."""
+    """cnn, dino and sedino policies (s["image_encoders"]) on 2-camera image demonstrations (the GPU
+    setting); the cnn at s["cnn_width"] times ResNet-18's channels."""
     from eval.policy import evaluate_policy
     from sedino_jax.policies.collect import collect
     from sedino_jax.policies.model import PolicyModel
     from train.policy import PolicyTrainConfig, train_policy
 
-    demos = work / f"{suite}-images"
+    demos, steps = work / f"{suite}-images", s.get("image_steps", s["steps"])
     collect(demos, suite=suite, episodes_per_task=s["demos"], cameras=("agentview", "wrist"),
             image_size=s["image_size"], num_envs=s["num_envs"], overwrite=True, progress=False)  # fmt: skip
     out = {}
-    for encoder in ("cnn", "dino", "sedino"):
+    for encoder in s.get("image_encoders", ("cnn", "dino", "sedino")):
         try:
             cfg = PolicyTrainConfig(
                 demos=str(demos), out=str(work / f"{suite}-{encoder}"), encoder=encoder, clip=weights["clip"],
-                dinov2=weights["dinov2"], aligner=weights.get("aligner"), steps=s["steps"],
-                batch_size=s["batch_size"], width=s["width"], mlp_dim=s["mlp_dim"], save_every=s["steps"],
+                dinov2=weights["dinov2"], aligner=weights.get("aligner"), steps=steps,
+                batch_size=s["batch_size"], width=s["width"], mlp_dim=s["mlp_dim"], save_every=steps,
                 val_fraction=0.1, tower_size=112, cameras=("agentview", "wrist") if encoder == "cnn" else (),
+                encoder_options={"width": s.get("cnn_width", 1.0)} if encoder == "cnn" else {},
             )  # fmt: skip
             train_policy(cfg, progress=False)
             model = PolicyModel.load(cfg.out)
@@ -298,6 +302,10 @@ def main() -> int:
     p.add_argument("--episodes", type=int, help="held-out episodes per task (default: the setting's)")
     p.add_argument("--steps", type=int, help="training steps of the state policy")
     p.add_argument("--no-curve", action="store_true")
+    p.add_argument("--image-steps", type=int, help="training steps of the image policies (default: --steps)")
+    p.add_argument("--image-size", type=int, help="frame side of the image demonstrations")
+    p.add_argument("--image-encoders", help="comma-separated, of cnn,dino,sedino (default: all three)")
+    p.add_argument("--cnn-width", type=float, help="the cnn's channels as a multiple of ResNet-18's")
     p.add_argument("--images-only", action="store_true", help="only the image policies (cnn, dino, sedino)")
     p.add_argument("--image-policies", action=argparse.BooleanOptionalAction, default=None)
     p.add_argument("--work", help="folder for demonstrations and runs (default: a temporary one)")
@@ -305,11 +313,13 @@ def main() -> int:
     p.add_argument("--plot", help="the learning curve PNG")
     args = p.parse_args()
     s = dict(SETTINGS[args.setting])
-    for key in ("demos", "episodes", "steps", "image_policies"):
+    for key in ("demos", "episodes", "steps", "image_policies", "image_size", "cnn_width", "image_steps"):
         if getattr(args, key) is not None:
             s[key] = getattr(args, key)
     if args.suites:
         s["suites"] = tuple(args.suites.split(","))
+    if args.image_encoders:
+        s["image_encoders"] = tuple(args.image_encoders.split(","))
     if args.episodes is not None and args.episodes < 20:
         log("note: fewer than 20 held-out episodes per task is below the protocol")
 

@@ -17,7 +17,6 @@ MODULE_LINES = 400
 # on an entry that no longer needs to be here). Keys: "path::qualified.name" and "path".
 ALLOWED_FUNCTIONS: dict[str, str] = {
     # the simulator's code, being reworked for the LIBERO scenes
-    "sedino_jax/sim/expert.py::act": "the scripted expert's phases, one lax.switch",
     "sedino_jax/sim/rollout.py::evaluate": "the rollout loop over rounds of worlds",
     "sedino_jax/sim/libero_env.py::LiberoEnv._tables": "the per-task tables of the LIBERO env",
     "sedino_jax/sim/libero_scene.py::fixture_body": "the MJCF of each LIBERO fixture",

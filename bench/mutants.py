@@ -42,6 +42,10 @@ class Mutant:
 
 
 SEG = ("tests/test_segment.py", "tests/test_segment_reference.py")
+ALIGNER_DIVERGES = "tests/test_reliability.py::test_train_aligner_stops_on_divergence_and_writes_no_nan"
+POLICY_DIVERGES = "tests/test_reliability.py::test_train_policy_stops_on_divergence_and_writes_no_nan"
+ADOPT = ("tests/test_reliability.py::"
+         "test_a_run_without_an_owner_marker_is_refused_with_the_command_that_adopts_it")
 SUCCESS = ("tests/test_success_boundaries.py",)
 MUTANTS = [
     # ------------------------------------------------------------------ the LIBERO expert
@@ -119,6 +123,41 @@ MUTANTS = [
            ' or digest != files[name].get("sha256"):', ":",
            "a train state with a flipped byte (same size) is resumed",
            ("tests/test_reliability.py::test_a_damaged_train_state_falls_back_to_the_previous_step",)),
+    Mutant("aligner-nan-loss-unchecked", "train/run.py",
+           "if not np.isfinite(losses).all():", "if False:",
+           "train aligner goes on past a NaN loss (stopped later, if at all, by another check)",
+           (ALIGNER_DIVERGES,)),
+    Mutant("aligner-diverged-weights-unchecked", "train/run.py",
+           "stop_if_diverged(model.state.params,", "(lambda *_, **__: None)(model.state.params,",
+           "train aligner validates, logs and saves NaN weights whose loss was still finite",
+           (ALIGNER_DIVERGES,)),
+    Mutant("aligner-nan-val-unchecked", "train/run.py",
+           'if not np.isfinite(run.last_val["val_loss"]):', "if False:",
+           "train aligner saves a best φ of NaN validation loss and crashes writing the metrics line",
+           (ALIGNER_DIVERGES,)),
+    Mutant("policy-nan-loss-unchecked", "train/policy.py",
+           "if not np.isfinite(loss):", "if False:",
+           "train policy logs a NaN loss and goes on training on NaN weights", (POLICY_DIVERGES,)),
+    Mutant("policy-nan-weights-saved", "train/policy.py",
+           '                check_finite(params, where=f"train policy at step {done}")  # no NaN checkpoint',
+           "                pass",
+           "train policy saves a train state of NaN weights", (POLICY_DIVERGES,)),
+    Mutant("policy-nan-val-unchecked", "train/policy.py",
+           "if not np.isfinite(val_loss):", "if False:",
+           "train policy writes a bare NaN validation loss to metrics.jsonl and saves that step",
+           (POLICY_DIVERGES,)),
+    Mutant("train-state-damage-unchecked", "train/train_state.py",
+           "        reason = damage(root / str(step))", "        reason = None",
+           "--resume reads a train state missing a file (only the read's failure tells, not the manifest)",
+           ("tests/test_reliability.py::test_train_policy_resume_with_a_deleted_train_state_file",)),
+    Mutant("unmarked-run-unexplained", "train/train_state.py",
+           "    if read_owner(out) is not None or not root.is_dir() or root.is_symlink():", "    if True:",
+           "a run folder without a marker is refused as a user's folder, without the command that adopts it",
+           (ADOPT,)),
+    Mutant("adopt-run-leaves-checkpoints-unmarked", "train/train_state.py",
+           "            write_owner(child, CHECKPOINT_KIND)", "            pass",
+           "an adopted run's policy/ is not marked: the resumed run fails at its very end, writing it",
+           (ADOPT,)),
     Mutant("aligner-lr-inf-accepted", "train/config.py",
            "(math.isfinite(config.lr) and config.lr > 0,", "(config.lr > 0,",
            "train aligner --lr inf runs",

@@ -851,8 +851,16 @@ def _user_folder(path: Path, *names: str) -> Path:
     return path
 
 
+def _no_work(*args, **kwargs):
+    """Stands in for a command's work: reached only when its --out checks let it through."""
+    raise AssertionError("the work started although --out should have been refused")
+
+
 def test_demo_never_deletes_folders_it_did_not_make(tmp_path, capsys, monkeypatch):
+    import sedino_jax.demo.run
+
     monkeypatch.setenv("SEDINO_HOME", str(tmp_path / "home"))
+    monkeypatch.setattr(sedino_jax.demo.run, "_run", _no_work)  # a check that lets it through fails at once
     user = _user_folder(tmp_path / "user", "aligner", "policy", "demos", "summary.json")
     before = snapshot(user)
     rc, _, err = run_cli(["demo", "--quick", "--out", user], capsys)
@@ -869,7 +877,10 @@ def test_demo_never_deletes_folders_it_did_not_make(tmp_path, capsys, monkeypatc
     assert snapshot(demo) == before  # checked first: not even the demo's own aligner is gone
 
 
-def test_collect_never_deletes_shards_of_an_unmarked_folder(tmp_path, capsys):
+def test_collect_never_deletes_shards_of_an_unmarked_folder(tmp_path, capsys, monkeypatch):
+    import sedino_jax.sim.rollout
+
+    monkeypatch.setattr(sedino_jax.sim.rollout, "check_cameras", _no_work)  # the first step after the claim
     user = _user_folder(tmp_path / "user", "episodes-00000.npz")
     before = snapshot(user)
     for extra in ([], ["--overwrite"]):
@@ -1015,6 +1026,216 @@ def test_a_run_that_never_finished_a_save_starts_anew(tmp_path, caplog):
     with caplog.at_level("WARNING"):
         assert _restore_latest(manager) is None
     assert "starting the run from step 0" in caplog.text and manager.all_steps() == []
+
+
+# ------------------------------------------------------------------------------------------ diverged runs
+@pytest.fixture(scope="module")
+def image_pairs(tmp_path_factory):
+    """16 random 56 x 56 images with captions (a JSONL source); its features are cached in ROOT/cache by the
+    first run that extracts them."""
+    root = tmp_path_factory.mktemp("pairs")
+    rng = np.random.default_rng(0)
+    lines = []
+    for i in range(16):
+        Image.fromarray(rng.integers(0, 256, (56, 56, 3), dtype=np.uint8)).save(root / f"{i:02d}.png")
+        lines.append(json.dumps({"image": f"{i:02d}.png", "text": f"a thing number {i % 5}"}))
+    (root / "pairs.jsonl").write_text("\n".join(lines) + "\n")
+    return root
+
+
+@pytest.fixture(scope="module")
+def state_demos(tmp_path_factory):
+    """Demonstrations of two tasks with privileged states (ROOT/demos), and a copy with one NaN in an
+    action (ROOT/poisoned): what a broken recording gives."""
+    from sedino_jax.policies import encoders
+    from sedino_jax.policies.data import EpisodeWriter
+
+    root = tmp_path_factory.mktemp("state_demos")
+    for name in ("demos", "poisoned"):
+        rng = np.random.default_rng(0)
+        writer = EpisodeWriter(root / name, [], 0, 0.05, shard_steps=12)
+        for i, n in enumerate((9, 6, 8, 7, 10, 5)):
+            steps = {"proprio": rng.normal(size=(n, 12)).astype(np.float32),
+                     "action": rng.uniform(-1, 1, (n, 5)).astype(np.float32),
+                     "state": rng.normal(size=(n, encoders.STATE_TOKENS, encoders.STATE_FIELDS)).astype(
+                         np.float32)}
+            if name == "poisoned" and i == 2:
+                steps["action"][3, 1] = np.nan
+            instruction = ["open the drawer", "close the drawer"][i % 2]
+            writer.add(steps, suite="goal", task_id=i % 2, instruction=instruction, seed=i, success=True)
+        writer.close(collected=6, kept=6, failed=0)
+    return root
+
+
+def _strict_json_lines(path: Path) -> list:
+    """The JSON values of each line of `path`; a bare NaN or Infinity (not JSON) fails the test."""
+    def bare(name):
+        raise AssertionError(f"{path.name} holds a bare {name}")
+
+    if not path.exists():
+        return []
+    return [json.loads(line, parse_constant=bare) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _steps_saved(manager_dir: Path) -> list[str]:
+    """Every entry of an Orbax manager's folder: saved steps and unfinished ones alike."""
+    return sorted(os.listdir(manager_dir)) if manager_dir.is_dir() else []
+
+
+def _aligner_argv(towers: Path, pairs: Path, out: Path, lr: str, steps: int) -> list:
+    return ["-q", "train", "aligner", "--data", f"jsonl:{pairs / 'pairs.jsonl'}", "--dinov2", towers / "dino",
+            "--clip", towers / "clip", "--out", out, "--image-size", "56", "--steps", str(steps),
+            "--batch-size", "4", "--lr", lr, "--set", f"cache_dir={pairs / 'cache'}", "--set", "log_every=2",
+            "--set", "eval_every=2", "--set", "save_every=2", "--set", "val_fraction=0.25", "--set",
+            "workers=1", "--set", "extract_batch=8"]
+
+
+# (--lr, --steps, the error): 1e30 makes the weights huge after one Adam step, so the next loss is NaN (or,
+# with one step, the validation loss, from finite weights); 1e39 is finite as a flag but inf in float32, so
+# the weights are NaN after the first step while its loss is still finite
+ALIGNER_DIVERGENCES = {
+    "loss": ("1e30", 4, "the loss is not finite (NaN or inf) at step 2"),
+    "weights": ("1e39", 1, "the weights are not finite after step 1"),
+    "validation": ("1e30", 1, "the validation loss is not finite (NaN or inf) at step 1"),
+}
+
+
+@pytest.mark.parametrize("case", list(ALIGNER_DIVERGENCES))
+def test_train_aligner_stops_on_divergence_and_writes_no_nan(case, towers, image_pairs, tmp_path, capsys):
+    lr, steps, message = ALIGNER_DIVERGENCES[case]
+    out, report = tmp_path / "run", tmp_path / "report.json"
+    rc, _, err = run_cli([*_aligner_argv(towers, image_pairs, out, lr, steps), "--json", report], capsys)
+    assert_one_line_error(rc, err, "train", message)
+    assert "lower --lr" in err
+    # nothing of the diverged steps saved: no train state, no best φ, no aligner, no report
+    assert _steps_saved(out / "checkpoints") == [] and _steps_saved(out / "best") == []
+    for name in ("aligner", "aligner_best", "report.json"):
+        assert not (out / name).exists(), name
+    assert not report.exists()
+    lines = _strict_json_lines(out / "metrics.jsonl")
+    assert all(np.isfinite(v) for line in lines for v in line.values() if isinstance(v, float))
+
+
+def _policy_argv(towers: Path, demos: Path, out: Path, *flags) -> list:
+    return ["-q", "train", "policy", "--demos", demos, "--encoder", "state", "--clip", towers / "clip",
+            "--out", out, "--batch-size", "8", "--horizon", "2", "--width", "16", "--mlp-dim", "16", *flags]
+
+
+# (demonstrations, flags, the error): a NaN action makes the normalisation and so the first loss NaN; --lr
+# 1e39 (inf in float32) makes the weights NaN after step 1, caught before its save; --lr 1e30 gives finite
+# weights whose validation loss (evaluated every step) overflows at step 2, before the save of step 2
+POLICY_DIVERGENCES = {
+    "loss": ("poisoned", ["--steps", "4", "--save-every", "2", "--val-fraction", "0"],
+             "the loss is not finite (NaN or inf) at step 1"),
+    "weights": ("demos", ["--steps", "4", "--save-every", "1", "--val-fraction", "0", "--lr", "1e39"],
+                "train policy at step 1: param "),
+    "validation": ("demos", ["--steps", "6", "--save-every", "2", "--val-fraction", "0.34", "--lr", "1e30"],
+                   "the validation loss is not finite (NaN or inf) at step 2"),
+}
+
+
+@pytest.mark.parametrize("case", list(POLICY_DIVERGENCES))
+def test_train_policy_stops_on_divergence_and_writes_no_nan(case, towers, state_demos, tmp_path, capsys):
+    demos, flags, message = POLICY_DIVERGENCES[case]
+    out, report = tmp_path / "run", tmp_path / "report.json"
+    rc, _, err = run_cli([*_policy_argv(towers, state_demos / demos, out, *flags), "--json", report], capsys)
+    assert_one_line_error(rc, err, "train", message)
+    assert _steps_saved(out / "state") == []  # no train state of a diverged step
+    assert not (out / "policy").exists() and not (out / "policy_best").exists() and not report.exists()
+    losses = _strict_json_lines(out / "losses.jsonl")
+    assert all(np.isfinite(r["loss"]) for r in losses)
+    lines = _strict_json_lines(out / "metrics.jsonl")
+    assert all(np.isfinite(v) for line in lines for k, v in line.items() if k != "step")
+    if case == "validation":  # the finite validation loss of step 1 is kept, and the losses before step 2
+        assert [r["step"] for r in lines] == [1] and [r["step"] for r in losses] == [0, 1]
+
+
+def test_train_policy_resume_with_a_deleted_train_state_file(towers, state_demos, tmp_path, capsys):
+    """--resume on a train state missing a file: the previous complete step is resumed with a warning and
+    gives the losses and policy of the run that was never damaged; with no complete step left, one line
+    naming the step and the file, and the train states untouched."""
+    import jax
+
+    out, report = tmp_path / "run", tmp_path / "report.json"
+    argv = [*_policy_argv(towers, state_demos / "demos", out, "--steps", "4", "--save-every", "2",
+                          "--val-fraction", "0"), "--json", report]
+    rc, _, err = run_cli(argv, capsys)
+    assert rc == 0, err
+    first = [r["loss"] for r in _strict_json_lines(out / "losses.jsonl")]
+    weights = load_checkpoint(out / "policy")[0]
+    assert _steps_saved(out / "state") == ["2", "4"]
+    victim = _largest_file(out / "state" / "4")
+    victim.unlink()
+    rc, _, err = run_cli([*argv, "--resume"], capsys)
+    assert rc == 0, err
+    assert "sedino train: warning: the train state at step 4 is damaged" in err
+    assert f"{victim} is missing" in err and "resumed from step 2" in err
+    assert json.loads(report.read_text())["start_step"] == 2
+    again = _strict_json_lines(out / "losses.jsonl")
+    assert [r["step"] for r in again] == [0, 1, 2, 3]  # steps 2 and 3 trained again, once each
+    np.testing.assert_allclose([r["loss"] for r in again], first, rtol=1e-6)
+    resumed = load_checkpoint(out / "policy")[0]
+    for a, b in zip(jax.tree.leaves(resumed), jax.tree.leaves(weights), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+    # every step damaged: one line naming the latest step and its missing file
+    victims = [_largest_file(out / "state" / s) for s in ("4", "2")]
+    for path in victims:
+        path.unlink()
+    before = snapshot(out / "state")
+    rc, _, err = run_cli([*argv, "--resume"], capsys)
+    assert_one_line_error(rc, err, "train", f"the train state at step 4 is damaged ({victims[0]} is missing)")
+    assert "no earlier step is complete" in err
+    assert snapshot(out / "state") == before
+
+
+def test_a_run_without_an_owner_marker_is_refused_with_the_command_that_adopts_it(towers, state_demos,
+                                                                                  tmp_path, capsys):
+    """A run folder holding train states but no marker (an older sedino-jax's, or copied without its hidden
+    files): both trainers refuse it, with or without --resume, naming the steps and the exact command that
+    marks it; nothing in it changes. Run, that command makes --resume continue it."""
+    import shlex
+    import shutil
+
+    from train.train_state import STATE_MANIFEST
+
+    aligner_run = tmp_path / "aligner-run"
+    _state_manager(aligner_run / "checkpoints")
+    for step in (10, 20):  # an older sedino-jax sealed nothing
+        (aligner_run / "checkpoints" / str(step) / STATE_MANIFEST).unlink()
+    (aligner_run / "metrics.jsonl").write_text('{"step": 10, "loss": 1.0}\n')
+    before = snapshot(aligner_run)
+    for extra in ([], ["--resume"]):
+        rc, _, err = run_cli(["train", "aligner", "--data", tmp_path / "none.jsonl", "--out", aligner_run,
+                              "--dinov2", towers / "dino", "--clip", towers / "clip", *extra], capsys)
+        assert_one_line_error(rc, err, "train", f"holds train states (steps 10, 20 in "
+                              f"{aligner_run / 'checkpoints'}) but no {OWNER_FILE} marker")
+        assert "adopt_run" in err and "from step 0" in err  # no manifest: --resume will start again
+        assert snapshot(aligner_run) == before
+    # a policy run whose marker was lost (copied without its hidden files)
+    run = tmp_path / "policy-run"
+    argv = _policy_argv(towers, state_demos / "demos", run, "--steps", "2", "--save-every", "2",
+                        "--val-fraction", "0")
+    rc, _, err = run_cli(argv, capsys)
+    assert rc == 0, err
+    copy = tmp_path / "copy"
+    shutil.copytree(run, copy, ignore=shutil.ignore_patterns(".*"))
+    assert not (copy / OWNER_FILE).exists()
+    argv = [a if a != run else copy for a in argv]
+    before = snapshot(copy)
+    rc, _, err = run_cli([*argv, "--resume"], capsys)
+    assert_one_line_error(rc, err, "train", f"holds train states (steps 2 in {copy / 'state'})")
+    assert "from step 0" not in err  # these carry their manifests: --resume will continue them
+    assert snapshot(copy) == before
+    command = err.split("mark it with: ", 1)[1].split(" and pass --resume again", 1)[0]
+    subprocess.run(shlex.split(command), check=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert read_owner(copy)["kind"] == "train-policy" and read_owner(copy / "policy")["kind"] == "checkpoint"
+    rc, _, err = run_cli([*argv, "--resume", "--json", tmp_path / "r.json"], capsys)
+    assert rc == 0, err
+    assert json.loads((tmp_path / "r.json").read_text())["start_step"] == 2  # continued, not started again
+    from train.train_state import adopt_run
+
+    with pytest.raises(OutputError, match="is a 'train-policy' output"):  # another trainer's run: refused
+        adopt_run(copy, "train-aligner")
 
 
 # ------------------------------------------------------------------------------------------ checks first

@@ -40,7 +40,7 @@ from sedino_jax.checkpoint import check_finite
 from sedino_jax.errors import SedinoError
 from sedino_jax.io import check_replaceable, check_writable, claim_output_dir
 from sedino_jax.policies.encoders import NAMES as ENCODER_CHOICES
-from train.train_state import restore_verified, seal
+from train.train_state import check_unmarked_run, restore_verified, seal
 
 BEST_DIR = "policy_best"
 POLICY_RUN_KIND = "train-policy"  # the owner marker of a `sedino train policy` --out
@@ -375,6 +375,16 @@ def _validation(fetch, val_rows: np.ndarray, batch_size: int):
     return batches
 
 
+def _validation_loss(val_fn, params, batches: list, count: int, step: int) -> float:
+    """The mean loss of `params` over the `count` validation steps; NaN or inf stops the run before it is
+    logged, and before the step is saved."""
+    val_loss = float(sum(float(val_fn(params, b)) * n for b, n in batches) / count)
+    if not np.isfinite(val_loss):
+        raise SedinoError(f"the validation loss is not finite (NaN or inf) at step {step}; stopped, nothing "
+                          "of that step was saved (lower --lr, or check the demonstrations)")
+    return val_loss
+
+
 def _restore(manager, target: dict, resume: bool, out: Path) -> tuple[int, dict, list, list]:
     """(start step, state, losses so far, metrics lines so far) of a resumed run (step 0 otherwise)."""
     import orbax.checkpoint as ocp
@@ -462,9 +472,7 @@ def train_loop(config, model, fetch, val_rows, out: Path, resume: bool, progress
             if val_batches and (done % val_every == 0 or done == config.steps):
                 line = line or {"step": done}
                 evaluated = ema if config.ema > 0 else params
-                line["val_loss"] = float(
-                    sum(float(val_fn(evaluated, b)) * n for b, n in val_batches) / len(val_rows)
-                )
+                line["val_loss"] = _validation_loss(val_fn, evaluated, val_batches, len(val_rows), done)
                 if line["val_loss"] < best:  # kept on the host, written at the end
                     best, best_step, best_params = line["val_loss"], done, jax.device_get(evaluated)
             if line is not None:
@@ -549,6 +557,7 @@ def _check(config: PolicyTrainConfig, resume: bool) -> Path:
     if config.warmup < 0 or config.horizon < 1:
         raise SedinoError(f"warm-up must be >= 0 and --horizon >= 1 (got {config.warmup}, {config.horizon})")
     out = check_writable(config.out, "--out", directory=True)
+    check_unmarked_run(out, POLICY_RUN_KIND, "state")  # an older run: how to adopt it, nothing touched
     check_replaceable(out, POLICY_RUN_KIND, what="--out")  # a user's folder: refused, nothing touched
     state_dir = out / "state"
     if not resume and state_dir.exists() and any(state_dir.iterdir()):

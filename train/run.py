@@ -39,7 +39,7 @@ from sedino_jax.io import check_writable, claim_output_dir
 from sedino_jax.log import get_logger
 from train.config import AlignerTrainConfig, validate
 from train.metrics_log import plot_curves, truncate_metrics, write_line
-from train.train_state import restore_verified, seal
+from train.train_state import check_unmarked_run, restore_verified, seal, stop_if_diverged
 
 log = get_logger(__name__)
 ALIGNER_RUN_KIND = "train-aligner"  # the owner marker of a `sedino train aligner` --out
@@ -200,6 +200,7 @@ def _prepare_run(config: AlignerTrainConfig, resume: bool) -> tuple[Path, jax.sh
     validate(config)
     _validate_paths(config)
     out = check_writable(config.out, "--out", directory=True)
+    check_unmarked_run(out, ALIGNER_RUN_KIND, "checkpoints")  # an older run: how to adopt it, nothing touched
     ckpt_dir = out / "checkpoints"
     if not resume and ckpt_dir.is_dir() and any(p.name.isdigit() for p in ckpt_dir.iterdir()):
         raise SedinoError(f"{out} already holds a run's checkpoints; pass --resume to continue it or choose "
@@ -333,6 +334,8 @@ def _train_steps(config: AlignerTrainConfig, model: _Model, train: Split, val: S
                 bad = run.step + int(np.flatnonzero(~np.isfinite(losses))[0]) + 1
                 raise SedinoError(f"the loss is not finite (NaN or inf) at step {bad}; stopped, nothing of "
                                   "those steps was saved (lower --lr, or check the data)")
+            # the last update of the chunk may diverge with a finite loss: stop before validating or saving it
+            stop_if_diverged(model.state.params, step=run.step + count, hint="lower --lr, or check the data")
             run.window.extend(losses.tolist())
             run.step += count
             step = run.step
@@ -346,6 +349,10 @@ def _train_steps(config: AlignerTrainConfig, model: _Model, train: Split, val: S
             if val is not None and (step % config.eval_every == 0 or step == total):
                 run.last_val = _validation_metrics(model.state.params, val, config, model.loss_fn,
                                                    model.scores_fn, val_batch)
+                if not np.isfinite(run.last_val["val_loss"]):  # finite but huge weights: no NaN best φ
+                    raise SedinoError(f"the validation loss is not finite (NaN or inf) at step {step}; "
+                                      "stopped, nothing of those steps was saved (lower --lr, or check the "
+                                      "data)")
                 best_manager.save(step, args=ocp.args.StandardSave({"phi": model.state.params["phi"]}),
                                   metrics={"val_loss": run.last_val["val_loss"]})
                 line = {**(line or {"step": step, "loss": float(losses[-1])}), **run.last_val}

@@ -27,7 +27,6 @@ ALLOWED_FUNCTIONS: dict[str, str] = {
     "eval/remote.py::evaluate_remote": "the remote-policy evaluation loop, new",
 }
 ALLOWED_MODULES: dict[str, str] = {
-    "sedino_jax/sim/scene.py": "the simulator's, being reworked",
     "sedino_jax/sim/rollout.py": "the simulator's, being reworked",
     "sedino_jax/sim/libero_scene.py": "the simulator's, new",
     "sedino_jax/sim/libero_env.py": "the simulator's, new",

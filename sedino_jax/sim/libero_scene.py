@@ -25,7 +25,7 @@ import functools
 import numpy as np
 
 from sedino_jax.sim import bddl, libero, scene
-from sedino_jax.sim.scene import _v, _vis
+from sedino_jax.sim.mjcf import COLLISION_GROUP, RENDER_GROUP, bowl, vec, vis
 
 # x shift (m) from LIBERO's region frame to ours, by the file's problem class
 ROBOT_SHIFT = {
@@ -169,14 +169,14 @@ def fixture_joints(instance: str, cat_name: str) -> tuple[str, ...]:
 
 # ---------------------------------------------------------------- MJCF builders
 def _box(name, half, rgb, pos=(0, 0, 0), **kw) -> str:
-    return _vis(name, "box", rgb, size=_v(*half), pos=_v(*pos), **kw)
+    return vis(name, "box", rgb, size=vec(*half), pos=vec(*pos), **kw)
 
 
 def _support(name, half, pos) -> str:
     """An invisible collision box objects rest on (its pairs are in the contact list)."""
     return (
-        f'<geom name="{name}" type="box" size="{_v(*half)}" pos="{_v(*pos)}" contype="0" conaffinity="0" '
-        f'group="{scene.COLLISION_GROUP}" rgba="1 1 1 0"/>'
+        f'<geom name="{name}" type="box" size="{vec(*half)}" pos="{vec(*pos)}" contype="0" conaffinity="0" '
+        f'group="{COLLISION_GROUP}" rgba="1 1 1 0"/>'
     )
 
 
@@ -184,16 +184,16 @@ def _object_visual(name: str, cat: Category) -> str:
     hx, hy, hz = cat.half
     rgb = cat.rgb
     if cat.shape == "bowl":
-        return scene._bowl(name, cat.half).replace('rgba="0.2 0.2 0.2 1"', f'rgba="{_v(*rgb, 1)}"')
+        return bowl(name, cat.half).replace('rgba="0.2 0.2 0.2 1"', f'rgba="{vec(*rgb, 1)}"')
     if cat.shape == "plate":
         return "\n".join(
             [
-                _vis(f"{name}_geom", "ellipsoid", rgb, size=_v(hx + 0.01, hy + 0.01, hz)),
-                _vis(
+                vis(f"{name}_geom", "ellipsoid", rgb, size=vec(hx + 0.01, hy + 0.01, hz)),
+                vis(
                     f"{name}_rim",
                     "ellipsoid",
                     tuple(c * 0.9 for c in rgb),
-                    size=_v(hx * 0.6, hy * 0.6, hz + 0.001),
+                    size=vec(hx * 0.6, hy * 0.6, hz + 0.001),
                 ),
             ]
         )
@@ -201,7 +201,7 @@ def _object_visual(name: str, cat: Category) -> str:
         r = min(hx, hy)
         return "\n".join(
             [
-                _vis(f"{name}_body", "capsule", rgb, size=_v(r, max(hz - r, 0.002))),
+                vis(f"{name}_body", "capsule", rgb, size=vec(r, max(hz - r, 0.002))),
                 _box(f"{name}_lid", (r * 0.7, r * 0.7, 0.003), (0.75, 0.75, 0.75), (0, 0, hz - 0.003)),
             ]
         )
@@ -209,26 +209,26 @@ def _object_visual(name: str, cat: Category) -> str:
         r = min(hx, hy)
         return "\n".join(
             [
-                _vis(
+                vis(
                     f"{name}_body",
                     "capsule",
                     rgb,
-                    size=_v(r, max(hz * 0.55 - r, 0.002)),
-                    pos=_v(0, 0, -hz * 0.3),
+                    size=vec(r, max(hz * 0.55 - r, 0.002)),
+                    pos=vec(0, 0, -hz * 0.3),
                 ),
-                _vis(f"{name}_neck", "capsule", rgb, size=_v(r * 0.4, hz * 0.35), pos=_v(0, 0, hz * 0.55)),
+                vis(f"{name}_neck", "capsule", rgb, size=vec(r * 0.4, hz * 0.35), pos=vec(0, 0, hz * 0.55)),
             ]
         )
     if cat.shape == "mug":
         r = min(hx, hy)
         return "\n".join(
             [
-                _vis(
+                vis(
                     f"{name}_body",
                     "capsule",
                     rgb,
-                    size=_v(r, max(hz - r * 0.6, 0.002)),
-                    pos=_v(0, 0, r * 0.1),
+                    size=vec(r, max(hz - r * 0.6, 0.002)),
+                    pos=vec(0, 0, r * 0.1),
                 ),
                 _box(f"{name}_handle", (0.012, 0.005, hz * 0.6), rgb, (r + 0.008, 0, 0)),
             ]
@@ -236,7 +236,7 @@ def _object_visual(name: str, cat: Category) -> str:
     if cat.shape == "pan":
         return "\n".join(
             [
-                _vis(f"{name}_body", "ellipsoid", rgb, size=_v(hx, hy, hz)),
+                vis(f"{name}_body", "ellipsoid", rgb, size=vec(hx, hy, hz)),
                 _box(f"{name}_handle", (0.07, 0.012, 0.008), (0.1, 0.1, 0.1), (hx + 0.06, 0, hz * 0.5)),
             ]
         )
@@ -258,8 +258,8 @@ def _object_visual(name: str, cat: Category) -> str:
 
 def object_body(name: str, cat: Category) -> str:
     hull = (
-        f'<geom name="{name}_hull" type="box" size="{_v(*cat.half)}" mass="{cat.mass}" contype="0" '
-        f'conaffinity="0" group="{scene.COLLISION_GROUP}" rgba="1 1 1 0"/>'
+        f'<geom name="{name}_hull" type="box" size="{vec(*cat.half)}" mass="{cat.mass}" contype="0" '
+        f'conaffinity="0" group="{COLLISION_GROUP}" rgba="1 1 1 0"/>'
     )
     return (
         f'<body name="{name}" pos="0 0 {cat.half[2]}"><freejoint name="{name}_joint"/>{hull}\n'
@@ -271,9 +271,9 @@ def _handle(name: str, x: float, z: float) -> str:
     """A vertical bar standing off a front face (at -x), gripped between the fingers."""
     return "\n".join(
         [
-            f'<geom name="{name}" type="box" size="0.008 0.008 0.02" pos="{_v(x - 0.025, 0, z)}" '
-            f'rgba="{_v(*scene.COLOURS["grey"], 1)}" contype="0" conaffinity="0" '
-            f'group="{scene.RENDER_GROUP}"/>',
+            f'<geom name="{name}" type="box" size="0.008 0.008 0.02" pos="{vec(x - 0.025, 0, z)}" '
+            f'rgba="{vec(*scene.COLOURS["grey"], 1)}" contype="0" conaffinity="0" '
+            f'group="{RENDER_GROUP}"/>',
             _box(f"{name}_arm", (0.012, 0.005, 0.005), scene.COLOURS["grey"], (x - 0.008, 0, z + 0.015)),
         ]
     )
@@ -330,19 +330,19 @@ def fixture_body(name: str, cat: Category) -> str:
         parts += [
             _box(f"{name}_base", (hx, hy, hz), rgb, (0, 0, hz)),
             _support(f"{name}_top_support", (hx, hy, 0.005), (0, 0, 2 * hz - 0.005)),
-            _vis(
+            vis(
                 f"{name}_burner",
                 "ellipsoid",
                 (0.08, 0.08, 0.08),
-                size=_v(0.055, 0.055, 0.003),
-                pos=_v(0, 0.02, 2 * hz),
+                size=vec(0.055, 0.055, 0.003),
+                pos=vec(0, 0.02, 2 * hz),
             ),
-            f'<body name="{name}_knob" pos="{_v(-hx + 0.03, -hy + 0.025, 2 * hz + 0.012)}">',
+            f'<body name="{name}_knob" pos="{vec(-hx + 0.03, -hy + 0.025, 2 * hz + 0.012)}">',
             f'<joint name="{name}_knob_hinge" type="hinge" axis="0 0 1" range="0 {KNOB_RANGE}" '
             'damping="0.05" armature="0.002" frictionloss="0.02"/>',
             '<inertial pos="0 0 0" mass="0.05" diaginertia="0.0001 0.0001 0.0001"/>',
             f'<geom name="{name}_knob_grip" type="box" size="0.006 0.016 0.012" rgba="0.9 0.1 0.1 1" '
-            f'contype="0" conaffinity="0" group="{scene.RENDER_GROUP}"/>',
+            f'contype="0" conaffinity="0" group="{RENDER_GROUP}"/>',
             "</body>",
         ]
     elif cat.shape == "rack":
@@ -369,13 +369,13 @@ def fixture_body(name: str, cat: Category) -> str:
             _box(f"{name}_left", (hx, 0.01, hz), rgb, (0, hy - 0.01, hz)),
             _box(f"{name}_panel", (hx, 0.03, hz), (0.2, 0.2, 0.22), (0, -hy + 0.03, hz)),
             # the door hinges on its -y edge (the robot's right), opening towards the robot
-            f'<body name="{name}_door" pos="{_v(-hx - 0.008, -hy, hz)}">',
+            f'<body name="{name}_door" pos="{vec(-hx - 0.008, -hy, hz)}">',
             f'<joint name="{name}_door_hinge" type="hinge" axis="0 0 1" range="0 {DOOR_RANGE}" damping="0.3" '
             'armature="0.01"/>',
             '<inertial pos="0 0.12 0" mass="0.3" diaginertia="0.002 0.002 0.002"/>',
-            f'<geom name="{name}_door_panel" type="box" size="{_v(0.008, hy - 0.03, hz - 0.01)}" '
-            f'pos="{_v(0, hy - 0.03, 0)}" rgba="0.15 0.15 0.18 1" contype="0" conaffinity="0" '
-            f'group="{scene.RENDER_GROUP}"/>',
+            f'<geom name="{name}_door_panel" type="box" size="{vec(0.008, hy - 0.03, hz - 0.01)}" '
+            f'pos="{vec(0, hy - 0.03, 0)}" rgba="0.15 0.15 0.18 1" contype="0" conaffinity="0" '
+            f'group="{RENDER_GROUP}"/>',
             "</body>",
         ]
     elif cat.shape == "caddy":
@@ -479,7 +479,7 @@ def scene_xml(objects, fixtures, stacks, supports, config: scene.SceneConfig) ->
     tail = tail[: tail.index("  <contact>")] + tail[tail.index("  </contact>") + len("  </contact>\n") :]
     bodies = [object_body(n, category(c, False)) for n, c in objects]
     bodies += [fixture_body(n, category(c, True)) for n, c in fixtures]
-    fr = _v(config.friction, config.friction, 0.005, 0.0001, 0.0001)
+    fr = vec(config.friction, config.friction, 0.005, 0.0001, 0.0001)
     pairs = []
     for name, _ in objects:
         hull = f"{name}_hull"

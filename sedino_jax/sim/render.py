@@ -22,13 +22,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from sedino_jax.errors import SedinoError
-from sedino_jax.sim import scene
+from sedino_jax.sim import mjcf
 
 LIGHT_DIR = np.array([0.3, -0.4, 0.87]) / np.linalg.norm([0.3, -0.4, 0.87])  # towards the light
 AMBIENT, DIFFUSE = 0.4, 0.6
 SKY = np.array([0.55, 0.62, 0.72], np.float32)
-# Only render-group geoms are visible; collision hulls live in scene.COLLISION_GROUP.
-GEOMGROUP = tuple(int(g == scene.RENDER_GROUP) for g in range(6))
+# Only render-group geoms are visible; collision hulls live in mjcf.COLLISION_GROUP.
+GEOMGROUP = tuple(int(g == mjcf.RENDER_GROUP) for g in range(6))
 RAY_CASTERS = ("fused", "mjx")
 PLANE, SPHERE, CAPSULE, ELLIPSOID, BOX = 0, 2, 3, 4, 6  # mjtGeom
 _MINVAL = 1e-15  # mujoco.mjMINVAL
@@ -49,7 +49,7 @@ def visible_geoms(mj_model) -> dict[int, np.ndarray]:
     """{geom type: geom ids} a ray can hit, by mj_ray's rules: render group, not fully transparent."""
     m = mj_model
     alpha = np.where(m.geom_matid >= 0, m.mat_rgba[np.maximum(m.geom_matid, 0), 3], m.geom_rgba[:, 3])
-    visible = (m.geom_group == scene.RENDER_GROUP) & (alpha != 0)
+    visible = (m.geom_group == mjcf.RENDER_GROUP) & (alpha != 0)
     supported = (PLANE, SPHERE, CAPSULE, ELLIPSOID, BOX)
     others = sorted(set(m.geom_type[visible].tolist()) - set(supported))
     if others:

@@ -19,6 +19,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from sedino_jax.sim.mjcf import COLLISION_GROUP, RENDER_GROUP, bowl, look_at, vec, vis
+
 # UR5e kinematics (Universal Robots' DH table): d1, a2, a3, d4, d5, d6 in metres.
 UR5E_D1, UR5E_A2, UR5E_A3, UR5E_D4, UR5E_D5, UR5E_D6 = 0.1625, 0.425, 0.3922, 0.1333, 0.0997, 0.0996
 # The shoulder and elbow offsets along the joint axes (sum = d4), as in UR's link drawings.
@@ -61,7 +63,6 @@ MOCAP_RECEPTACLES = ("plate", "basket")
 CABINET_POS = (0.2, 0.24)  # fixed, as LIBERO's fixtures
 
 OBJECT_NAMES = ("background", "table", "robot") + tuple(MOVABLE) + RECEPTACLES
-RENDER_GROUP, COLLISION_GROUP = 0, 3
 
 COLOURS = {
     "black": (0.12, 0.12, 0.13),
@@ -78,108 +79,37 @@ COLOURS = {
 }
 
 
-def _v(*xs: float) -> str:
-    return " ".join(f"{x:.6g}" for x in xs)
-
-
-def _look_at(pos: tuple, target: tuple) -> str:
-    """MJCF `xyaxes` of a camera at `pos` looking at `target` with world z up."""
-    forward = np.asarray(target, float) - np.asarray(pos, float)
-    forward /= np.linalg.norm(forward)
-    x_axis = np.cross(forward, (0.0, 0.0, 1.0))
-    x_axis /= np.linalg.norm(x_axis)
-    y_axis = np.cross(x_axis, forward)
-    return _v(*x_axis, *y_axis)
-
-
-def _vis(name: str, kind: str, rgb: tuple, **attrs: str) -> str:
-    """A render-only geom: no contacts (contype = conaffinity = 0), in the render group."""
-    extra = " ".join(f'{k}="{v}"' for k, v in attrs.items())
-    return (
-        f'<geom name="{name}" type="{kind}" rgba="{_v(*rgb, 1)}" contype="0" conaffinity="0" '
-        f'group="{RENDER_GROUP}" {extra}/>'
-    )
-
-
-def _bowl(name: str, half: tuple) -> str:
-    """A hexagonal bowl: a thin base plate and a ring of six slanted wall boxes around its hull box."""
-    r, _, hz = half
-    parts = [
-        _vis(
-            f"{name}_base",
-            "box",
-            (0.2, 0.2, 0.2),
-            size=_v(r * 0.6, r * 0.6, 0.004),
-            pos=_v(0, 0, -hz + 0.004),
-        )
-    ]
-    for k in range(6):
-        angle = np.pi / 6 + k * np.pi / 3
-        c, s = np.cos(angle), np.sin(angle)
-        # wall k: tangent to the hexagon's apothem r, tilted outwards by 20 degrees
-        tilt = np.deg2rad(20)
-        quat = _quat_mul(_axis_angle_quat((0, 0, 1), angle), _axis_angle_quat((0, 1, 0), -tilt))
-        parts.append(
-            _vis(
-                f"{name}_wall{k}",
-                "box",
-                (0.2, 0.2, 0.2),
-                size=_v(0.004, r * 0.58, hz),
-                pos=_v(c * (r - 0.006), s * (r - 0.006), 0),
-                quat=_v(*quat),
-            )
-        )
-    return "\n".join(parts)
-
-
-def _axis_angle_quat(axis: tuple, angle: float) -> np.ndarray:
-    axis = np.asarray(axis, float) / np.linalg.norm(axis)
-    return np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis])
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return np.array(
-        [
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        ]
-    )
-
 
 def _movable_body(name: str) -> str:
     category, half, mass = MOVABLE[name]
     hull = (
-        f'<geom name="{name}_hull" type="box" size="{_v(*half)}" mass="{mass}" contype="0" conaffinity="0" '
+        f'<geom name="{name}_hull" type="box" size="{vec(*half)}" mass="{mass}" contype="0" conaffinity="0" '
         f'group="{COLLISION_GROUP}" rgba="1 1 1 0"/>'
     )
     if category == "bowl":
-        visual = _bowl(name, half)
+        visual = bowl(name, half)
     elif category == "mug":
         r, _, hz = half
         visual = "\n".join(
             [
-                _vis(
+                vis(
                     f"{name}_body",
                     "capsule",
                     (0.2, 0.2, 0.2),
-                    size=_v(r, hz - r * 0.5),
-                    pos=_v(0, 0, r * 0.1),
+                    size=vec(r, hz - r * 0.5),
+                    pos=vec(0, 0, r * 0.1),
                 ),
-                _vis(
+                vis(
                     f"{name}_handle",
                     "box",
                     (0.2, 0.2, 0.2),
-                    size=_v(0.012, 0.005, hz * 0.6),
-                    pos=_v(r + 0.008, 0, 0),
+                    size=vec(0.012, 0.005, hz * 0.6),
+                    pos=vec(r + 0.008, 0, 0),
                 ),
             ]
         )
     else:
-        visual = _vis(f"{name}_visual", "box", (0.2, 0.2, 0.2), size=_v(*half))
+        visual = vis(f"{name}_visual", "box", (0.2, 0.2, 0.2), size=vec(*half))
     # The hull is the collision geom and also carries the mass; the visual geoms are massless.
     return f'<body name="{name}" pos="0 0 {half[2]}"><freejoint name="{name}_joint"/>{hull}\n{visual}</body>'
 
@@ -190,10 +120,10 @@ def _cabinet() -> str:
     wood, dark = COLOURS["brown"], (0.35, 0.22, 0.12)
     t = 0.008  # panel half-thickness
     parts = [
-        _vis("cabinet_top", "box", wood, size=_v(hx, hy, t), pos=_v(0, 0, 2 * hz - t)),
-        _vis("cabinet_left", "box", wood, size=_v(hx, t, hz), pos=_v(0, hy - t, hz)),
-        _vis("cabinet_right", "box", wood, size=_v(hx, t, hz), pos=_v(0, -hy + t, hz)),
-        _vis("cabinet_back", "box", wood, size=_v(t, hy, hz), pos=_v(hx - t, 0, hz)),
+        vis("cabinet_top", "box", wood, size=vec(hx, hy, t), pos=vec(0, 0, 2 * hz - t)),
+        vis("cabinet_left", "box", wood, size=vec(hx, t, hz), pos=vec(0, hy - t, hz)),
+        vis("cabinet_right", "box", wood, size=vec(hx, t, hz), pos=vec(0, -hy + t, hz)),
+        vis("cabinet_back", "box", wood, size=vec(t, hy, hz), pos=vec(hx - t, 0, hz)),
     ]
     dz = DRAWER_Z
     drawer = [
@@ -201,19 +131,19 @@ def _cabinet() -> str:
         f'<joint name="drawer_slide" type="slide" axis="-1 0 0" range="0 {DRAWER_TRAVEL}" limited="true" '
         'damping="4" armature="0.05"/>',
         '<inertial pos="0 0 0" mass="0.5" diaginertia="0.01 0.01 0.01"/>',
-        _vis("drawer_front", "box", dark, size=_v(t, hy - 2 * t, 0.05), pos=_v(-hx + t, 0, 0)),
-        _vis("drawer_floor", "box", wood, size=_v(hx - 2 * t, hy - 2 * t, t), pos=_v(0, 0, -0.045)),
+        vis("drawer_front", "box", dark, size=vec(t, hy - 2 * t, 0.05), pos=vec(-hx + t, 0, 0)),
+        vis("drawer_floor", "box", wood, size=vec(hx - 2 * t, hy - 2 * t, t), pos=vec(0, 0, -0.045)),
         # handle: a vertical bar standing off the front, gripped from above between the fingers
         (
             f'<geom name="drawer_handle" type="box" size="0.008 0.008 0.025" pos="{-hx - 0.025} 0 0.0" '
-            f'rgba="{_v(*COLOURS["grey"], 1)}" contype="0" conaffinity="0" group="{RENDER_GROUP}"/>'
+            f'rgba="{vec(*COLOURS["grey"], 1)}" contype="0" conaffinity="0" group="{RENDER_GROUP}"/>'
         ),
-        _vis(
+        vis(
             "drawer_handle_arm",
             "box",
             COLOURS["grey"],
-            size=_v(0.012, 0.005, 0.005),
-            pos=_v(-hx - 0.008, 0, 0.02),
+            size=vec(0.012, 0.005, 0.005),
+            pos=vec(-hx - 0.008, 0, 0.02),
         ),
         "</body>",
     ]
@@ -226,11 +156,11 @@ def _basket() -> str:
     wicker = (0.70, 0.55, 0.35)
     return "\n".join(
         [
-            _vis("basket_floor", "box", (0.6, 0.46, 0.28), size=_v(hx, hy, 0.002), pos=_v(0, 0, 0.002)),
-            _vis("basket_wall_px", "box", wicker, size=_v(t, hy + t, h), pos=_v(hx + t, 0, h)),
-            _vis("basket_wall_nx", "box", wicker, size=_v(t, hy + t, h), pos=_v(-hx - t, 0, h)),
-            _vis("basket_wall_py", "box", wicker, size=_v(hx, t, h), pos=_v(0, hy + t, h)),
-            _vis("basket_wall_ny", "box", wicker, size=_v(hx, t, h), pos=_v(0, -hy - t, h)),
+            vis("basket_floor", "box", (0.6, 0.46, 0.28), size=vec(hx, hy, 0.002), pos=vec(0, 0, 0.002)),
+            vis("basket_wall_px", "box", wicker, size=vec(t, hy + t, h), pos=vec(hx + t, 0, h)),
+            vis("basket_wall_nx", "box", wicker, size=vec(t, hy + t, h), pos=vec(-hx - t, 0, h)),
+            vis("basket_wall_py", "box", wicker, size=vec(hx, t, h), pos=vec(0, hy + t, h)),
+            vis("basket_wall_ny", "box", wicker, size=vec(hx, t, h), pos=vec(0, -hy - t, h)),
         ]
     )
 
@@ -243,44 +173,44 @@ def _arm() -> str:
     joint = 'type="hinge" damping="2" armature="0.1"'
     f = FINGER_OPEN_HALF_GAP
     finger_geom = (
-        f'type="capsule" size="{FINGER_RADIUS} {FINGER_HALF_LENGTH}" rgba="{_v(*dark, 1)}" '
+        f'type="capsule" size="{FINGER_RADIUS} {FINGER_HALF_LENGTH}" rgba="{vec(*dark, 1)}" '
         f'contype="0" conaffinity="0" group="{RENDER_GROUP}" mass="0.05"'
     )
     return f"""
-<body name="robot_base" pos="{_v(*ROBOT_BASE)}">
-  {_vis("base_geom", "capsule", dark, size=_v(0.07, 0.03), pos=_v(0, 0, 0.04))}
+<body name="robot_base" pos="{vec(*ROBOT_BASE)}">
+  {vis("base_geom", "capsule", dark, size=vec(0.07, 0.03), pos=vec(0, 0, 0.04))}
   <body name="shoulder_link" gravcomp="1" pos="0 0 {UR5E_D1}">
     <inertial pos="0 0 0" mass="3.7" diaginertia="0.0103 0.0103 0.0067"/>
     <joint name="shoulder_pan" axis="0 0 1" {joint}/>
-    {_vis("shoulder_geom", "capsule", blue, fromto=_v(0, 0, -0.07, 0, 0, 0.03), size="0.06")}
+    {vis("shoulder_geom", "capsule", blue, fromto=vec(0, 0, -0.07, 0, 0, 0.03), size="0.06")}
     <body name="upper_arm_link" gravcomp="1" pos="0 {so} 0" quat="1 0 1 0">
       <inertial pos="0 0 0.2125" mass="8.393" diaginertia="0.133 0.133 0.0151"/>
       <joint name="shoulder_lift" axis="0 1 0" {joint}/>
-      {_vis("upper_arm_geom", "capsule", grey, fromto=_v(0, 0, 0, 0, 0, UR5E_A2), size="0.05")}
-      {_vis("shoulder_knuckle", "capsule", blue, fromto=_v(0, -0.06, 0, 0, 0.03, 0), size="0.058")}
+      {vis("upper_arm_geom", "capsule", grey, fromto=vec(0, 0, 0, 0, 0, UR5E_A2), size="0.05")}
+      {vis("shoulder_knuckle", "capsule", blue, fromto=vec(0, -0.06, 0, 0, 0.03, 0), size="0.058")}
       <body name="forearm_link" gravcomp="1" pos="0 {-eo} {UR5E_A2}">
         <inertial pos="0 0 0.196" mass="2.275" diaginertia="0.0312 0.0312 0.004"/>
         <joint name="elbow" axis="0 1 0" {joint}/>
-        {_vis("forearm_geom", "capsule", grey, fromto=_v(0, 0, 0, 0, 0, UR5E_A3), size="0.04")}
-        {_vis("elbow_knuckle", "capsule", blue, fromto=_v(0, -0.02, 0, 0, 0.07, 0), size="0.05")}
+        {vis("forearm_geom", "capsule", grey, fromto=vec(0, 0, 0, 0, 0, UR5E_A3), size="0.04")}
+        {vis("elbow_knuckle", "capsule", blue, fromto=vec(0, -0.02, 0, 0, 0.07, 0), size="0.05")}
         <body name="wrist_1_link" gravcomp="1" pos="0 0 {UR5E_A3}" quat="1 0 1 0">
           <inertial pos="0 0.127 0" mass="1.219" diaginertia="0.0026 0.0026 0.0021"/>
           <joint name="wrist_1" axis="0 1 0" {joint}/>
           {
-        _vis("wrist_1_geom", "capsule", blue, fromto=_v(0, -0.02, 0, 0, wrist_offset + 0.03, 0), size="0.04")
+        vis("wrist_1_geom", "capsule", blue, fromto=vec(0, -0.02, 0, 0, wrist_offset + 0.03, 0), size="0.04")
     }
           <body name="wrist_2_link" gravcomp="1" pos="0 {wrist_offset} 0">
             <inertial pos="0 0 0.1" mass="1.219" diaginertia="0.0026 0.0026 0.0021"/>
             <joint name="wrist_2" axis="0 0 1" {joint}/>
-            {_vis("wrist_2_geom", "capsule", blue, fromto=_v(0, 0, 0.02, 0, 0, UR5E_D5 + 0.03), size="0.038")}
+            {vis("wrist_2_geom", "capsule", blue, fromto=vec(0, 0, 0.02, 0, 0, UR5E_D5 + 0.03), size="0.038")}
             <body name="wrist_3_link" gravcomp="1" pos="0 0 {UR5E_D5}">
               <inertial pos="0 0.07 0" mass="0.1889" diaginertia="0.0001 0.0001 0.0001"/>
               <joint name="wrist_3" axis="0 1 0" {joint}/>
-              {_vis("wrist_3_geom", "capsule", grey, fromto=_v(0, 0.03, 0, 0, UR5E_D6, 0), size="0.035")}
+              {vis("wrist_3_geom", "capsule", grey, fromto=vec(0, 0.03, 0, 0, UR5E_D6, 0), size="0.035")}
               <body name="gripper" gravcomp="1" pos="0 {UR5E_D6} 0" quat="-1 1 0 0">
                 <inertial pos="0 0 0.05" mass="0.6" diaginertia="0.001 0.001 0.001"/>
-                {_vis("palm", "box", dark, size=_v(0.025, f + 0.015, 0.015), pos=_v(0, 0, 0.075))}
-                {_vis("coupling", "capsule", grey, fromto=_v(0, 0, 0.0, 0, 0, 0.06), size="0.035")}
+                {vis("palm", "box", dark, size=vec(0.025, f + 0.015, 0.015), pos=vec(0, 0, 0.075))}
+                {vis("coupling", "capsule", grey, fromto=vec(0, 0, 0.0, 0, 0, 0.06), size="0.035")}
                 <camera name="wrist" pos="0.06 0 0.05" xyaxes="0 1 0 1 0 0.3" fovy="80"/>
                 <site name="tcp" pos="0 0 0.135" size="0.005" rgba="1 0 0 0"/>
                 <body name="finger_left" gravcomp="1" pos="0 {f} 0.135">
@@ -288,7 +218,7 @@ def _arm() -> str:
                          armature="0.02"/>
                   <geom name="finger_left_pad" {finger_geom}/>
                   {
-        _vis("finger_left_knuckle", "box", dark, size=_v(0.012, 0.008, 0.035), pos=_v(0, 0.004, -0.045))
+        vis("finger_left_knuckle", "box", dark, size=vec(0.012, 0.008, 0.035), pos=vec(0, 0.004, -0.045))
     }
                 </body>
                 <body name="finger_right" gravcomp="1" pos="0 {-f} 0.135">
@@ -296,7 +226,7 @@ def _arm() -> str:
                          armature="0.02"/>
                   <geom name="finger_right_pad" {finger_geom}/>
                   {
-        _vis("finger_right_knuckle", "box", dark, size=_v(0.012, 0.008, 0.035), pos=_v(0, -0.004, -0.045))
+        vis("finger_right_knuckle", "box", dark, size=vec(0.012, 0.008, 0.035), pos=vec(0, -0.004, -0.045))
     }
                 </body>
               </body>
@@ -325,7 +255,7 @@ def scene_xml(config: SceneConfig = SceneConfig()) -> str:
     table_rgb, floor_rgb = (0.78, 0.68, 0.55), (0.35, 0.36, 0.40)
     movable = "\n".join(_movable_body(name) for name in MOVABLE)
     pairs = []
-    fr = _v(config.friction, config.friction, 0.005, 0.0001, 0.0001)
+    fr = vec(config.friction, config.friction, 0.005, 0.0001, 0.0001)
     for name in MOVABLE:
         pairs.append(
             f'<pair geom1="table_plane" geom2="{name}_hull" condim="3" friction="1 1 0.005 0.0001 0.0001"/>'
@@ -357,27 +287,27 @@ def scene_xml(config: SceneConfig = SceneConfig()) -> str:
   <visual><global offwidth="640" offheight="480"/></visual>
   <asset>
     <!-- at least one material: mjx.ray (mujoco-mjx 3.17) fails inside jit for a model without any -->
-    <material name="table_material" rgba="{_v(*table_rgb, 1)}"/>
+    <material name="table_material" rgba="{vec(*table_rgb, 1)}"/>
   </asset>
   <worldbody>
     <light name="sun" pos="0.3 -0.3 2.0" dir="-0.2 0.2 -1" directional="true"/>
-    <geom name="floor" type="plane" size="4 4 0.1" pos="0 0 -0.75" rgba="{_v(*floor_rgb, 1)}" contype="0"
+    <geom name="floor" type="plane" size="4 4 0.1" pos="0 0 -0.75" rgba="{vec(*floor_rgb, 1)}" contype="0"
           conaffinity="0" group="{RENDER_GROUP}"/>
     <geom name="table_top" type="box" size="0.55 0.75 0.02" pos="-0.05 0 -0.02" material="table_material"
           contype="0" conaffinity="0" group="{RENDER_GROUP}"/>
     <geom name="table_plane" type="plane" size="0 0 0.1" rgba="1 1 1 0" contype="0" conaffinity="0"
           group="{COLLISION_GROUP}"/>
-    <camera name="agentview" pos="{_v(*agent_pos)}" xyaxes="{_look_at(agent_pos, agent_target)}" fovy="55"/>
-    <camera name="sideview" pos="{_v(*side_pos)}" xyaxes="{_look_at(side_pos, (0.0, 0.0, 0.05))}" fovy="55"/>
+    <camera name="agentview" pos="{vec(*agent_pos)}" xyaxes="{look_at(agent_pos, agent_target)}" fovy="55"/>
+    <camera name="sideview" pos="{vec(*side_pos)}" xyaxes="{look_at(side_pos, (0.0, 0.0, 0.05))}" fovy="55"/>
     {_arm()}
     {movable}
     <body name="plate" mocap="true" pos="0 0 0">
-      {_vis("plate_geom", "ellipsoid", COLOURS["white"], size=_v(PLATE_RADIUS, PLATE_RADIUS, 0.006))}
-      {_vis("plate_rim", "ellipsoid", (0.8, 0.8, 0.78), size=_v(0.05, 0.05, 0.0075))}
+      {vis("plate_geom", "ellipsoid", COLOURS["white"], size=vec(PLATE_RADIUS, PLATE_RADIUS, 0.006))}
+      {vis("plate_rim", "ellipsoid", (0.8, 0.8, 0.78), size=vec(0.05, 0.05, 0.0075))}
     </body>
     <body name="basket" mocap="true" pos="0 0 0">{_basket()}</body>
     <!-- a static body, not mocap: MJX's kinematics does not carry a mocap body's pose to its children -->
-    <body name="cabinet" pos="{_v(*CABINET_POS, 0)}">{_cabinet()}</body>
+    <body name="cabinet" pos="{vec(*CABINET_POS, 0)}">{_cabinet()}</body>
   </worldbody>
   <contact>
     {chr(10).join(pairs)}

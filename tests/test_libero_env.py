@@ -11,7 +11,7 @@ import jax
 import numpy as np
 import pytest
 
-from sedino_jax.sim import goals, libero, libero_scene, xla
+from sedino_jax.sim import goals, libero, libero_categories, libero_scene, xla
 from sedino_jax.sim.env import EnvConfig, TabletopEnv
 from sedino_jax.sim.libero_env import PLACE_TABLE, LiberoEnv
 
@@ -42,7 +42,7 @@ def test_every_suite_builds_from_its_files(envs):
 def test_four_suites_use_only_categories_of_the_table(envs):
     for suite in libero.LIBERO_SUITES[:4]:
         for _, category in envs[suite].suite_scene.objects + envs[suite].suite_scene.fixtures:
-            assert category in libero_scene.CATEGORIES, (suite, category)
+            assert category in libero_categories.CATEGORIES, (suite, category)
 
 
 def test_goal_tables_hand_read(envs):

@@ -19,6 +19,7 @@ import numpy as np
 from sedino_jax.errors import SedinoError
 from sedino_jax.sim import bddl, goals, libero, libero_scene, render, scene
 from sedino_jax.sim.env import SUITE_ENVS, EnvConfig, State, TabletopEnv, yaw_quat
+from sedino_jax.sim.libero_categories import category
 
 MAX_GOALS = 3
 CANDIDATES = 16  # rejection sampling: candidate positions drawn per instance
@@ -91,7 +92,7 @@ class LiberoEnv(TabletopEnv):
         self.obj_bodies = np.array([m.body(n).id for n in self.object_instances], np.int32)
         self.obj_qpos = np.array([m.jnt_qposadr[m.joint(f"{n}_joint").id] for n in self.object_instances])
         self.obj_dofs = np.array([m.jnt_dofadr[m.joint(f"{n}_joint").id] for n in self.object_instances])
-        self.obj_half = np.array([libero_scene.category(c, False).half for _, c in sc.objects], np.float32)
+        self.obj_half = np.array([category(c, False).half for _, c in sc.objects], np.float32)
         self.fix_bodies = np.array([m.body(n).id for n in self.fixture_instances], np.int32)
         self.joint_names = tuple(j for n, c in sc.fixtures for j in libero_scene.fixture_joints(n, c))
         self.joint_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in self.joint_names], np.int32)
@@ -219,7 +220,7 @@ class LiberoEnv(TabletopEnv):
                         yaw = region.yaw_rotation[0] if region.yaw_rotation else (0.0, 0.0)
                         if n in fix_index:
                             k = fix_index[n]
-                            facing = libero_scene.category(self.suite_scene.fixtures[k][1], True).facing
+                            facing = category(self.suite_scene.fixtures[k][1], True).facing
                             a["fix_rect"][t, k], a["fix_yaw"][t, k] = rect, (yaw[0] - facing, yaw[1] - facing)
                         elif n in obj_index:
                             k = obj_index[n]
@@ -290,7 +291,7 @@ class LiberoEnv(TabletopEnv):
         sc = self.suite_scene
         for (n, cat), fixture in [(x, True) for x in sc.fixtures] + [(x, False) for x in sc.objects]:
             if region.startswith(n + "_"):
-                return self.mj_model.body(n).id, libero_scene.category(cat, fixture).half
+                return self.mj_model.body(n).id, category(cat, fixture).half
         return None
 
     def _joints_of(self, name: str, task: bddl.Task) -> list[int]:
@@ -321,7 +322,7 @@ class LiberoEnv(TabletopEnv):
         k_fix, k_obj, k_yaw, k_joint = jax.random.split(rng, 4)
         fix_present, obj_present = tb.fix_present[task_id], tb.obj_present[task_id]
         fix_r = jnp.asarray(
-            [libero_scene.category(c, True).half[:2] for _, c in self.suite_scene.fixtures]
+            [category(c, True).half[:2] for _, c in self.suite_scene.fixtures]
             or np.zeros((0, 2)),
             jnp.float32,
         )

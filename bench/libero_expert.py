@@ -32,7 +32,7 @@ def main() -> None:
 
     from sedino_jax.sim import libero_expert, xla
     from sedino_jax.sim.env import EnvConfig, TabletopEnv
-    from sedino_jax.sim.libero_env import MAX_GOALS
+    from sedino_jax.sim.libero_tables import MAX_GOALS
 
     env = TabletopEnv(EnvConfig(suite=args.suite))
     tasks = [int(t) for t in args.tasks.split(",")] if args.tasks else list(range(env.num_tasks))

@@ -18,7 +18,6 @@ MODULE_LINES = 400
 ALLOWED_FUNCTIONS: dict[str, str] = {
     # the simulator's code, being reworked for the LIBERO scenes
     "sedino_jax/sim/rollout.py::evaluate": "the rollout loop over rounds of worlds",
-    "sedino_jax/sim/libero_env.py::LiberoEnv._tables": "the per-task tables of the LIBERO env",
     # the policies' code, being reworked with the policy trainer
     "sedino_jax/policies/collect.py::collect": "demonstration collection in rounds",
     "sedino_jax/policies/lerobot.py::export_lerobot": "the LeRobot export, new",
@@ -27,7 +26,6 @@ ALLOWED_FUNCTIONS: dict[str, str] = {
 }
 ALLOWED_MODULES: dict[str, str] = {
     "sedino_jax/sim/rollout.py": "the simulator's, being reworked",
-    "sedino_jax/sim/libero_env.py": "the simulator's, new",
     "sedino_jax/policies/model.py": "the policies', being reworked",
     "train/policy.py": "the policy trainer, being rewritten",
     "eval/policy.py": "the policy evaluation, being reworked",

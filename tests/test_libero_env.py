@@ -13,7 +13,8 @@ import pytest
 
 from sedino_jax.sim import goals, libero, libero_categories, libero_scene, xla
 from sedino_jax.sim.env import EnvConfig, TabletopEnv
-from sedino_jax.sim.libero_env import PLACE_TABLE, LiberoEnv
+from sedino_jax.sim.libero_env import LiberoEnv
+from sedino_jax.sim.libero_tables import PLACE_TABLE
 
 
 @pytest.fixture(scope="module")

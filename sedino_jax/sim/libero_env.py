@@ -1,5 +1,5 @@
 """LIBERO's suites as a TabletopEnv: the same arm, actions, controller, cameras and State, with the scene,
-initial layouts and goals read from the suite's BDDL files (libero_scene.py, goals.py).
+initial layouts and goals read from the suite's BDDL files (libero_scene.py, libero_tables.py, goals.py).
 
 `TabletopEnv(EnvConfig(suite="libero_goal"))` builds a LiberoEnv. A world holds one task of the suite: the
 task's instances are placed from its regions (uniform in the ranges and yaw ranges, rejection of overlaps,
@@ -10,57 +10,24 @@ worlds of every task of the suite.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from sedino_jax.errors import SedinoError
-from sedino_jax.sim import bddl, goals, libero, libero_scene, render, scene
+from sedino_jax.sim import goals, libero, libero_scene, render, scene
 from sedino_jax.sim.env import SUITE_ENVS, EnvConfig, State, TabletopEnv, yaw_quat
 from sedino_jax.sim.libero_categories import category
+from sedino_jax.sim.libero_tables import (
+    MAX_GOALS,
+    PLACE_ON_OBJECT,
+    PLACE_ON_REGION,
+    PLACE_TABLE,
+    build_tables,
+)
 
-MAX_GOALS = 3
 CANDIDATES = 16  # rejection sampling: candidate positions drawn per instance
 WORKSPACE_LO, WORKSPACE_HI = (-0.4, -0.45, 0.02), (0.4, 0.45, 0.45)
-# initial joint states for Open/Close/TurnOn in :init (drawers m, door and knob rad)
-INIT_OPEN = {"drawer": (0.145, 0.16), "door": (1.5, 2.0), "knob": (0.7, 1.0)}
-PLACE_TABLE, PLACE_ON_OBJECT, PLACE_ON_REGION = 0, 1, 2
-
-
-class LiberoTables(NamedTuple):
-    """A suite as arrays by task (T tasks, M objects, F fixtures, J articulated joints, G goals)."""
-
-    obj_present: jax.Array  # (T, M) bool
-    fix_present: jax.Array  # (T, F) bool
-    obj_place: jax.Array  # (T, M) int32 PLACE_*
-    obj_rect: jax.Array  # (T, M, 4) x_min y_min x_max y_max (table regions, our frame)
-    obj_yaw: jax.Array  # (T, M, 2)
-    obj_target: jax.Array  # (T, M) int32: object index (PLACE_ON_OBJECT) or region slot (PLACE_ON_REGION)
-    fix_rect: jax.Array  # (T, F, 4)
-    fix_yaw: jax.Array  # (T, F, 2) body yaw range (BDDL yaw - the category's facing)
-    joint_init: jax.Array  # (T, J, 2) initial range
-    goal_kind: jax.Array  # (T, G) int32 goals.KINDS
-    goal_obj: jax.Array  # (T, G) int32 object index (On / In)
-    goal_region: jax.Array  # (T, G) int32 region slot (On / In)
-    goal_joint: jax.Array  # (T, G) int32 joint index (Open / Close / TurnOn / TurnOff)
-    region_body: jax.Array  # (T, G) int32 body id of the goal region's frame (0 = world: a table region)
-    region_centre: jax.Array  # (T, G, 3)
-    region_half: jax.Array  # (T, G, 3)
-    max_steps: jax.Array  # (T,) int32
-
-
-class _Region(NamedTuple):
-    body: int
-    centre: tuple
-    half: tuple
-    support_z: float  # height of the surface in the body frame (for placing)
-
-
-def _rect(region: bddl.Region, shift: float) -> tuple:
-    x0, y0, x1, y1 = region.ranges[0]
-    return (x0 + shift, y0, x1 + shift, y1)
 
 
 LIBERO_GOAL = EnvConfig(suite="libero_goal")
@@ -106,7 +73,10 @@ class LiberoEnv(TabletopEnv):
         self.base_rgb = np.array(m.geom_rgba[:, :3], np.float32)
         mat = m.geom_matid >= 0
         self.base_rgb[mat] = m.mat_rgba[m.geom_matid[mat], :3]
-        self.tables = self._tables()
+        self.tables, self.place_slots = build_tables(self)  # the task tables, and the region slots of reset
+        self.slot_body = np.array([r.body for r in self.place_slots] or [0], np.int32)
+        self.slot_centre = np.array([r.centre for r in self.place_slots] or [(0, 0, 0)], np.float32)
+        self.slot_surface = np.array([r.support_z for r in self.place_slots] or [0.0], np.float32)
         self.home_qpos = self._solve_home()
 
     @staticmethod
@@ -150,165 +120,6 @@ class LiberoEnv(TabletopEnv):
             else:
                 ids[g] = self.object_names.index("table")
         return ids
-
-    # ---------------------------------------------------------------- task tables
-    def _regions(self) -> dict[str, _Region]:
-        """Every fixture and object sub-region of the suite by LIBERO's full name, in its body's frame."""
-        m, out = self.mj_model, {}
-        for name, cat in self.suite_scene.fixtures + self.suite_scene.objects:
-            for full, sub in libero_scene.sub_regions(name, cat).items():
-                body = m.body(sub.body or name).id
-                out[full] = _Region(body, sub.centre, sub.half, sub.centre[2] - sub.half[2])
-        return out
-
-    def _tables(self) -> LiberoTables:
-        T, M, F, J, G = (
-            self.num_tasks,
-            len(self.obj_bodies),
-            len(self.fix_bodies),
-            len(self.joint_names),
-            MAX_GOALS,
-        )
-        obj_index = {n: i for i, n in enumerate(self.object_instances)}
-        fix_index = {n: i for i, n in enumerate(self.fixture_instances)}
-        regions = self._regions()
-        slots: list[_Region] = []  # region slots that objects are placed on at reset
-
-        def slot(region: _Region) -> int:
-            slots.append(region)
-            return len(slots) - 1
-
-        a = {
-            k: np.zeros(s, np.float32)
-            for k, s in dict(
-                obj_rect=(T, M, 4),
-                obj_yaw=(T, M, 2),
-                fix_rect=(T, F, 4),
-                fix_yaw=(T, F, 2),
-                joint_init=(T, J, 2),
-                region_centre=(T, G, 3),
-                region_half=(T, G, 3),
-            ).items()
-        }
-        i = {
-            k: np.zeros(s, np.int32)
-            for k, s in dict(
-                obj_place=(T, M),
-                obj_target=(T, M),
-                goal_kind=(T, G),
-                goal_obj=(T, G),
-                goal_region=(T, G),
-                goal_joint=(T, G),
-                region_body=(T, G),
-            ).items()
-        }
-        obj_present, fix_present = np.zeros((T, M), bool), np.zeros((T, F), bool)
-        for t, task in enumerate(self.task_list):
-            shift = libero_scene.ROBOT_SHIFT.get(task.problem, 0.16)
-            for n in task.objects:
-                obj_present[t, obj_index[n]] = True
-            for n in task.fixtures:
-                if n in fix_index:
-                    fix_present[t, fix_index[n]] = True
-            for p in task.init:
-                target = p.args[-1]
-                if p.name in ("on", "in"):
-                    n = p.args[0]
-                    region = task.regions.get(target)
-                    if region is not None and region.ranges:  # a table region
-                        rect = _rect(region, shift)
-                        yaw = region.yaw_rotation[0] if region.yaw_rotation else (0.0, 0.0)
-                        if n in fix_index:
-                            k = fix_index[n]
-                            facing = category(self.suite_scene.fixtures[k][1], True).facing
-                            a["fix_rect"][t, k], a["fix_yaw"][t, k] = rect, (yaw[0] - facing, yaw[1] - facing)
-                        elif n in obj_index:
-                            k = obj_index[n]
-                            a["obj_rect"][t, k], a["obj_yaw"][t, k] = rect, yaw
-                    elif n in obj_index and target in obj_index:
-                        i["obj_place"][t, obj_index[n]] = PLACE_ON_OBJECT
-                        i["obj_target"][t, obj_index[n]] = obj_index[target]
-                    elif n in obj_index and target in regions:
-                        i["obj_place"][t, obj_index[n]] = PLACE_ON_REGION
-                        i["obj_target"][t, obj_index[n]] = slot(regions[target])
-                elif p.name in ("open", "close", "turnon", "turnoff"):
-                    for j in self._joints_of(target, task):
-                        rng = INIT_OPEN[self.joint_kind[j]] if p.name in ("open", "turnon") else (0.0, 0.0)
-                        a["joint_init"][t, j] = rng
-            if len(task.goal) > G:
-                raise SedinoError(
-                    f"{task.source}: {len(task.goal)} goal predicates; at most {G} are supported"
-                )
-            for g, p in enumerate(task.goal):
-                i["goal_kind"][t, g] = goals.KINDS[p.name]
-                if p.name in ("on", "in"):
-                    n, target = p.args
-                    if n not in obj_index:
-                        raise SedinoError(
-                            f"{task.source}:{p.line}: {p.name} of {n!r}; expected a movable object"
-                        )
-                    i["goal_obj"][t, g] = obj_index[n]
-                    region = task.regions.get(target)
-                    if target in obj_index:  # On another object: its collision box
-                        k = obj_index[target]
-                        i["region_body"][t, g] = self.obj_bodies[k]
-                        a["region_half"][t, g] = self.obj_half[k]
-                    elif target in regions:
-                        r = regions[target]
-                        i["region_body"][t, g] = r.body
-                        a["region_centre"][t, g], a["region_half"][t, g] = r.centre, r.half
-                    elif region is not None and region.ranges:  # a table region
-                        x0, y0, x1, y1 = _rect(region, shift)
-                        a["region_centre"][t, g] = ((x0 + x1) / 2, (y0 + y1) / 2, 0.0)
-                        a["region_half"][t, g] = ((x1 - x0) / 2, (y1 - y0) / 2, 0.0)
-                    elif self._owner(target) is not None:  # a region of a category outside the table
-                        body, half = self._owner(target)
-                        i["region_body"][t, g] = body
-                        a["region_centre"][t, g], a["region_half"][t, g] = (0.0, 0.0, half[2]), half
-                    else:
-                        raise SedinoError(f"{task.source}:{p.line}: no region {target!r} in this scene")
-                else:
-                    joints = self._joints_of(p.args[0], task)
-                    if not joints:
-                        raise SedinoError(f"{task.source}:{p.line}: {p.args[0]!r} has no joint for {p.name}")
-                    i["goal_joint"][t, g] = joints[0]
-        self.place_slots = slots
-        self.slot_body = np.array([r.body for r in slots] or [0], np.int32)
-        self.slot_centre = np.array([r.centre for r in slots] or [(0, 0, 0)], np.float32)
-        self.slot_surface = np.array([r.support_z for r in slots] or [0.0], np.float32)
-        max_steps = np.full(T, libero.MAX_STEPS[self.config.suite], np.int32)
-        return LiberoTables(
-            obj_present=jnp.asarray(obj_present),
-            fix_present=jnp.asarray(fix_present),
-            **{k: jnp.asarray(v) for k, v in a.items()},
-            **{k: jnp.asarray(v) for k, v in i.items()},
-            max_steps=jnp.asarray(max_steps),
-        )
-
-    def _owner(self, region: str):
-        """(body id, half extents) of the instance a region name starts with: its whole block stands for a
-        region the category table does not describe (libero_90's other fixtures and objects)."""
-        sc = self.suite_scene
-        for (n, cat), fixture in [(x, True) for x in sc.fixtures] + [(x, False) for x in sc.objects]:
-            if region.startswith(n + "_"):
-                return self.mj_model.body(n).id, category(cat, fixture).half
-        return None
-
-    def _joints_of(self, name: str, task: bddl.Task) -> list[int]:
-        """Joint indices an Open/Close/TurnOn argument acts on: a drawer region, or a fixture's joints."""
-        for n, cat in self.suite_scene.fixtures:
-            if name == n:
-                return [
-                    self.joint_names.index(j)
-                    for j in libero_scene.fixture_joints(n, cat)
-                    if "drawer" not in j or len(libero_scene.fixture_joints(n, cat)) == 1
-                ]
-            if name.startswith(n + "_"):
-                level = name[len(n) + 1 :].removesuffix("_region")
-                joint = f"{n}_drawer_{level}_slide"
-                if joint in self.joint_names:
-                    return [self.joint_names.index(joint)]
-        return []
 
     # ---------------------------------------------------------------- per-world model
     def world_model(self, info: dict):

@@ -47,7 +47,7 @@ def _target(env, data, tb, task: jax.Array, g: jax.Array) -> tuple[jax.Array, ja
 
 def act(env, state: State, es: ExpertState) -> tuple[jax.Array, ExpertState]:
     """(5,) action and the next expert state for one world of a LiberoEnv."""
-    from sedino_jax.sim.libero_env import MAX_GOALS
+    from sedino_jax.sim.libero_tables import MAX_GOALS
 
     data, info, tb = state.data, state.info, env.tables
     task = info["task_id"]

@@ -358,7 +358,7 @@ MUTANTS = [
            'order = np.lexsort((arrays["episode"], arrays["step"]))',
            "the LeRobot export orders frames by step before episode",
            ("tests/test_lerobot_export.py::test_png_export_reads_back_frame_for_frame_in_lerobots_reader",)),
-    Mutant("export-quantile-target", "sedino_jax/policies/lerobot.py",
+    Mutant("export-quantile-target", "sedino_jax/policies/lerobot_stats.py",
            "values.append(_quantile(hist.astype(np.float64), edges, q * m))",
            "values.append(_quantile(hist.astype(np.float64), edges, q * (m - 1)))",
            "the export's histogram quantiles aim at q (M - 1) samples, not LeRobot's q M",

@@ -20,7 +20,6 @@ ALLOWED_FUNCTIONS: dict[str, str] = {
     "sedino_jax/sim/rollout.py::evaluate": "the rollout loop over rounds of worlds",
     # the policies' code, being reworked with the policy trainer
     "sedino_jax/policies/collect.py::collect": "demonstration collection in rounds",
-    "sedino_jax/policies/lerobot.py::export_lerobot": "the LeRobot export, new",
     "eval/policy.py::evaluate_host": "the host-side evaluation loop",
     "eval/remote.py::evaluate_remote": "the remote-policy evaluation loop, new",
 }

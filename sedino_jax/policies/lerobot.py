@@ -16,10 +16,11 @@ libsvtav1, yuv420p, GOP 2, CRF 30; PyAV) or `image` (PNG bytes inside the parque
 `observation.state` (12,) float32 (the env's proprioception), `action` (5,) float32 (dx, dy, dz, dyaw,
 gripper), and the instruction as each frame's task. fps = 1 / control period (20).
 
-The stats are LeRobot's (`compute_episode_stats` then `aggregate_stats`, episode by episode): numbers over
-all frames, its 5000-bin histogram quantiles, images per channel in [0, 1] over the frames it samples. One
-deliberate difference: LeRobot (lerobot-dataset 0.4.4) squares the uint8 pixels in uint8, which wraps and
-gives image std 0; here image moments are taken in float64, so image std is the real one.
+The stats are LeRobot's (`compute_episode_stats` then `aggregate_stats`, episode by episode; computed in
+`lerobot_stats`): numbers over all frames, its 5000-bin histogram quantiles, images per channel in [0, 1]
+over the frames it samples. One deliberate difference: LeRobot (lerobot-dataset 0.4.4) squares the uint8
+pixels in uint8, which wraps and gives image std 0; here image moments are taken in float64, so image std
+is the real one.
 
 Everything goes into one data file and one video per camera (LeRobot rolls over at 100 / 200 MB; a
 collection here is far smaller). Needs the `lerobot` extra: pyarrow, pandas, av.
@@ -30,16 +31,15 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from sedino_jax.errors import SedinoError
 from sedino_jax.io import check_replaceable, claim_output_dir
+from sedino_jax.policies.lerobot_stats import aggregate, feature_stats, image_stats, jsonable
 
 CODEBASE_VERSION = "v3.0"
-QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
-QUANTILE_BINS = 5000
 IMAGE_MODES = ("video", "png")
 VIDEO_CODECS = ("libsvtav1", "h264", "hevc")
 MIN_SVTAV1_SIDE = 32  # SVT-AV1 3.0 crashes the process (SIGFPE) on frames of 24 pixels and less
@@ -69,94 +69,6 @@ def _require():
             'the LeRobot export needs the lerobot extra: pip install "sedino-jax[lerobot]"'
         ) from None
     return pa, pq, pd
-
-
-# ------------------------------------------------------------------------------------------ stats
-def _quantile(hist: np.ndarray, edges: np.ndarray, target: float) -> float:
-    """LeRobot's histogram quantile: linear inside the bin where the cumulative count reaches target."""
-    cumsum = np.cumsum(hist)
-    idx = int(np.searchsorted(cumsum, target))
-    if idx == 0:
-        return float(edges[0])
-    if idx >= len(cumsum):
-        return float(edges[-1])
-    before = cumsum[idx - 1]
-    inside = cumsum[idx] - before
-    if inside == 0:
-        return float(edges[idx])
-    return float(edges[idx] + (target - before) / inside * (edges[idx + 1] - edges[idx]))
-
-
-def feature_stats(rows: np.ndarray, count: int | None = None) -> dict[str, np.ndarray]:
-    """Stats of rows (M, D) per column, as LeRobot's `get_feature_stats` computes them (one batch):
-    min, max, mean, std (from the mean of squares), count (M unless given) and histogram quantiles."""
-    rows = np.asarray(rows)
-    m, d = rows.shape
-    if m < 2:  # LeRobot's basic stats: the quantiles are the mean
-        out = {"min": rows.min(0), "max": rows.max(0), "mean": rows.mean(0), "std": rows.std(0)}
-        out.update({f"q{int(q * 100):02d}": out["mean"].copy() for q in QUANTILES})
-        out["count"] = np.array([count if count is not None else m])
-        return _order(out)
-    mean = rows.mean(0)
-    mean_sq = (rows * rows).mean(0)
-    lo, hi = rows.min(0), rows.max(0)
-    out = {"min": lo, "max": hi, "mean": mean, "std": np.sqrt(np.maximum(0, mean_sq - mean**2)),
-           "count": np.array([count if count is not None else m])}
-    for q in QUANTILES:
-        values = []
-        for i in range(d):
-            edges = np.linspace(lo[i] - 1e-10, hi[i] + 1e-10, QUANTILE_BINS + 1)
-            hist, _ = np.histogram(rows[:, i], bins=edges)
-            values.append(_quantile(hist.astype(np.float64), edges, q * m))
-        out[f"q{int(q * 100):02d}"] = np.asarray(values)
-    return out
-
-
-def _order(stats: dict) -> dict:
-    keys = ["min", "max", "mean", "std", "count"] + [f"q{int(q * 100):02d}" for q in QUANTILES]
-    return {k: stats[k] for k in keys}
-
-
-def sample_indices(n: int) -> np.ndarray:
-    """The frames LeRobot samples from an episode of n frames for image stats (all of them below 100)."""
-    num = max(min(n, 100), min(int(n**0.75), 10_000))
-    return np.round(np.linspace(0, n - 1, num)).astype(int)
-
-
-def image_stats(frames: np.ndarray) -> dict[str, np.ndarray]:
-    """(L, H, W, 3) uint8 frames -> per-channel stats (3, 1, 1) in [0, 1] over LeRobot's sampled frames
-    (sides of 300 pixels and more strided down as LeRobot does); count = frames sampled."""
-    picked = frames[sample_indices(len(frames))]  # (K, H, W, 3)
-    h, w = picked.shape[1:3]
-    if max(h, w) >= 300:
-        step = int(w / 150) if w > h else int(h / 150)
-        picked = picked[:, ::step, ::step]
-    rows = picked.reshape(-1, 3).astype(np.float64)  # float64: LeRobot's uint8 squares wrap (see top)
-    stats = feature_stats(rows, count=len(picked))
-    return {k: v if k == "count" else np.asarray(v, np.float64).reshape(3, 1, 1) / 255.0
-            for k, v in stats.items()}
-
-
-def aggregate(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """LeRobot's `aggregate_feature_stats` of two stats blocks: count-weighted means, pooled variance,
-    elementwise min / max, count-weighted quantiles."""
-    counts = np.stack([a["count"], b["count"]])  # (2, 1)
-    means = np.stack([a["mean"], b["mean"]])
-    total = counts.sum(0)
-    while counts.ndim < means.ndim:
-        counts = counts[..., None]
-    mean = (means * counts).sum(0) / total
-    var = ((np.stack([a["std"] ** 2, b["std"] ** 2]) + (means - mean) ** 2) * counts).sum(0) / total
-    out = {"min": np.minimum(a["min"], b["min"]), "max": np.maximum(a["max"], b["max"]), "mean": mean,
-           "std": np.sqrt(var), "count": total}
-    for q in QUANTILES:
-        k = f"q{int(q * 100):02d}"
-        out[k] = (np.stack([a[k], b[k]]) * counts).sum(0) / total
-    return out
-
-
-def _jsonable(stats: dict) -> dict:
-    return {k: np.asarray(v).tolist() for k, v in stats.items()}
 
 
 # ------------------------------------------------------------------------------------------ video
@@ -237,38 +149,8 @@ def check_export_target(out: Path, overwrite: bool) -> bool:
     return True
 
 
-def export_lerobot(
-    demos: str | os.PathLike,
-    out: str | os.PathLike,
-    *,
-    images: str = "video",
-    vcodec: str = "libsvtav1",
-    robot_type: str = "sedino-tabletop",
-    overwrite: bool = False,
-    progress: bool = True,
-) -> dict:
-    """Write the demonstrations in `demos` (a `sedino collect` folder) as a LeRobot v3.0 dataset at
-    `out`; returns {"episodes", "frames", "tasks", "fps", "features", "path"}."""
-    from tqdm import tqdm
-
-    from sedino_jax.policies.data import DemoDataset
-
-    pa, pq, pd = _require()
-    if images not in IMAGE_MODES:
-        raise SedinoError(f"--images must be one of {', '.join(IMAGE_MODES)}, got {images!r}")
-    if vcodec not in VIDEO_CODECS:
-        raise SedinoError(f"--vcodec must be one of {', '.join(VIDEO_CODECS)}, got {vcodec!r}")
-    ds = DemoDataset(demos)
-    out = Path(out)
-    check_export_target(out, overwrite)
-    claim_output_dir(out, EXPORT_KIND, overwrite=overwrite, outputs=EXPORT_OUTPUTS, what="OUT")
-    fps = int(round(1.0 / float(ds.index["control_dt"])))
-    arrays = ds.arrays("proprio", "action", "episode", "step")
-    cams = list(ds.cameras)
-    frames = ds.arrays(*[f"image_{c}" for c in cams])
-    size = ds.image_size
-    tasks = list(dict.fromkeys(e["instruction"] for e in ds.episodes))  # first-seen order, as LeRobot
-    task_index = {t: i for i, t in enumerate(tasks)}
+def _features(cams: list[str], size: int, images: str) -> dict[str, Any]:
+    """info.json's features in LeRobot's order: the cameras, the state, the action, LeRobot's defaults."""
     dtype = "video" if images == "video" else "image"
     features: dict[str, Any] = {}
     for c in cams:
@@ -278,16 +160,42 @@ def export_lerobot(
                                      "names": list(STATE_NAMES)}
     features["action"] = {"dtype": "float32", "shape": [len(ACTION_NAMES)], "names": list(ACTION_NAMES)}
     features.update(json.loads(json.dumps(DEFAULT_FEATURES)))
+    return features
 
-    # ---- per frame (rows in episode order; an episode's rows are contiguous in the npz shards)
+
+class _Frames(NamedTuple):
+    """Every frame of the demonstrations, in episode order (S frames)."""
+
+    order: np.ndarray  # (S,) the frame's row in the npz arrays
+    episode: np.ndarray  # (S,) int64
+    frame_index: np.ndarray  # (S,) int64
+    state: np.ndarray  # (S, 12) float32
+    action: np.ndarray  # (S, 5) float32
+    instr: np.ndarray  # (S,) int64 task index
+    timestamp: np.ndarray  # (S,) float64 in the stats (LeRobot stacks Python floats), float32 on disk
+
+
+def _frames(ds: Any, arrays: dict[str, np.ndarray], task_index: dict[str, int], fps: int) -> _Frames:
+    """The frames of `arrays` (proprio, action, episode, step) sorted by episode, then step."""
+    # rows in episode order; an episode's rows are contiguous in the npz shards
     order = np.lexsort((arrays["step"], arrays["episode"]))
-    n = len(order)
     episode = arrays["episode"][order].astype(np.int64)
     frame_index = arrays["step"][order].astype(np.int64)
     state = arrays["proprio"][order].astype(np.float32)  # (S, 12)
     action = arrays["action"][order].astype(np.float32)  # (S, 5)
     instr = np.asarray([task_index[ds.episodes[int(e)]["instruction"]] for e in episode], np.int64)
-    timestamp = frame_index / fps  # float64 in the stats (LeRobot stacks Python floats), float32 on disk
+    timestamp = frame_index / fps
+    return _Frames(order, episode, frame_index, state, action, instr, timestamp)
+
+
+def _write_data(out: Path, fr: _Frames, frames: dict[str, np.ndarray], cams: list[str], images: str,
+                progress: bool) -> None:
+    """data/chunk-000/file-000.parquet: one row per frame (with the PNG bytes when images="png")."""
+    from tqdm import tqdm
+
+    pa, pq, _ = _require()
+    order, episode, frame_index, state, action, instr, timestamp = fr
+    n = len(order)
     columns: dict[str, Any] = {
         "observation.state": pa.FixedSizeListArray.from_arrays(pa.array(state.reshape(-1)), len(STATE_NAMES)),
         "action": pa.FixedSizeListArray.from_arrays(pa.array(action.reshape(-1)), len(ACTION_NAMES)),
@@ -309,15 +217,13 @@ def export_lerobot(
     (out / "data" / "chunk-000").mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.table(columns), out / DATA_FILE, compression="snappy")
 
-    # ---- videos: each camera's episodes back to back in one file
-    if images == "video":
-        for c in tqdm(cams, desc="encode videos", unit="camera", disable=not progress):
-            key = f"observation.images.{c}"
-            path = out / VIDEO_PATH.format(video_key=key, chunk_index=0, file_index=0)
-            encode_video(frames[f"image_{c}"][order], path, fps, vcodec)
-            features[key]["info"] = video_info(path)
 
-    # ---- per episode: metadata and stats, aggregated episode by episode as LeRobot does
+def _episode_rows(ds: Any, fr: _Frames, frames: dict[str, np.ndarray], cams: list[str], images: str,
+                  fps: int) -> tuple[dict[str, list], dict, int]:
+    """meta/episodes' columns (per episode: its metadata and stats), the dataset's stats (aggregated
+    episode by episode as LeRobot does) and the number of episodes."""
+    order, episode, frame_index, state, action, instr, timestamp = fr
+    n = len(order)
     starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
     ends = np.r_[starts[1:], n]
     rows: dict[str, list] = {}
@@ -360,27 +266,75 @@ def export_lerobot(
         row["meta/episodes/file_index"] = 0
         for key, value in row.items():
             rows.setdefault(key, []).append(value)
+    return rows, total_stats, len(starts)
+
+
+def export_lerobot(
+    demos: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    images: str = "video",
+    vcodec: str = "libsvtav1",
+    robot_type: str = "sedino-tabletop",
+    overwrite: bool = False,
+    progress: bool = True,
+) -> dict:
+    """Write the demonstrations in `demos` (a `sedino collect` folder) as a LeRobot v3.0 dataset at
+    `out`; returns {"episodes", "frames", "tasks", "fps", "features", "path"}."""
+    from tqdm import tqdm
+
+    from sedino_jax.policies.data import DemoDataset
+
+    pa, pq, pd = _require()
+    if images not in IMAGE_MODES:
+        raise SedinoError(f"--images must be one of {', '.join(IMAGE_MODES)}, got {images!r}")
+    if vcodec not in VIDEO_CODECS:
+        raise SedinoError(f"--vcodec must be one of {', '.join(VIDEO_CODECS)}, got {vcodec!r}")
+    ds = DemoDataset(demos)
+    out = Path(out)
+    check_export_target(out, overwrite)
+    claim_output_dir(out, EXPORT_KIND, overwrite=overwrite, outputs=EXPORT_OUTPUTS, what="OUT")
+    fps = int(round(1.0 / float(ds.index["control_dt"])))
+    arrays = ds.arrays("proprio", "action", "episode", "step")
+    cams = list(ds.cameras)
+    frames = ds.arrays(*[f"image_{c}" for c in cams])
+    tasks = list(dict.fromkeys(e["instruction"] for e in ds.episodes))  # first-seen order, as LeRobot
+    features = _features(cams, ds.image_size, images)
+    fr = _frames(ds, arrays, {t: i for i, t in enumerate(tasks)}, fps)
+    _write_data(out, fr, frames, cams, images, progress)
+
+    # ---- videos: each camera's episodes back to back in one file
+    if images == "video":
+        for c in tqdm(cams, desc="encode videos", unit="camera", disable=not progress):
+            key = f"observation.images.{c}"
+            path = out / VIDEO_PATH.format(video_key=key, chunk_index=0, file_index=0)
+            encode_video(frames[f"image_{c}"][fr.order], path, fps, vcodec)
+            features[key]["info"] = video_info(path)
+
+    # ---- meta: the episodes table, the tasks, the stats and info.json
+    rows, total_stats, episodes = _episode_rows(ds, fr, frames, cams, images, fps)
+    n = len(fr.order)
     (out / "meta" / "episodes" / "chunk-000").mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.Table.from_pydict(rows), out / EPISODES_FILE, compression="snappy")
     pd.DataFrame({"task_index": range(len(tasks))}, index=tasks).to_parquet(out / "meta" / "tasks.parquet")
     (out / "meta" / "stats.json").write_text(
-        json.dumps({f: _jsonable(s) for f, s in total_stats.items()}, indent=4) + "\n"
+        json.dumps({f: jsonable(s) for f, s in total_stats.items()}, indent=4) + "\n"
     )
     info = {
         "codebase_version": CODEBASE_VERSION,
         "robot_type": robot_type,
-        "total_episodes": len(starts),
+        "total_episodes": episodes,
         "total_frames": n,
         "total_tasks": len(tasks),
         "chunks_size": 1000,
         "data_files_size_in_mb": 100,
         "video_files_size_in_mb": 200,
         "fps": fps,
-        "splits": {"train": f"0:{len(starts)}"},
+        "splits": {"train": f"0:{episodes}"},
         "data_path": DATA_PATH,
         "video_path": VIDEO_PATH if images == "video" else None,
         "features": features,
     }
     (out / "meta" / "info.json").write_text(json.dumps(info, indent=4) + "\n")
-    return {"episodes": len(starts), "frames": n, "tasks": len(tasks), "fps": fps,
+    return {"episodes": episodes, "frames": n, "tasks": len(tasks), "fps": fps,
             "features": list(features), "path": str(out)}

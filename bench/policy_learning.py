@@ -51,6 +51,9 @@ SETTINGS = {
     ),
 }  # fmt: skip
 EXPERT, RANDOM, LEARNED = 0, 1, 2
+# ACT's temporal ensemble of the last 8 chunks: on spatial (20 demonstrations per task, 12,000 steps) the
+# state policy solved 0.99 of 100 held-out episodes with it and 0.81 executing each chunk's first action
+EXECUTION = "ensemble"
 HELD_OUT_SEED = 10_000
 
 
@@ -161,7 +164,7 @@ def train_state(demos: Path, out: Path, clip: str, towers, s: dict, seed: int = 
     cfg = PolicyTrainConfig(
         demos=str(demos), out=str(out), encoder="state", clip=clip, steps=s["steps"],
         batch_size=s["batch_size"], lr=1e-3, width=s["width"], mlp_dim=s["mlp_dim"], horizon=8,
-        save_every=s["steps"], val_fraction=0.1, ema=0.999, seed=seed,
+        execution=EXECUTION, save_every=s["steps"], val_fraction=0.1, ema=0.999, seed=seed,
     )  # fmt: skip
     t0 = time.perf_counter()
     report = train_policy(cfg, towers=towers, progress=False)
@@ -179,7 +182,7 @@ def suite_run(suite: str, s: dict, work: Path, clip: str, towers, curve: bool) -
 
     env = TabletopEnv(EnvConfig(suite=suite))
     config = PolicyConfig(encoder="state", horizon=8, width=s["width"], mlp_dim=s["mlp_dim"],
-                          pool="attention", text_dim=towers.text_dim)  # fmt: skip
+                          pool="attention", execution=EXECUTION, text_dim=towers.text_dim)  # fmt: skip
     untrained = PolicyModel(config, init_params(config, 0), towers)
     worlds, _, _ = rollout.plan_rounds(s["num_envs"], s["episodes"] * env.num_tasks, jax.default_backend())
     budget = int(np.asarray(env.tables.max_steps).max())
@@ -251,7 +254,8 @@ def image_policies(suite: str, s: dict, work: Path, weights: dict) -> dict:
                 demos=str(demos), out=str(work / f"{suite}-{encoder}"), encoder=encoder, clip=weights["clip"],
                 dinov2=weights["dinov2"], aligner=weights.get("aligner"), steps=steps,
                 batch_size=s["batch_size"], width=s["width"], mlp_dim=s["mlp_dim"], save_every=steps,
-                val_fraction=0.1, tower_size=112, cameras=("agentview", "wrist") if encoder == "cnn" else (),
+                val_fraction=0.1, execution=EXECUTION, tower_size=112,
+                cameras=("agentview", "wrist") if encoder == "cnn" else (),
                 encoder_options={"width": s.get("cnn_width", 1.0)} if encoder == "cnn" else {},
             )  # fmt: skip
             train_policy(cfg, progress=False)

@@ -60,7 +60,7 @@ class PolicyTrainConfig:
     weight_decay: float = 1e-4
     warmup: int = 100
     horizon: int = 8
-    execution: str = "first"
+    execution: str = "ensemble"  # ACT's temporal ensemble (see PolicyConfig); "first" re-plans every step
     pool: str = ""  # "attention" (the default, "") or "flatten" (see PolicyHead)
     width: int = 256
     mlp_dim: int = 512

@@ -116,8 +116,8 @@ def _register_policy(trainers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--execution",
         choices=("first", "ensemble"),
-        default="first",
-        help="execute each chunk's first action, or a temporal ensemble of the last H chunks",
+        default="ensemble",
+        help="a temporal ensemble of the last H chunks (ACT's; the default), or each chunk's first action",
     )
     p.add_argument("--grid", type=int, default=4, help="patch tokens pooled to GRID x GRID")
     p.add_argument("--tower-size", type=int, default=224, help="DINOv2 input side (multiple of 14)")

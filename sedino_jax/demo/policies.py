@@ -66,8 +66,9 @@ class SwitchPolicy:
 
 MODES = {"expert": 0, "cloned": 1, "random": 2, "state": 3}
 POLICIES = ("expert", "cloned", "state", "random")  # the order of the summary, tables and figures
-# the state policy's head: all 10 object tokens read at once, 8-step chunks (bench/policy_learning.py's)
-STATE_HEAD = dict(encoder="state", horizon=8, width=128, mlp_dim=256, pool="attention")
+# the state policy's head: attention over the 10 object tokens, 8-step chunks run as ACT's temporal ensemble
+# (bench/policy_learning.py's)
+STATE_HEAD = dict(encoder="state", horizon=8, width=128, mlp_dim=256, pool="attention", execution="ensemble")
 
 
 def run_episodes(program, env, params, table, episodes, seed: int, worlds: int) -> dict:
@@ -184,7 +185,9 @@ def _rollout_program(args, settings: Settings, dino, clip, phi) -> _Rollouts:
     s = settings.policy_image
     env = TabletopEnv(EnvConfig(suite=args.suite, camera="agentview", image_size=(s, s)))
     towers = Towers("sedino", clip=clip, dinov2=dino, aligner=phi, tower_size=s, grid=2)
-    head = dict(encoder="sedino", horizon=4, width=64, mlp_dim=128, grid=2, tower_size=s)
+    head = dict(
+        encoder="sedino", horizon=4, width=64, mlp_dim=128, grid=2, tower_size=s, execution="ensemble"
+    )
     config = PolicyConfig(
         **head, image_size=s, max_tags=towers.max_tags, dim=towers.dim, text_dim=towers.text_dim
     )

@@ -1211,6 +1211,11 @@ def test_a_run_without_an_owner_marker_is_refused_with_the_command_that_adopts_i
                               f"{aligner_run / 'checkpoints'}) but no {OWNER_FILE} marker")
         assert "adopt_run" in err and "from step 0" in err  # no manifest: --resume will start again
         assert snapshot(aligner_run) == before
+    # a user's folder that merely has a numbered folder where train states go: the plain refusal
+    user = _user_folder(tmp_path / "user", "state")
+    (user / "state" / "5").mkdir()
+    rc, _, err = run_cli(_policy_argv(towers, state_demos / "demos", user), capsys)
+    assert_one_line_error(rc, err, "train", "it has no .sedino-owner.json marker, so it is not a folder")
     # a policy run whose marker was lost (copied without its hidden files)
     run = tmp_path / "policy-run"
     argv = _policy_argv(towers, state_demos / "demos", run, "--steps", "2", "--save-every", "2",

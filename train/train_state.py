@@ -162,7 +162,8 @@ def check_unmarked_run(out: str | os.PathLike, kind: str, state_dir: str) -> Non
     root = out / state_dir
     if read_owner(out) is not None or not root.is_dir() or root.is_symlink():
         return
-    steps = sorted(int(p.name) for p in root.iterdir() if p.name.isdigit() and p.is_dir())
+    steps = sorted(int(p.name) for p in root.iterdir() if p.name.isdigit() and p.is_dir() and (  # Orbax's
+        (p / "_CHECKPOINT_METADATA").is_file() or (p / STATE_MANIFEST).is_file()))
     if not steps:
         return
     # JSON strings are Python literals in double quotes: the shell's single quotes stay unescaped

@@ -15,6 +15,7 @@ already succeeded or run out of steps), marked `"partial": true` with the error.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import weakref
 from collections.abc import Sequence
@@ -85,6 +86,151 @@ def _ask(client: RemoteClient, obs: dict, prompts: list[str], remote_batch: int,
     return np.concatenate([np.asarray(r["actions"]) for r in client.infer_many(reqs)])
 
 
+@dataclasses.dataclass
+class _Session:
+    """One remote evaluation: the client, the conventions of its requests, and the running totals."""
+
+    client: RemoteClient
+    cameras: list[str]
+    size: int  # the frames' side (the env renders at it)
+    execution: str
+    decay: float
+    replan_steps: int
+    remote_batch: int
+    request: dict  # make_requests' conventions: state, rotate, image_size
+    actions: str
+    record: int
+    warned: list = dataclasses.field(default_factory=list)
+    steps: int = 0  # world steps run
+    seconds: float = 0.0  # in the rounds' loops
+    asked_steps: int = 0  # steps that asked the server
+    error: RemoteError | None = None  # the server's failure, which ends the run
+
+
+def _round(sess: _Session, env_s, fns, ep: np.ndarray, worlds: int, limits: np.ndarray, num_steps: int,
+           seed: int, first: bool) -> tuple[dict[str, np.ndarray], list]:
+    """Episodes `ep` (at most `worlds`) in lockstep until each succeeds or runs out of steps: their
+    task_id, seed, success, length and tcp path (N, T + 1, 3) for the worlds kept (after a server failure,
+    those whose episode had ended), and the agentview frames recorded (the first round only)."""
+    import jax
+    import jax.numpy as jnp
+
+    vreset, vstep = fns
+    n = len(ep)
+    ep = np.concatenate([ep, np.repeat(ep[-1:], worlds - n)])  # the last round: pad with copies
+    task_ids = (ep % env_s.num_tasks).astype(np.int32)
+    states = vreset(
+        jax.vmap(jax.random.PRNGKey)(jnp.asarray(seed + ep, jnp.int32)), jnp.asarray(task_ids)
+    )
+    prompts = [env_s.instructions[t] for t in task_ids]
+    executor = ChunkExecutor(worlds, sess.execution, ensemble_decay=sess.decay,
+                             replan_steps=sess.replan_steps)
+    limit = limits[task_ids]
+    finished = np.arange(worlds) >= n  # padded copies never ask the server
+    success, length = np.zeros(worlds, bool), np.zeros(worlds, np.int32)
+    tcp = [np.asarray(states.obs["proprio"][:, :3])]
+    recorded = []
+    t0 = time.perf_counter()
+    try:
+        for t in range(num_steps):
+            active = ~finished
+            if not active.any():
+                break
+            ask = np.flatnonzero(executor.needs() & active)
+            if len(ask):
+                obs = _observe(env_s, states, ask, sess.cameras, sess.size)
+                chunks = _ask(sess.client, obs, [prompts[i] for i in ask], sess.remote_batch, **sess.request)
+                chunks = to_env_actions(np.asarray(chunks), sess.actions, warn=sess.warned)
+                if chunks.ndim != 3 or chunks.shape[0] != len(ask):
+                    raise RemoteError(
+                        f"the server returned actions of shape {chunks.shape}; expected "
+                        f"({len(ask)}, H, 5) for {len(ask)} worlds"
+                    )
+                executor.update(ask, chunks)
+                sess.asked_steps += 1
+            act = executor.actions()
+            act[finished] = 0.0
+            states = vstep(states, jnp.asarray(act))
+            ok = np.asarray(states.info["success"])
+            success |= active & ok
+            length = np.where(finished, length, t + 1)
+            finished = finished | ok | (t + 1 >= limit)
+            tcp.append(np.asarray(states.obs["proprio"][:, :3]))
+            sess.steps += worlds
+            if sess.record and first and t % RECORD_EVERY == 0:
+                k = min(sess.record, worlds)
+                sub = jax.tree.map(lambda x, k=k: x[:k], states)
+                recorded.append(np.asarray(_renderer(env_s, "agentview", RECORD_SIZE)(sub)))
+    except RemoteError as err:
+        sess.error = err
+    sess.seconds += time.perf_counter() - t0
+    tcp = np.stack(tcp, 1)  # (N, T' + 1, 3)
+    if tcp.shape[1] < num_steps + 1:  # stopped early: hold the last position
+        tcp = np.concatenate([tcp, np.repeat(tcp[:, -1:], num_steps + 1 - tcp.shape[1], 1)], 1)
+    keep = np.arange(worlds) < n
+    if sess.error is not None:
+        keep &= finished  # the worlds whose episode had ended before the server failed
+    columns = {"task_id": task_ids, "seed": seed + ep, "success": success, "length": length, "tcp": tcp}
+    return {key: value[keep] for key, value in columns.items()}, recorded
+
+
+def _suite(sess: _Session, env_s, ids: np.ndarray, num_envs: int, seed: int, max_steps: int | None,
+           progress: bool) -> tuple[list[dict], Any, np.ndarray | None]:
+    """Episodes `ids` of one suite's env, in rounds of worlds: (episode records, mean paths or None, the
+    recorded frames (F, k, H, W, 3) or None); stops after the round in which the server failed."""
+    import jax
+    from tqdm import tqdm
+
+    from eval.policy import _host_fns, mean_paths
+    from sedino_jax.sim import rollout
+
+    s = env_s.config.suite
+    worlds, _ = rollout.check_counts(num_envs, len(ids), seed + int(ids.max()) - len(ids) + 1)
+    worlds, rounds, note = rollout.plan_rounds(worlds, len(ids), jax.default_backend())
+    if note and progress:
+        print(note)
+    limits = np.asarray(env_s.tables.max_steps)
+    if max_steps is not None:
+        limits = np.minimum(limits, max_steps)
+    num_steps = int(limits.max())
+    fns = _host_fns(env_s)
+    parts: dict[str, list] = {k: [] for k in ("task_id", "seed", "success", "length", "tcp")}
+    recorded = []
+    for r in tqdm(range(rounds), desc=f"{s}/remote", unit="round", disable=not progress):
+        kept, frames = _round(sess, env_s, fns, ids[r * worlds : (r + 1) * worlds], worlds, limits, num_steps,
+                              seed, r == 0)
+        for key, value in kept.items():
+            parts[key].append(value)
+        recorded += frames
+        if sess.error is not None:
+            break
+    cat = {k: np.concatenate(v) for k, v in parts.items()}
+    records = metrics.episode_records(
+        s, cat["task_id"], cat["seed"], cat["success"], cat["length"], cat["tcp"],
+        env_s.instructions, env_s.config.ctrl_dt,
+    )
+    paths = mean_paths(cat["task_id"], cat["tcp"], cat["length"]) if len(cat["task_id"]) else None
+    return records, paths, np.stack(recorded) if recorded else None
+
+
+def _envs(env: Any, suite: str, cameras: list[str], size: int) -> list:
+    """The env given, else one per suite of `suite` rendering cameras[0] at size x size; an env that does
+    not render what the server needs is a SedinoError."""
+    from eval.policy import suites_of
+    from sedino_jax.sim.env import CAMERAS, EnvConfig, TabletopEnv
+
+    envs = [env] if env is not None else [
+        TabletopEnv(EnvConfig(suite=s, camera=cameras[0] if cameras else None, image_size=(size, size)))
+        for s in suites_of(suite)
+    ]
+    for e in envs:
+        if cameras and (e.config.camera not in CAMERAS or tuple(e.config.image_size) != (size, size)):
+            raise SedinoError(
+                f"the env renders {e.config.camera} at {e.config.image_size}; the server needs {size}x{size}"
+            )
+    return envs
+
+
 def evaluate_remote(
     uri: str | RemoteClient,
     suite: str = "spatial",
@@ -116,13 +262,7 @@ def evaluate_remote(
     default to what the server's metadata asks for (else agentview + wrist at 224); `execution` /
     `ensemble_decay` to the server's (else "first" / 0.01).
     `send_size` resizes the frames with padding before sending; `image_rotate` turns them (0 or 180)."""
-    import jax
-    import jax.numpy as jnp
-    from tqdm import tqdm
-
-    from eval.policy import DEFAULT_SEED, _finish, _host_fns, mean_paths, suites_of
-    from sedino_jax.sim import rollout
-    from sedino_jax.sim.env import CAMERAS, EnvConfig, TabletopEnv
+    from eval.policy import DEFAULT_SEED, _finish
 
     seed = DEFAULT_SEED if seed is None else seed
     if episodes < 1:
@@ -138,107 +278,23 @@ def evaluate_remote(
     size = int(image_size or meta.get("image_size", 224))
     execution = execution or meta.get("execution", "first")
     decay = float(meta.get("ensemble_decay", 0.01) if ensemble_decay is None else ensemble_decay)
-    warned: list = []
-    envs = [env] if env is not None else [
-        TabletopEnv(EnvConfig(suite=s, camera=cameras[0] if cameras else None, image_size=(size, size)))
-        for s in suites_of(suite)
-    ]
-    for e in envs:
-        if cameras and (e.config.camera not in CAMERAS or tuple(e.config.image_size) != (size, size)):
-            raise SedinoError(
-                f"the env renders {e.config.camera} at {e.config.image_size}; the server needs {size}x{size}"
-            )
+    sess = _Session(client, cameras, size, execution, decay, replan_steps, remote_batch,
+                    dict(state=state, rotate=image_rotate, image_size=send_size), actions, record)
     records: list[dict] = []
     paths: dict = {}
     frames_out: dict = {}
-    steps, seconds, asked_steps = 0, 0.0, 0
     planned = 0
-    error: RemoteError | None = None
-    for env_s in envs:
+    for env_s in _envs(env, suite, cameras, size):
         s = env_s.config.suite
         ids = np.arange(episodes * env_s.num_tasks) if episode_ids is None else np.asarray(episode_ids)
         planned += len(ids)
-        worlds, _ = rollout.check_counts(num_envs, len(ids), seed + int(ids.max()) - len(ids) + 1)
-        worlds, rounds, note = rollout.plan_rounds(worlds, len(ids), jax.default_backend())
-        if note and progress:
-            print(note)
-        limits = np.asarray(env_s.tables.max_steps)
-        if max_steps is not None:
-            limits = np.minimum(limits, max_steps)
-        num_steps = int(limits.max())
-        vreset, vstep = _host_fns(env_s)
-        parts: dict[str, list] = {k: [] for k in ("task_id", "seed", "success", "length", "tcp")}
-        recorded = []
-        for r in tqdm(range(rounds), desc=f"{s}/remote", unit="round", disable=not progress):
-            ep = ids[r * worlds : (r + 1) * worlds]
-            n = len(ep)
-            ep = np.concatenate([ep, np.repeat(ep[-1:], worlds - n)])  # the last round: pad with copies
-            task_ids = (ep % env_s.num_tasks).astype(np.int32)
-            states = vreset(
-                jax.vmap(jax.random.PRNGKey)(jnp.asarray(seed + ep, jnp.int32)), jnp.asarray(task_ids)
-            )
-            prompts = [env_s.instructions[t] for t in task_ids]
-            executor = ChunkExecutor(worlds, execution, ensemble_decay=decay, replan_steps=replan_steps)
-            limit = limits[task_ids]
-            finished = np.arange(worlds) >= n  # padded copies never ask the server
-            success, length = np.zeros(worlds, bool), np.zeros(worlds, np.int32)
-            tcp = [np.asarray(states.obs["proprio"][:, :3])]
-            t0 = time.perf_counter()
-            try:
-                for t in range(num_steps):
-                    active = ~finished
-                    if not active.any():
-                        break
-                    ask = np.flatnonzero(executor.needs() & active)
-                    if len(ask):
-                        obs = _observe(env_s, states, ask, cameras, size)
-                        chunks = _ask(client, obs, [prompts[i] for i in ask], remote_batch,
-                                      state=state, rotate=image_rotate, image_size=send_size)
-                        chunks = to_env_actions(np.asarray(chunks), actions, warn=warned)
-                        if chunks.ndim != 3 or chunks.shape[0] != len(ask):
-                            raise RemoteError(
-                                f"the server returned actions of shape {chunks.shape}; expected "
-                                f"({len(ask)}, H, 5) for {len(ask)} worlds"
-                            )
-                        executor.update(ask, chunks)
-                        asked_steps += 1
-                    act = executor.actions()
-                    act[finished] = 0.0
-                    states = vstep(states, jnp.asarray(act))
-                    ok = np.asarray(states.info["success"])
-                    success |= active & ok
-                    length = np.where(finished, length, t + 1)
-                    finished = finished | ok | (t + 1 >= limit)
-                    tcp.append(np.asarray(states.obs["proprio"][:, :3]))
-                    steps += worlds
-                    if record and r == 0 and t % RECORD_EVERY == 0:
-                        k = min(record, worlds)
-                        sub = jax.tree.map(lambda x, k=k: x[:k], states)
-                        recorded.append(np.asarray(_renderer(env_s, "agentview", RECORD_SIZE)(sub)))
-            except RemoteError as err:
-                error = err
-            seconds += time.perf_counter() - t0
-            tcp = np.stack(tcp, 1)  # (N, T' + 1, 3)
-            if tcp.shape[1] < num_steps + 1:  # stopped early: hold the last position
-                tcp = np.concatenate([tcp, np.repeat(tcp[:, -1:], num_steps + 1 - tcp.shape[1], 1)], 1)
-            keep = np.arange(worlds) < n
-            if error is not None:
-                keep &= finished  # the worlds whose episode had ended before the server failed
-            for key, value in (("task_id", task_ids), ("seed", seed + ep), ("success", success),
-                               ("length", length), ("tcp", tcp)):
-                parts[key].append(value[keep])
-            if error is not None:
-                break
-        cat = {k: np.concatenate(v) for k, v in parts.items()}
-        records += metrics.episode_records(
-            s, cat["task_id"], cat["seed"], cat["success"], cat["length"], cat["tcp"],
-            env_s.instructions, env_s.config.ctrl_dt,
-        )
-        if len(cat["task_id"]):
-            paths[s] = mean_paths(cat["task_id"], cat["tcp"], cat["length"])
-        if recorded:
-            frames_out[s] = np.stack(recorded)  # (F, k, H, W, 3)
-        if error is not None:
+        suite_records, suite_paths, frames = _suite(sess, env_s, ids, num_envs, seed, max_steps, progress)
+        records += suite_records
+        if suite_paths is not None:
+            paths[s] = suite_paths
+        if frames is not None:
+            frames_out[s] = frames  # (F, k, H, W, 3)
+        if sess.error is not None:
             break
     client.close()
     extra = {
@@ -253,13 +309,14 @@ def evaluate_remote(
         "replan_steps": int(replan_steps),
         "conventions": {"actions": actions, "state": state, "cameras": cameras, "image_size": size,
                         "image_rotate": image_rotate, "send_size": send_size},
-        "round_trip_ms_per_step": 1000 * client.seconds / asked_steps if asked_steps else None,
+        "round_trip_ms_per_step": 1000 * client.seconds / sess.asked_steps if sess.asked_steps else None,
         "requests": client.requests,
     }
-    out = _finish(records, paths, steps, seconds, str(meta.get("policy", "remote")), extra)
+    out = _finish(records, paths, sess.steps, sess.seconds, str(meta.get("policy", "remote")), extra)
     if frames_out:
         out["_frames"] = frames_out
-    if error is not None:
+    if sess.error is not None:
+        error = sess.error
         out["partial"] = True
         out["episodes_planned"] = planned
         out["error"] = str(error)

@@ -21,7 +21,6 @@ ALLOWED_FUNCTIONS: dict[str, str] = {
     # the policies' code, being reworked with the policy trainer
     "sedino_jax/policies/collect.py::collect": "demonstration collection in rounds",
     "eval/policy.py::evaluate_host": "the host-side evaluation loop",
-    "eval/remote.py::evaluate_remote": "the remote-policy evaluation loop, new",
 }
 ALLOWED_MODULES: dict[str, str] = {
     "sedino_jax/sim/rollout.py": "the simulator's, being reworked",

@@ -1191,7 +1191,7 @@ def test_train_policy_resume_with_a_deleted_train_state_file(towers, state_demos
 def test_train_aligner_resume_with_a_deleted_train_state_file(towers, image_pairs, tmp_path, capsys):
     """The same through `sedino train aligner --resume`: step 4 missing a file, step 2 is resumed with a
     warning, and the losses and φ are those of the run that was never damaged."""
-    from sedino_jax.checkpoint import load_checkpoint
+    import jax
 
     out, report = tmp_path / "run", tmp_path / "report.json"
     argv = [*_aligner_argv(towers, image_pairs, out, "1e-3", 4), "--set", "val_fraction=0", "--json", report]
@@ -1208,14 +1208,8 @@ def test_train_aligner_resume_with_a_deleted_train_state_file(towers, image_pair
     again = _strict_json_lines(out / "metrics.jsonl")
     assert [r["step"] for r in again] == [2, 4]
     np.testing.assert_allclose([r["loss"] for r in again], [r["loss"] for r in first], rtol=1e-6)
-    for a, b in zip(jax_leaves(load_checkpoint(out / "aligner")[0]), jax_leaves(phi), strict=True):
+    for a, b in zip(jax.tree.leaves(load_checkpoint(out / "aligner")[0]), jax.tree.leaves(phi), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
-
-
-def jax_leaves(tree) -> list:
-    import jax
-
-    return jax.tree.leaves(tree)
 
 
 def test_a_run_without_an_owner_marker_is_refused_with_the_command_that_adopts_it(towers, state_demos,

@@ -72,12 +72,12 @@ FULL = Settings(
     train_render=128,
     train_crop=112,
     train_steps=600,
-    demos_per_task=3,
+    demos_per_task=10,
     eval_per_task=2,
     policy_image=56,
     bc_steps=800,
     max_steps=120,
-    state_steps=2000,
+    state_steps=6000,
 )
 
 

@@ -1,7 +1,7 @@
 """MJX on XLA:CPU: env steps/s and compile time of the same programs with `sim.xla.CPU_COMPILER_OPTIONS`
 (LLVM -O1, what every simulating command uses on the CPU) and with XLA's default options (the baseline),
 in the same run. Two programs: `jit(scan(vmap(env.step)))` with random actions, and a whole expert episode
-with 56x56 agentview images (`rollout.episode_fn`, what the demo and `sedino collect` compile).
+with 56x56 agentview images (`episode.episode_fn`, what the demo and `sedino collect` compile).
 
     PYTHONPATH=. python3 bench/cpu_physics.py                # on a CPU machine (JAX_PLATFORMS=cpu)
     PYTHONPATH=. python3 bench/cpu_physics.py --worlds 5,8 --json out.json
@@ -33,8 +33,8 @@ def timed(fn, args, repeats: int) -> tuple[float, float, object]:
 
 
 def main() -> None:
-    from sedino_jax.sim import rollout
     from sedino_jax.sim.env import EnvConfig, TabletopEnv
+    from sedino_jax.sim.episode import episode_fn
     from sedino_jax.sim.xla import CPU_COMPILER_OPTIONS
 
     parser = argparse.ArgumentParser(
@@ -61,7 +61,7 @@ def main() -> None:
         def steps(states, actions):
             return jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a), None), states, actions)[0].data.qpos
 
-        episode = rollout.episode_fn(
+        episode = episode_fn(
             env, "expert", args.episode_steps, demos=True, cameras=("agentview",), image_size=(size, size)
         )
         rngs = jax.vmap(jax.random.PRNGKey)(jnp.arange(worlds))

@@ -179,6 +179,7 @@ def suite_run(suite: str, s: dict, work: Path, clip: str, towers, curve: bool) -
     from sedino_jax.policies.model import PolicyConfig, PolicyModel, init_params
     from sedino_jax.sim import rollout, xla
     from sedino_jax.sim.env import EnvConfig, TabletopEnv
+    from sedino_jax.sim.episode import episode_fn
 
     env = TabletopEnv(EnvConfig(suite=suite))
     config = PolicyConfig(encoder="state", horizon=8, width=s["width"], mlp_dim=s["mlp_dim"],
@@ -186,7 +187,7 @@ def suite_run(suite: str, s: dict, work: Path, clip: str, towers, curve: bool) -
     untrained = PolicyModel(config, init_params(config, 0), towers)
     worlds, _, _ = rollout.plan_rounds(s["num_envs"], s["episodes"] * env.num_tasks, jax.default_backend())
     budget = int(np.asarray(env.tables.max_steps).max())
-    program = xla.jit(rollout.episode_fn(env, Switch(env, untrained.policy(env)), budget, demos=True))
+    program = xla.jit(episode_fn(env, Switch(env, untrained.policy(env)), budget, demos=True))
     table = untrained.instruction_table(env.instructions)
     out: dict = {"suite": suite, "timings": {}}
 

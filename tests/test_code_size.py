@@ -16,14 +16,11 @@ MODULE_LINES = 400
 # Code still over the limits, each with why; an entry goes once its code is split (the last test below fails
 # on an entry that no longer needs to be here). Keys: "path::qualified.name" and "path".
 ALLOWED_FUNCTIONS: dict[str, str] = {
-    # the simulator's code, being reworked for the LIBERO scenes
-    "sedino_jax/sim/rollout.py::evaluate": "the rollout loop over rounds of worlds",
     # the policies' code, being reworked with the policy trainer
     "sedino_jax/policies/collect.py::collect": "demonstration collection in rounds",
     "eval/policy.py::evaluate_host": "the host-side evaluation loop",
 }
 ALLOWED_MODULES: dict[str, str] = {
-    "sedino_jax/sim/rollout.py": "the simulator's, being reworked",
     "sedino_jax/policies/model.py": "the policies', being reworked",
     "train/policy.py": "the policy trainer, being rewritten",
     "eval/policy.py": "the policy evaluation, being reworked",

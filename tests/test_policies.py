@@ -24,8 +24,9 @@ from sedino_jax.errors import SedinoError
 from sedino_jax.policies import metrics
 from sedino_jax.policies.data import DemoDataset, EpisodeWriter, action_chunks
 from sedino_jax.sim import expert as expert_lib
-from sedino_jax.sim import rollout, xla
+from sedino_jax.sim import xla
 from sedino_jax.sim.env import EnvConfig, TabletopEnv
+from sedino_jax.sim.episode import episode_fn
 from sedino_jax.sim.policy import PRIVILEGED
 
 SIZE = 28  # rendered frames and DINOv2 input: 2 x 2 patches of 14
@@ -400,7 +401,7 @@ def untrained(towers):
 def program(env, untrained):
     """The module's one compiled rollout: WORLDS worlds, BUDGET steps, agentview frames recorded."""
     return xla.jit(
-        rollout.episode_fn(
+        episode_fn(
             env,
             ModePolicy(env, untrained.policy(env)),
             BUDGET,

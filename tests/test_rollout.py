@@ -17,6 +17,7 @@ from sedino_jax.cli import main
 from sedino_jax.errors import SedinoError
 from sedino_jax.sim import render, rollout, xla
 from sedino_jax.sim.env import EnvConfig, TabletopEnv
+from sedino_jax.sim.episode import resolve_policy
 from sedino_jax.sim.policy import PRIVILEGED, ExpertPolicy, Policy, RandomPolicy
 
 SEED, EPISODES, WORLDS, SIZE = 5, 3, 2, 32
@@ -259,8 +260,8 @@ def test_summary_of_the_rollout_matches_its_arrays(result):
 
 
 def test_policy_names_map_to_the_two_implementations(env):
-    assert isinstance(rollout.resolve_policy(env, "expert"), ExpertPolicy)
-    random_policy = rollout.resolve_policy(env, "random")
+    assert isinstance(resolve_policy(env, "expert"), ExpertPolicy)
+    random_policy = resolve_policy(env, "random")
     assert isinstance(random_policy, RandomPolicy) and random_policy.action_size == env.action_size == 5
     keys = jax.random.split(jax.random.PRNGKey(0), 64)
     state = random_policy.init(keys[0], env.observation_spec)
@@ -269,9 +270,9 @@ def test_policy_names_map_to_the_two_implementations(env):
     assert actions.shape == (64, 5) and np.all(np.abs(actions) <= 1.0)
     assert actions.std(axis=0).min() > 0.3  # uniform on [-1, 1]: std 0.577
     with pytest.raises(SedinoError, match="unknown policy 'greedy'"):
-        rollout.resolve_policy(env, "greedy")
+        resolve_policy(env, "greedy")
     with pytest.raises(SedinoError, match="no init/act"):
-        rollout.resolve_policy(env, object())
+        resolve_policy(env, object())
 
 
 @pytest.mark.parametrize(

@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 
 from sedino_jax.errors import SedinoError
-from sedino_jax.sim import render, rollout, scene, tasks, xla
+from sedino_jax.sim import render, scene, tasks, xla
 from sedino_jax.sim.env import EnvConfig, State, TabletopEnv
+from sedino_jax.sim.episode import episode_fn
 
 # spatial task 0, goal task 0 (drawer), long task 9 (the worlds the tests read), then five more of all suites
 TASKS = [0, 20, 39, 4, 13, 27, 31, 9]
@@ -219,7 +220,7 @@ def test_scripted_expert_succeeds(env):
     task_ids = jnp.asarray([3, 17, 20, 21, 26, 32, 38])  # spatial, object, goal drawer + mug, long x 2
     rngs = jax.random.split(jax.random.PRNGKey(3), len(task_ids) - 1)
     rngs = jnp.concatenate([rngs, jax.random.fold_in(jax.random.PRNGKey(7000), 68)[None]])  # bowl stalls
-    out = xla.jit(rollout.episode_fn(env, "expert", 300))(rngs, task_ids)
+    out = xla.jit(episode_fn(env, "expert", 300))(rngs, task_ids)
     assert np.asarray(out["success"]).all(), np.asarray(out["success"])
     assert np.all(np.asarray(out["length"]) < np.asarray(env.tables.max_steps)[np.asarray(task_ids)])
 

@@ -179,8 +179,9 @@ def _rollout_program(args, settings: Settings, dino, clip, phi) -> _Rollouts:
 
     from sedino_jax.policies.features import Towers
     from sedino_jax.policies.model import PolicyConfig, PolicyModel, init_head_params, init_params
-    from sedino_jax.sim import rollout, xla
+    from sedino_jax.sim import xla
     from sedino_jax.sim.env import EnvConfig, TabletopEnv
+    from sedino_jax.sim.episode import episode_fn
 
     s = settings.policy_image
     env = TabletopEnv(EnvConfig(suite=args.suite, camera="agentview", image_size=(s, s)))
@@ -199,7 +200,7 @@ def _rollout_program(args, settings: Settings, dino, clip, phi) -> _Rollouts:
     num_steps = int(limits.max() if settings.max_steps is None else min(limits.max(), settings.max_steps))
     worlds = worlds_per_round(args.num_envs, jax.default_backend())
     program = xla.jit(
-        rollout.episode_fn(
+        episode_fn(
             env,
             SwitchPolicy(env, untrained.policy(env), untrained_state.policy(env)),
             num_steps,

@@ -1,7 +1,7 @@
 """Expert demonstrations in parallel worlds -> the episode format of `data.py` (`sedino collect`).
 
 Per suite, episode e runs task e % 10 from PRNGKey(seed + e), as `sim.rollout.evaluate` numbers them, in
-rounds of `num_envs` worlds through one compiled `rollout.episode_fn` (the scripted expert, with per-step
+rounds of `num_envs` worlds through one compiled `episode.episode_fn` (the scripted expert, with per-step
 camera images rendered inside the scan). Successful episodes are written; failures are only counted.
 """
 
@@ -57,6 +57,7 @@ def collect(
 
     from sedino_jax.sim import rollout, xla
     from sedino_jax.sim.env import EnvConfig, TabletopEnv
+    from sedino_jax.sim.episode import episode_fn
 
     if episodes_per_task < 1:
         raise SedinoError(f"--episodes-per-task must be >= 1, got {episodes_per_task}")
@@ -83,7 +84,7 @@ def collect(
         limits = np.asarray(env.tables.max_steps)
         num_steps = int(limits.max() if max_steps is None else min(limits.max(), max_steps))
         run = xla.jit(
-            rollout.episode_fn(
+            episode_fn(
                 env,
                 "expert",
                 num_steps,

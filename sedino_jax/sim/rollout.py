@@ -5,7 +5,8 @@ and per-step policy keys); rounds of `num_envs` worlds run until `episodes` epis
 episode ends at its task's first success or after the task's step budget (capped by `max_steps`); the scan
 runs the longest budget for every world and masks what comes after an episode's end.
 
-`evaluate` takes any `policy.Policy` (or the names "expert" / "random") and returns a `RolloutResult`.
+`evaluate` takes any `policy.Policy` (or the names "expert" / "random") and returns a `RolloutResult`; the
+episode program each round runs is `sim.episode.episode_fn`.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -22,14 +23,13 @@ from flax import struct
 
 from sedino_jax.errors import SedinoError
 from sedino_jax.log import get_logger
-from sedino_jax.sim import render, xla
+from sedino_jax.sim import xla
 from sedino_jax.sim.env import CAMERAS, TabletopEnv
-from sedino_jax.sim.policy import PRIVILEGED, ExpertPolicy, Policy, RandomPolicy, is_privileged, policy_name
-from sedino_jax.sim.privileged import state_tokens
+from sedino_jax.sim.episode import episode_fn, resolve_policy
+from sedino_jax.sim.policy import Policy, policy_name
 
 log = get_logger(__name__)
 
-POLICIES = ("expert", "random")
 # On XLA:CPU (jaxlib 0.10.2, 2 cores) a vmapped step over 40 worlds never returned (all threads parked on a
 # futex) while 10 worlds ran; until that is understood, CPU rollouts run rounds of at most this many worlds.
 CPU_MAX_WORLDS = 8
@@ -119,21 +119,6 @@ class RolloutResult:
         }
 
 
-def resolve_policy(env: TabletopEnv, policy: Policy | str) -> Policy:
-    """A Policy object; the names "expert" and "random" give ExpertPolicy(env) and RandomPolicy."""
-    if isinstance(policy, str):
-        if policy == "expert":
-            return ExpertPolicy(env)
-        if policy == "random":
-            return RandomPolicy(env.action_size)
-        raise SedinoError(f"unknown policy {policy!r}; expected one of {', '.join(POLICIES)} or a Policy")
-    if not (callable(getattr(policy, "init", None)) and callable(getattr(policy, "act", None))):
-        raise SedinoError(
-            f"policy {policy!r} has no init/act; expected a sim.policy.Policy or one of {', '.join(POLICIES)}"
-        )
-    return policy
-
-
 def check_int(name: str, value: Any, lo: int, hi: int | None = None) -> int:
     """`value` as an int in lo..hi (hi None: no upper bound), else a SedinoError naming `name`."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
@@ -177,92 +162,6 @@ def check_cameras(cameras: Sequence[str], image_size: int) -> tuple[tuple[str, .
     return cameras, check_int("--image-size", image_size, 1, MAX_IMAGE_SIZE)
 
 
-def episode_fn(
-    env: TabletopEnv,
-    policy: Policy | str,
-    num_steps: int,
-    record: int = 0,
-    record_every: int = 2,
-    record_size: tuple[int, int] = (96, 96),
-    demos: bool = False,
-    cameras: Sequence[str] = (),
-    image_size: tuple[int, int] = (224, 224),
-    max_steps: int | None = None,
-) -> Callable:
-    """A jittable fn(rngs (N, 2), task_ids (N,), params=None, instruction_features=None (N, P)) -> dict:
-    success (N,), length (N,), tcp (T + 1, N, 3); with `record`, frames (T', record, H, W, 3) of the first
-    worlds (agentview); with `demos`, per step (T, N, ...): proprio, action and `image_<camera>` for each of
-    `cameras`, rendered in the scan from the state the action was taken in."""
-    policy = resolve_policy(env, policy)
-    privileged = is_privileged(policy)
-    obs_spec = env.observation_spec
-    limits = env.tables.max_steps  # (num_tasks,)
-    if max_steps is not None:
-        limits = jnp.minimum(limits, max_steps)
-    camera_ids = {cam: env.mj_model.camera(cam).id for cam in cameras}
-    # the tabletop suites' privileged state (sim.privileged.state_tokens); other scenes record none
-    has_state = all(hasattr(env, a) for a in ("slot_state", "receptacle_xy", "drawer_opening", "handle_geom"))
-
-    def one_world(rng, task_id):
-        k_reset, k_init, k_act = jax.random.split(rng, 3)
-        state = env.reset(k_reset, task_id)
-        return state, policy.init(k_init, obs_spec), k_act
-
-    def draw(states, camera_id, size):
-        return jax.vmap(lambda d, c: render.render(env, d, camera_id, size, c, env.config.ray_caster)["rgb"])(
-            states.data, states.info["geom_rgb"]
-        )
-
-    def run(rngs, task_ids, params=None, instruction_features=None):
-        n = task_ids.shape[0]
-        if instruction_features is None:
-            instruction_features = jnp.zeros((n, 1), jnp.float32)  # (N, 1)
-        states, pstates, keys = jax.vmap(one_world)(rngs, task_ids)
-        act = jax.vmap(policy.act, in_axes=(None, 0, 0, 0, 0))
-        camera = env.mj_model.camera("agentview").id
-
-        def body(carry, t):
-            states, pstates, keys, finished, success, length = carry
-            keys, k_act = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
-            obs = states.obs
-            if privileged:
-                obs = dict(obs, **{PRIVILEGED: states.replace(obs={})})
-            actions, pstates = act(params, pstates, obs, instruction_features, k_act)
-            actions = jnp.asarray(actions, jnp.float32)  # (N, 5)
-            out = {}
-            if demos:
-                out.update(proprio=states.obs["proprio"], action=actions)
-                if has_state:
-                    out["state"] = jax.vmap(lambda st: state_tokens(env, st))(states)  # (N, 10, 6) privileged
-                for cam, cid in camera_ids.items():
-                    out[f"image_{cam}"] = draw(states, cid, image_size)  # (N, S, S, 3) uint8
-            states = jax.vmap(env.step)(states, actions)
-            success = success | (~finished & states.info["success"])
-            length = jnp.where(finished, length, t + 1)
-            finished = finished | states.info["success"] | (t + 1 >= limits[task_ids])
-            out["tcp"] = states.obs["proprio"][:, :3]
-            if record:
-                sub = jax.tree.map(lambda x: x[:record], states)
-                out["frames"] = jax.lax.cond(
-                    t % record_every == 0,
-                    lambda: draw(sub, camera, record_size),
-                    lambda: jnp.zeros((record, *record_size, 3), jnp.uint8),
-                )
-            return (states, pstates, keys, finished, success, length), out
-
-        tcp0 = states.obs["proprio"][:, :3]  # (N, 3)
-        init_carry = (states, pstates, keys, jnp.zeros(n, bool), jnp.zeros(n, bool), jnp.zeros(n, jnp.int32))
-        (last, _, _, _, success, length), out = jax.lax.scan(body, init_carry, jnp.arange(num_steps))
-        if has_state:  # the privileged state at reset and after the last step (a failed episode's end)
-            out["initial_state"] = jax.vmap(lambda st: state_tokens(env, st))(states)  # (N, 10, 6)
-            out["final_state"] = jax.vmap(lambda st: state_tokens(env, st))(last)
-        out["tcp"] = jnp.concatenate([tcp0[None], out["tcp"]])  # (T + 1, N, 3)
-        if record:
-            out["frames"] = out["frames"][::record_every]
-        return dict(out, success=success, length=length)
-
-    return run
-
 
 def evaluate(
     env: TabletopEnv,
@@ -285,23 +184,13 @@ def evaluate(
     (default zeros (num_tasks, 1)). `record` > 0 keeps agentview frames of that many first worlds of the
     first round; `demos` keeps every episode's steps with `cameras` images of `image_size`^2 pixels;
     `max_steps` caps every task's step budget. Counts and shapes are checked before anything compiles."""
-    from tqdm import tqdm
-
     policy = resolve_policy(env, policy)
-    name = policy_name(policy)
     num_envs, episodes = check_counts(num_envs, episodes, seed)
     record = check_int("record", record, 0)
     if max_steps is not None:
         max_steps = check_int("--max-steps", max_steps, 1)
     cameras, image_size = check_cameras(cameras if demos else (), image_size)
-    if instruction_features is None:
-        instruction_features = np.zeros((env.num_tasks, 1), np.float32)
-    feats = jnp.asarray(instruction_features)
-    if feats.ndim != 2 or feats.shape[0] != env.num_tasks:
-        raise SedinoError(
-            f"instruction_features of shape {tuple(feats.shape)}; expected ({env.num_tasks}, P): one row per "
-            f"task of suite {env.config.suite!r}"
-        )
+    feats = _feature_rows(env, instruction_features)
     num_envs, rounds, note = plan_rounds(num_envs, episodes, jax.default_backend())
     if note:
         log.info(note)
@@ -325,50 +214,96 @@ def evaluate(
             max_steps=max_steps,
         )
     )
+    name, plan = policy_name(policy), _Plan(num_envs, rounds, episodes, num_steps, seed)
+    cat, frames, elapsed = _run_rounds(env, run, name, params, feats, plan, record, demos, progress)
+    return _result(env, cat, frames, elapsed, plan, name, cameras if demos else None)
+
+
+def _feature_rows(env: TabletopEnv, instruction_features: Any) -> jax.Array:
+    """The per-task instruction features (num_tasks, P) as a device array (zeros (num_tasks, 1) if None)."""
+    if instruction_features is None:
+        instruction_features = np.zeros((env.num_tasks, 1), np.float32)
+    feats = jnp.asarray(instruction_features)
+    if feats.ndim != 2 or feats.shape[0] != env.num_tasks:
+        raise SedinoError(
+            f"instruction_features of shape {tuple(feats.shape)}; expected ({env.num_tasks}, P): one row per "
+            f"task of suite {env.config.suite!r}"
+        )
+    return feats
+
+
+class _Plan(NamedTuple):
+    """How a run's episodes are cut into rounds: round r runs episodes r * num_envs .. (r + 1) * num_envs - 1
+    (those >= episodes are run but dropped), each a scan of num_steps steps."""
+
+    num_envs: int  # worlds per round
+    rounds: int
+    episodes: int
+    num_steps: int
+    seed: int
+
+
+def _run_rounds(env: TabletopEnv, run: Callable, name: str, params: Any, feats: jax.Array, plan: _Plan,
+                record: int, demos: bool, progress: bool) -> tuple[dict, np.ndarray | None, float]:
+    """(per-episode arrays of all rounds, concatenated; the first round's frames or None; seconds spent in
+    the compiled rounds). The episode program is compiled once, before the first round."""
+    from tqdm import tqdm
+
     parts: dict[str, list] = {}
     frames, compiled, elapsed = None, None, 0.0
-    bar = tqdm(range(rounds), desc=f"{env.config.suite}/{name}", unit="round", disable=not progress)
+    bar = tqdm(range(plan.rounds), desc=f"{env.config.suite}/{name}", unit="round", disable=not progress)
     for r in bar:
-        ep = np.arange(r * num_envs, (r + 1) * num_envs)
-        rngs = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seed + ep, jnp.int32))  # (N, 2)
+        ep = np.arange(r * plan.num_envs, (r + 1) * plan.num_envs)
+        rngs = jax.vmap(jax.random.PRNGKey)(jnp.asarray(plan.seed + ep, jnp.int32))  # (N, 2)
         task_ids = jnp.asarray(ep % env.num_tasks, jnp.int32)
         args = (rngs, task_ids, params, feats[task_ids])
         if compiled is None:
             t0 = time.perf_counter()
             compiled = run.lower(*args).compile()
             bar.write(
-                f"compiled the {num_envs}-world episode ({num_steps} steps) "
+                f"compiled the {plan.num_envs}-world episode ({plan.num_steps} steps) "
                 f"in {time.perf_counter() - t0:.1f} s"
             )
         t0 = time.perf_counter()
         out = jax.device_get(jax.block_until_ready(compiled(*args)))
         elapsed += time.perf_counter() - t0
-        keep = ep < episodes
-        per_episode = {
-            "episode": ep[keep].astype(np.int32),
-            "task_id": np.asarray(task_ids)[keep],
-            "seed": (seed + ep[keep]).astype(np.int64),
-            "success": np.asarray(out["success"])[keep],
-            "length": np.asarray(out["length"])[keep],
-            "tcp_path": np.swapaxes(out["tcp"], 0, 1)[keep],  # (n, T + 1, 3)
-        }
-        for k in ("initial_state", "final_state"):  # (n, 10, 6), when the scene has the privileged state
-            if k in out:
-                per_episode[k] = np.asarray(out[k])[keep]
-        if demos:  # (T, N, ...) per step -> (n, T, ...)
-            for k, v in out.items():
-                if k in ("proprio", "action", "state") or k.startswith("image_"):
-                    per_episode[k] = np.swapaxes(v, 0, 1)[keep]
-        for k, v in per_episode.items():
+        for k, v in _episode_arrays(out, ep, task_ids, plan, demos).items():
             parts.setdefault(k, []).append(v)
         if record and frames is None:
             frames = np.asarray(out["frames"])
         bar.set_postfix(success=f"{np.concatenate(parts['success']).mean():.3f}")
-    cat = {k: np.concatenate(v) for k, v in parts.items()}
+    return {k: np.concatenate(v) for k, v in parts.items()}, frames, elapsed
+
+
+def _episode_arrays(out: dict, ep: np.ndarray, task_ids: jax.Array, plan: _Plan, demos: bool) -> dict:
+    """One round's program output -> per-episode arrays (n, ...) of its episodes below `plan.episodes`."""
+    keep = ep < plan.episodes
+    per_episode = {
+        "episode": ep[keep].astype(np.int32),
+        "task_id": np.asarray(task_ids)[keep],
+        "seed": (plan.seed + ep[keep]).astype(np.int64),
+        "success": np.asarray(out["success"])[keep],
+        "length": np.asarray(out["length"])[keep],
+        "tcp_path": np.swapaxes(out["tcp"], 0, 1)[keep],  # (n, T + 1, 3)
+    }
+    for k in ("initial_state", "final_state"):  # (n, 10, 6), when the scene has the privileged state
+        if k in out:
+            per_episode[k] = np.asarray(out[k])[keep]
+    if demos:  # (T, N, ...) per step -> (n, T, ...)
+        for k, v in out.items():
+            if k in ("proprio", "action", "state") or k.startswith("image_"):
+                per_episode[k] = np.swapaxes(v, 0, 1)[keep]
+    return per_episode
+
+
+def _result(env: TabletopEnv, cat: dict, frames: np.ndarray | None, elapsed: float, plan: _Plan, name: str,
+            cameras: tuple[str, ...] | None) -> RolloutResult:
+    """The RolloutResult of the run's per-episode arrays; with `cameras` (demonstrations kept), its Demos."""
+    num_steps = plan.num_steps
     length = cat["length"].astype(np.int32)
     steps = np.arange(num_steps + 1)
     demo_struct = None
-    if demos:
+    if cameras is not None:
         demo_struct = Demos(
             images={cam: cat[f"image_{cam}"] for cam in cameras},
             proprio=cat["proprio"].astype(np.float32),
@@ -393,9 +328,9 @@ def evaluate(
         demos=demo_struct,
         suite=env.config.suite,
         policy=name,
-        num_envs=num_envs,
+        num_envs=plan.num_envs,
         episode_steps=num_steps,
-        steps_per_second=rounds * num_envs * num_steps / elapsed,
+        steps_per_second=plan.rounds * plan.num_envs * num_steps / elapsed,
         device=str(jax.devices()[0].platform),
         instructions=tuple(env.instructions),
     )

@@ -306,7 +306,7 @@ MUTANTS = [
            "return jnp.minimum(ema, (1.0 + t) / (10.0 + t))", "return jnp.minimum(ema, 1.0 + 0.0 * t)",
            "the EMA without its warm-up (decay at its maximum from step 0)",
            ("tests/test_policy_learning.py",)),
-    Mutant("action-norm-not-undone", "sedino_jax/policies/model.py",
+    Mutant("action-norm-not-undone", "sedino_jax/policies/head.py",
            'return chunks * norm["action_std"] + norm["action_mean"]',
            'return chunks + norm["action_mean"]',
            "the policy's standardised actions are not scaled back", ("tests/test_policy_learning.py",)),

@@ -176,7 +176,9 @@ def suite_run(suite: str, s: dict, work: Path, clip: str, towers, curve: bool) -
     import jax
 
     jax.config.update("jax_compilation_cache_dir", str(work / "jax-cache"))
-    from sedino_jax.policies.model import PolicyConfig, PolicyModel, init_params
+    from sedino_jax.policies.head import init_params
+    from sedino_jax.policies.model import PolicyModel
+    from sedino_jax.policies.policy_config import PolicyConfig
     from sedino_jax.sim import rollout, xla
     from sedino_jax.sim.env import EnvConfig, TabletopEnv
     from sedino_jax.sim.episode import episode_fn

@@ -38,7 +38,9 @@ def main(argv: list[str] | None = None) -> int:
     from eval.policy import evaluate_host
     from eval.remote import evaluate_remote
     from sedino_jax.policies.features import Towers
-    from sedino_jax.policies.model import PolicyConfig, PolicyModel, init_head_params
+    from sedino_jax.policies.head import init_head_params
+    from sedino_jax.policies.model import PolicyModel
+    from sedino_jax.policies.policy_config import PolicyConfig
     from sedino_jax.policies.server import PolicyServer, ServedPolicy, warm_up
     from sedino_jax.sim.env import EnvConfig, TabletopEnv
     from sedino_jax.towers.clip import ClipModel, init_params

@@ -371,7 +371,7 @@ def env():
 
 
 def _config(towers, **kw):
-    from sedino_jax.policies.model import PolicyConfig
+    from sedino_jax.policies.policy_config import PolicyConfig
 
     fields = dict(
         encoder="sedino",
@@ -391,7 +391,8 @@ def _config(towers, **kw):
 
 @pytest.fixture(scope="module")
 def untrained(towers):
-    from sedino_jax.policies.model import PolicyModel, init_head_params
+    from sedino_jax.policies.head import init_head_params
+    from sedino_jax.policies.model import PolicyModel
 
     config = _config(towers)
     return PolicyModel(config, init_head_params(config, 0), towers)

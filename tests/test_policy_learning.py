@@ -151,7 +151,8 @@ def test_ema_is_a_numpy_ema_of_the_trained_weights(tmp_path, clip_towers):
     min(ema, (1 + t) / (10 + t)), and the saved policy holds the EMA weights."""
     from jax.sharding import Mesh
 
-    from sedino_jax.policies.model import PolicyModel, init_params
+    from sedino_jax.policies.head import init_params
+    from sedino_jax.policies.model import PolicyModel
     from train.policy import _optimizer, _step_functions, make_batch_source, policy_config, step_arrays
 
     towers, _ = clip_towers
@@ -179,7 +180,9 @@ def test_ema_is_a_numpy_ema_of_the_trained_weights(tmp_path, clip_towers):
 def test_normalisation_is_applied_to_inputs_and_undone_on_actions(clip_towers):
     """PolicyModel.apply = the head module on hand-standardised proprio, state and text (and the objects'
     positions relative to the TCP), its output times the action std plus the action mean."""
-    from sedino_jax.policies.model import PolicyConfig, PolicyModel, init_params
+    from sedino_jax.policies.head import init_params
+    from sedino_jax.policies.model import PolicyModel
+    from sedino_jax.policies.policy_config import PolicyConfig
 
     towers, _ = clip_towers
     rng = np.random.default_rng(0)
@@ -237,7 +240,9 @@ def test_state_policy_trains_resumes_exactly_and_reports_privileged(tmp_path, cl
 
 
 def test_a_policy_needing_a_camera_the_env_lacks_is_a_one_line_error(clip_towers):
-    from sedino_jax.policies.model import PolicyConfig, PolicyModel, init_params
+    from sedino_jax.policies.head import init_params
+    from sedino_jax.policies.model import PolicyModel
+    from sedino_jax.policies.policy_config import PolicyConfig
     from sedino_jax.sim.env import EnvConfig, TabletopEnv
 
     towers, _ = clip_towers

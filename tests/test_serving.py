@@ -260,7 +260,7 @@ def test_images_resize_with_pad_as_openpi_and_rotate():
 def test_chunk_executor_is_the_rollouts_ensemble_and_openpis_replanning():
     import jax.numpy as jnp
 
-    from sedino_jax.policies.model import EnsembleState, ensemble
+    from sedino_jax.policies.ensemble import EnsembleState, ensemble
 
     rng = np.random.default_rng(2)
     n, h, steps = 3, 4, 9

@@ -186,7 +186,7 @@ def _stats(x: np.ndarray, floor: float) -> tuple[tuple, tuple]:
 def policy_config(config: PolicyTrainConfig, ds, towers, arrays: dict, train_rows: np.ndarray):
     """The PolicyConfig of the run, its normalisation computed over the training episodes' steps."""
     from sedino_jax.policies import encoders
-    from sedino_jax.policies.model import PolicyConfig
+    from sedino_jax.policies.policy_config import PolicyConfig
 
     p_mean, p_std = _stats(arrays["proprio"][train_rows], 1e-2)
     a_mean, a_std = _stats(arrays["action"][train_rows], 1e-2)
@@ -583,7 +583,8 @@ def train_policy(
 
     from sedino_jax.policies import encoders
     from sedino_jax.policies.data import DemoDataset
-    from sedino_jax.policies.model import PolicyModel, init_params
+    from sedino_jax.policies.head import init_params
+    from sedino_jax.policies.model import PolicyModel
 
     out = _check(config, resume)
     ds = DemoDataset(config.demos)

@@ -178,7 +178,9 @@ def _rollout_program(args, settings: Settings, dino, clip, phi) -> _Rollouts:
     import numpy as np
 
     from sedino_jax.policies.features import Towers
-    from sedino_jax.policies.model import PolicyConfig, PolicyModel, init_head_params, init_params
+    from sedino_jax.policies.head import init_head_params, init_params
+    from sedino_jax.policies.model import PolicyModel
+    from sedino_jax.policies.policy_config import PolicyConfig
     from sedino_jax.sim import xla
     from sedino_jax.sim.env import EnvConfig, TabletopEnv
     from sedino_jax.sim.episode import episode_fn

@@ -1,234 +1,31 @@
-"""A language-conditioned visuomotor policy: frozen towers -> pooled patch tokens -> a small Flax head that
-predicts the next H actions (action chunking).
-
-    head(tokens (B, N, D), proprio (B, 12), text (B, P)) -> actions (B, H, 5)
-
-- the condition c = MLP([text / ‖text‖, (proprio − mean) / std]) (B, W);
-- a learned query plus c attends over LayerNorm'd, projected tokens with learned positions (attention
-  pooling); `encoder="none"` has no tokens and uses c alone;
-- an MLP on [pooled, c] gives the H x 5 chunk (linear output; the env clips to [-1, 1]).
+"""A language-conditioned visuomotor policy: frozen towers (or a trainable encoder) -> tokens -> the policy
+head (`policies.head`: the next H actions, action chunking), configured by a `PolicyConfig`
+(`policies.policy_config`).
 
 `PolicyModel` holds the module, its params, the config and the frozen towers (Octo style), with a jitted
 `sample_actions(obs, instruction_rows)`; `model.policy()` is the `sim.policy.Policy` the rollout vmaps,
 executing the chunk's first action (re-planning every step) or a temporal ensemble of the chunks predicted
-over the last H steps (ACT: weights exp(−m·i), i = 0 for the oldest prediction).
+over the last H steps (`policies.ensemble`, ACT: weights exp(−m·i), i = 0 for the oldest prediction).
 """
-
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 from pathlib import Path
 from typing import Any
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
 from sedino_jax.errors import SedinoError
 from sedino_jax.policies import encoders
-from sedino_jax.policies.encoders import NAMES as ENCODERS
+from sedino_jax.policies.ensemble import EnsembleState, ensemble
 from sedino_jax.policies.features import Towers
+from sedino_jax.policies.head import denormalise, make_head
+from sedino_jax.policies.policy_config import PolicyConfig
 
-EXECUTIONS = ("first", "ensemble")
-POOLS = ("attention", "flatten")
 POLICY_DIR = "policy"  # inside a `sedino train policy` output directory
-
-
-@dataclasses.dataclass(frozen=True)
-class PolicyConfig:
-    """What rebuilds a trained policy: head sizes, normalisation, and where its towers come from."""
-
-    encoder: str = "sedino"
-    horizon: int = 8  # H actions per chunk
-    action_size: int = 5
-    proprio_size: int = 12
-    width: int = 256
-    num_heads: int = 4
-    mlp_dim: int = 512
-    execution: str = "first"  # "first" or "ensemble"
-    pool: str = "attention"  # how the head reads the tokens: "attention" or "flatten" (see PolicyHead)
-    ensemble_decay: float = 0.01  # m in exp(-m i)
-    camera: str = "agentview"
-    cameras: tuple = ()  # every camera a trainable encoder reads (() = (camera,) for image encoders)
-    image_size: int = 224  # rendered frame side (the demonstrations' image size)
-    tower_size: int = 224
-    grid: int = 4
-    max_tags: int = 8
-    dim: int = 0  # D of the tokens (0 for "none")
-    num_tokens: int = 0  # N of the tokens (0: grid * grid for the frozen towers)
-    text_dim: int = 512
-    proprio_mean: tuple = ()
-    proprio_std: tuple = ()
-    # the instruction embedding standardised over the training instructions, so that instructions whose
-    # (unit) CLIP embeddings lie close together stay apart for the head; () = unchanged
-    text_mean: tuple = ()
-    text_std: tuple = ()
-    action_mean: tuple = ()  # the head predicts (action - mean) / std; () = raw actions
-    action_std: tuple = ()
-    state_mean: tuple = ()  # the privileged state's per-field mean and std, flattened (STATE_TOKENS x FIELDS)
-    state_std: tuple = ()
-    encoder_options: dict = dataclasses.field(default_factory=dict)  # JSON-able options of the encoder
-    encoder_lr: float = 0.0  # learning rate of a trainable encoder's params (0: the head's)
-    demos_per_task: int = 0  # what the policy was trained on (reported with its results)
-    dinov2: str | None = None  # tower checkpoints (absolute paths) the policy was trained on
-    clip: str | None = None
-    aligner: str | None = None
-    family: str = "policy"
-
-    def __post_init__(self):
-        if self.encoder not in ENCODERS:
-            raise SedinoError(f"unknown encoder {self.encoder!r}; expected one of {', '.join(ENCODERS)}")
-        if self.execution not in EXECUTIONS:
-            raise SedinoError(
-                f"unknown execution {self.execution!r}; expected one of {', '.join(EXECUTIONS)}"
-            )
-        if self.horizon < 1:
-            raise SedinoError(f"horizon must be >= 1, got {self.horizon}")
-        if self.pool not in POOLS:
-            raise SedinoError(f"unknown pool {self.pool!r}; expected one of {', '.join(POOLS)}")
-
-    @property
-    def all_cameras(self) -> tuple[str, ...]:
-        """The cameras the policy reads every step."""
-        return tuple(self.cameras) or tuple(encoders.get(self.encoder, self).cameras(self))
-
-    @property
-    def privileged(self) -> bool:
-        return encoders.get(self.encoder, self).privileged
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        for k in _TUPLES:
-            d[k] = list(getattr(self, k))
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> PolicyConfig:
-        d = dict(d)
-        if d.get("family", "policy") != "policy":
-            raise SedinoError(f"checkpoint holds a {d.get('family')!r} model, expected a 'policy'")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise SedinoError(f"unknown policy config fields {unknown}")
-        for k in _TUPLES:
-            d[k] = tuple(d.get(k, ()))
-        return cls(**d)
-
-
-_TUPLES = (
-    "cameras",
-    "proprio_mean",
-    "proprio_std",
-    "text_mean",
-    "text_std",
-    "action_mean",
-    "action_std",
-    "state_mean",
-    "state_std",
-)
-
-
-def denormalise(chunks: jax.Array, norm: dict) -> jax.Array:
-    """Normalised head outputs (..., A) -> actions."""
-    return chunks * norm["action_std"] + norm["action_mean"]
-
-
-class PolicyHead(nn.Module):
-    horizon: int
-    action_size: int
-    width: int = 256
-    num_heads: int = 4
-    mlp_dim: int = 512
-    pool: str = (
-        "attention"  # "attention": a query attends over the tokens; "flatten": all tokens, concatenated
-    )
-
-    @nn.compact
-    def __call__(self, tokens: jax.Array, proprio: jax.Array, text: jax.Array) -> jax.Array:
-        text = text / jnp.maximum(jnp.linalg.norm(text, axis=-1, keepdims=True), 1e-6)
-        c = nn.gelu(nn.Dense(self.width, name="cond_in")(jnp.concatenate([text, proprio], -1)))
-        c = nn.Dense(self.width, name="cond_out")(c)  # (B, W)
-        parts = [c]
-        if (
-            tokens.shape[1] > 0 and self.pool == "flatten"
-        ):  # few tokens (object states): the MLP sees them all
-            x = nn.LayerNorm(name="token_norm")(tokens)  # (B, N, D)
-            parts.append(x.reshape(x.shape[0], -1))
-        elif tokens.shape[1] > 0:
-            x = nn.Dense(self.width, name="token_proj")(nn.LayerNorm(name="token_norm")(tokens))  # (B, N, W)
-            x = x + self.param("positions", nn.initializers.normal(0.02), (tokens.shape[1], self.width))
-            query = (
-                self.param("query", nn.initializers.normal(0.02), (1, self.width)) + c[:, None]
-            )  # (B, 1, W)
-            pooled = nn.MultiHeadDotProductAttention(self.num_heads, name="pool")(query, x)[:, 0]  # (B, W)
-            parts.append(nn.LayerNorm(name="pool_norm")(pooled))
-        h = jnp.concatenate(parts, -1)
-        h = nn.gelu(nn.Dense(self.mlp_dim, name="mlp_0")(h))
-        h = nn.gelu(nn.Dense(self.mlp_dim, name="mlp_1")(h))
-        out = nn.Dense(self.horizon * self.action_size, name="actions")(h)
-        return out.reshape(-1, self.horizon, self.action_size)  # (B, H, A)
-
-
-def make_head(config: PolicyConfig) -> PolicyHead:
-    return PolicyHead(
-        config.horizon, config.action_size, config.width, config.num_heads, config.mlp_dim, config.pool
-    )
-
-
-def token_shape(config: PolicyConfig) -> tuple[int, int]:
-    """(N, D) of the tokens the head reads."""
-    enc = encoders.get(config.encoder, config)
-    if enc.frozen:
-        return config.grid * config.grid, config.dim
-    if config.num_tokens:
-        return config.num_tokens, config.dim
-    return enc.token_shape(config)
-
-
-def init_head_params(config: PolicyConfig, seed: int = 0) -> Any:
-    n, d = token_shape(config)
-    tokens = jnp.zeros((1, n, max(d, 1) if n else 0), jnp.float32)
-    proprio = jnp.zeros((1, config.proprio_size), jnp.float32)
-    text = jnp.zeros((1, config.text_dim), jnp.float32)
-    return make_head(config).init(jax.random.PRNGKey(seed), tokens, proprio, text)["params"]
-
-
-def init_params(config: PolicyConfig, seed: int = 0) -> dict:
-    """{"head": ..., "encoder": ...} of a fresh policy (the encoder's are {} for the frozen towers)."""
-    enc = encoders.get(config.encoder, config)
-    k_head, k_enc = jax.random.split(jax.random.PRNGKey(seed))
-    return {
-        "head": init_head_params(config, seed),
-        "encoder": enc.init(k_enc, config),
-    }
-
-
-@struct.dataclass
-class EnsembleState:
-    """Per world: the chunks predicted over the last H steps (age k = 0 newest) and how many there are."""
-
-    chunks: jax.Array  # (H, H, A)
-    count: jax.Array  # () int32
-
-
-def ensemble(state: EnsembleState, chunk: jax.Array, decay: float) -> tuple[jax.Array, EnsembleState]:
-    """ACT's temporal ensemble: this step's action from the chunks predicted over the last H steps,
-    weights exp(-decay i), i = 0 for the oldest held chunk."""
-    h = chunk.shape[0]
-    chunks = jnp.concatenate([chunk[None], state.chunks[:-1]])  # (H, H, A), age k at row k
-    count = jnp.minimum(state.count + 1, h)  # chunks held, newest included
-    ages = jnp.arange(h)
-    valid = ages < count
-    order = (count - 1) - ages  # 0 for the oldest held chunk (ACT weights it most)
-    w = jnp.where(valid, jnp.exp(-decay * order.astype(jnp.float32)), 0.0)  # (H,)
-    now = chunks[ages, ages]  # (H, A): what the chunk of age k predicted for this step
-    action = jnp.sum(w[:, None] * now, 0) / jnp.sum(w)
-    return action, EnsembleState(chunks, state.count + 1)
 
 
 class LearnedPolicy:

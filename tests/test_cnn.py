@@ -214,7 +214,8 @@ def test_finetuning_updates_only_the_last_blocks_and_phi_at_their_own_rate():
 
     from sedino_jax.policies import encoders
     from sedino_jax.policies.finetune import FinetunedTowers
-    from train.policy import PolicyTrainConfig, _optimizer
+    from train.policy import PolicyTrainConfig
+    from train.policy_loop import _optimizer
 
     towers = _tiny_sedino_towers()
     options = SimpleNamespace(encoder_options={"finetune_blocks": 1}, camera="agentview")

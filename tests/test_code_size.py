@@ -21,7 +21,6 @@ ALLOWED_FUNCTIONS: dict[str, str] = {
     "eval/policy.py::evaluate_host": "the host-side evaluation loop",
 }
 ALLOWED_MODULES: dict[str, str] = {
-    "train/policy.py": "the policy trainer, being rewritten",
     "eval/policy.py": "the policy evaluation, being reworked",
 }
 

@@ -91,7 +91,8 @@ def _state_demos(path, lengths=(9, 6, 8, 7, 10, 5), seed=0):
 
 
 def test_validation_episodes_are_held_out_per_task_and_never_trained_on(tmp_path):
-    from train.policy import PolicyTrainConfig, make_batch_source, split_episodes
+    from train.policy import PolicyTrainConfig
+    from train.policy_data import make_batch_source, split_episodes
 
     episodes = [{"episode": i, "suite": "s", "task_id": i % 3} for i in range(31)]  # tasks of 11, 10, 10
     train, val = split_episodes(episodes, 0.2, seed=5)
@@ -153,7 +154,8 @@ def test_ema_is_a_numpy_ema_of_the_trained_weights(tmp_path, clip_towers):
 
     from sedino_jax.policies.head import init_params
     from sedino_jax.policies.model import PolicyModel
-    from train.policy import _optimizer, _step_functions, make_batch_source, policy_config, step_arrays
+    from train.policy_data import make_batch_source, policy_config, step_arrays
+    from train.policy_loop import _optimizer, _step_functions
 
     towers, _ = clip_towers
     ds = _state_demos(tmp_path / "demos")

@@ -157,8 +157,8 @@ def stream_batches(
 
 
 class StreamingSource:
-    """The trainer's batch source (`train.policy.make_batch_source`) for image encoders: `source(step)` is
-    `gather(rows)` of the in-memory arrays plus obs["images"] {camera: (B, H, W, 3) uint8} streamed from
+    """The trainer's batch source (`train.policy_data.make_batch_source`) for image encoders: `source(step)`
+    is `gather(rows)` of the in-memory arrays plus obs["images"] {camera: (B, H, W, 3) uint8} streamed from
     `cache`, where rows = `rows_of_step(step)`. Consecutive steps come from one grain pipeline that reads
     ahead; a step out of sequence (a resume, a restart) starts a new pipeline at that step, so a batch is a
     function of the step alone. `source.gather(rows)` reads the frames of given rows directly (validation)."""

@@ -24,8 +24,9 @@ from sedino_jax.errors import SedinoError
 from sedino_jax.policies import metrics
 from sedino_jax.policies.data import DemoDataset, EpisodeWriter, action_chunks
 from sedino_jax.sim import expert as expert_lib
-from sedino_jax.sim import rollout, xla
+from sedino_jax.sim import xla
 from sedino_jax.sim.env import EnvConfig, TabletopEnv
+from sedino_jax.sim.episode import episode_fn
 from sedino_jax.sim.policy import PRIVILEGED
 
 SIZE = 28  # rendered frames and DINOv2 input: 2 x 2 patches of 14
@@ -370,7 +371,7 @@ def env():
 
 
 def _config(towers, **kw):
-    from sedino_jax.policies.model import PolicyConfig
+    from sedino_jax.policies.policy_config import PolicyConfig
 
     fields = dict(
         encoder="sedino",
@@ -390,7 +391,8 @@ def _config(towers, **kw):
 
 @pytest.fixture(scope="module")
 def untrained(towers):
-    from sedino_jax.policies.model import PolicyModel, init_head_params
+    from sedino_jax.policies.head import init_head_params
+    from sedino_jax.policies.model import PolicyModel
 
     config = _config(towers)
     return PolicyModel(config, init_head_params(config, 0), towers)
@@ -400,7 +402,7 @@ def untrained(towers):
 def program(env, untrained):
     """The module's one compiled rollout: WORLDS worlds, BUDGET steps, agentview frames recorded."""
     return xla.jit(
-        rollout.episode_fn(
+        episode_fn(
             env,
             ModePolicy(env, untrained.policy(env)),
             BUDGET,

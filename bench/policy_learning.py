@@ -164,7 +164,8 @@ def train_state(demos: Path, out: Path, clip: str, towers, s: dict, seed: int = 
     cfg = PolicyTrainConfig(
         demos=str(demos), out=str(out), encoder="state", clip=clip, steps=s["steps"],
         batch_size=s["batch_size"], lr=1e-3, width=s["width"], mlp_dim=s["mlp_dim"], horizon=8,
-        execution=EXECUTION, save_every=s["steps"], val_fraction=0.1, ema=0.999, seed=seed,
+        execution=s.get("execution", EXECUTION), save_every=s["steps"], val_fraction=0.1, ema=0.999,
+        seed=seed,
     )  # fmt: skip
     t0 = time.perf_counter()
     report = train_policy(cfg, towers=towers, progress=False)
@@ -185,7 +186,8 @@ def suite_run(suite: str, s: dict, work: Path, clip: str, towers, curve: bool) -
 
     env = TabletopEnv(EnvConfig(suite=suite))
     config = PolicyConfig(encoder="state", horizon=8, width=s["width"], mlp_dim=s["mlp_dim"],
-                          pool="attention", execution=EXECUTION, text_dim=towers.text_dim)  # fmt: skip
+                          pool="attention", execution=s.get("execution", EXECUTION),
+                          text_dim=towers.text_dim)  # fmt: skip
     untrained = PolicyModel(config, init_params(config, 0), towers)
     worlds, _, _ = rollout.plan_rounds(s["num_envs"], s["episodes"] * env.num_tasks, jax.default_backend())
     budget = int(np.asarray(env.tables.max_steps).max())
@@ -257,7 +259,7 @@ def image_policies(suite: str, s: dict, work: Path, weights: dict) -> dict:
                 demos=str(demos), out=str(work / f"{suite}-{encoder}"), encoder=encoder, clip=weights["clip"],
                 dinov2=weights["dinov2"], aligner=weights.get("aligner"), steps=steps,
                 batch_size=s["batch_size"], width=s["width"], mlp_dim=s["mlp_dim"], save_every=steps,
-                val_fraction=0.1, execution=EXECUTION, tower_size=112,
+                val_fraction=0.1, execution=s.get("execution", EXECUTION), tower_size=112,
                 cameras=("agentview", "wrist") if encoder == "cnn" else (),
                 encoder_options={"width": s.get("cnn_width", 1.0)} if encoder == "cnn" else {},
             )  # fmt: skip
@@ -309,6 +311,7 @@ def main() -> int:
     p.add_argument("--episodes", type=int, help="held-out episodes per task (default: the setting's)")
     p.add_argument("--steps", type=int, help="training steps of the state policy")
     p.add_argument("--no-curve", action="store_true")
+    p.add_argument("--execution", choices=("ensemble", "first"), help=f"how chunks run (default {EXECUTION})")
     p.add_argument("--image-steps", type=int, help="training steps of the image policies (default: --steps)")
     p.add_argument("--image-size", type=int, help="frame side of the image demonstrations")
     p.add_argument("--image-encoders", help="comma-separated, of cnn,dino,sedino (default: all three)")
@@ -320,7 +323,8 @@ def main() -> int:
     p.add_argument("--plot", help="the learning curve PNG")
     args = p.parse_args()
     s = dict(SETTINGS[args.setting])
-    for key in ("demos", "episodes", "steps", "image_policies", "image_size", "cnn_width", "image_steps"):
+    overrides = ("demos", "episodes", "steps", "image_policies", "image_size", "cnn_width", "image_steps")
+    for key in (*overrides, "execution"):
         if getattr(args, key) is not None:
             s[key] = getattr(args, key)
     if args.suites:

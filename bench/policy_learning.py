@@ -122,7 +122,7 @@ def run_episodes(program, env, worlds: int, params: dict, table: np.ndarray, see
 
 def summarise(env, res: dict, seed: int, name: str, model=None) -> dict:
     """The results dict of `sedino eval policy` for one suite from run_episodes' arrays."""
-    from eval.policy import _finish, failure_modes, mean_paths
+    from eval.policy_results import failure_modes, finish_results, mean_paths
     from sedino_jax.policies import metrics
 
     records = metrics.episode_records(
@@ -133,7 +133,7 @@ def summarise(env, res: dict, seed: int, name: str, model=None) -> dict:
     for row, mode in zip(records, modes, strict=True):
         row["failure"] = mode
     paths = {env.config.suite: mean_paths(res["task_id"], res["tcp"], res["length"])}
-    out = _finish(records, paths, 0, 0.0, name, {"steps_per_second": res["steps_per_second"]}, model)
+    out = finish_results(records, paths, 0, 0.0, name, {"steps_per_second": res["steps_per_second"]}, model)
     out.pop("episode_results")
     return out
 

@@ -8,7 +8,8 @@ Wilson interval, mean episode length, mean squared jerk and path length of the T
 
 A host-side policy (any Python callable (obs dict of (N, ...) numpy arrays, instructions) -> (N, 5)
 actions, e.g. a client of a VLA served elsewhere) runs the same episodes through `evaluate_host`, a host
-loop over the batched env with the same seeds, episode ends and metrics.
+loop over the batched env with the same seeds, episode ends and metrics (eval/policy_host.py). The suites,
+the default seed, the failure modes and the results dict are eval/policy_results.py's.
 
 Outputs: the JSON (`{"suites": {suite: {"success_rate", "ci95", "per_task", "mean_length", "jerk",
 "path_length", ...}}, "episodes", "steps_per_second", "device", ...}`), the per-episode rows beside it
@@ -20,143 +21,24 @@ from __future__ import annotations
 
 import json
 import math
-import time
-import weakref
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+# the README documents ModelClient, evaluate_host and failure_modes as eval.policy's: importable from here
+from eval.policy_host import ModelClient, evaluate_host  # noqa: F401
+from eval.policy_results import (
+    DEFAULT_SEED,
+    failure_modes,
+    finish_results,
+    mean_paths,
+    policy_name,
+    suites_of,
+)
 from sedino_jax.errors import SedinoError
-from sedino_jax.log import get_logger
 from sedino_jax.policies import metrics
-
-log = get_logger(__name__)
-
-SUITE_CHOICES = ("spatial", "object", "goal", "long", "libero_spatial", "libero_object", "all")  # = collect's
-DEFAULT_SEED = 10_000  # held out from `sedino collect`'s default seeds 0, 1, ...
-PATH_POINTS = 32  # mean TCP paths are resampled to this many points over each episode's own duration
-
-
-def suites_of(suite: str) -> tuple[str, ...]:
-    from sedino_jax.policies.collect import suites_of as _suites
-
-    return _suites(suite)
-
-
-def resample_path(path: np.ndarray, length: int, points: int = PATH_POINTS) -> np.ndarray:
-    """The first length + 1 positions of path (T + 1, 3), linearly resampled to `points` over [0, 1]."""
-    x = np.asarray(path, np.float64)[: int(length) + 1]
-    if len(x) == 1:
-        return np.repeat(x, points, 0)
-    src = np.linspace(0.0, 1.0, len(x))
-    dst = np.linspace(0.0, 1.0, points)
-    return np.stack([np.interp(dst, src, x[:, k]) for k in range(x.shape[1])], -1)  # (points, 3)
-
-
-def mean_paths(task_id: np.ndarray, tcp_path: np.ndarray, length: np.ndarray) -> dict[str, list]:
-    """Per task the mean of its episodes' resampled TCP paths, (PATH_POINTS, 3) as nested lists."""
-    out = {}
-    for t in np.unique(task_id):
-        rows = np.flatnonzero(task_id == t)
-        mean = np.mean([resample_path(tcp_path[i], length[i]) for i in rows], 0)
-        out[str(int(t))] = np.round(mean, 5).tolist()
-    return out
-
-
-FAILURES = ("grasp", "carry", "placement", "drawer")
-
-
-def failure_modes(env: Any, task_id: np.ndarray, success: np.ndarray, initial: np.ndarray,
-                  final: np.ndarray) -> list[str | None]:
-    """How each failed episode failed, from the privileged state at reset and at the end (None when it
-    succeeded), judged on its first goal that does not hold at the end:
-    - "grasp": the object to place is still within 2 cm of where it started (never picked up);
-    - "carry": it is held above the table at the end (picked up, not set down in time);
-    - "placement": it was moved and set down outside its region, or lies in it but not at rest;
-    - "drawer": an open/close goal whose drawer is not far enough."""
-    from sedino_jax.sim import scene, tasks
-
-    tb = env.tables
-    kinds, objs, refs = np.asarray(tb.goal_kind), np.asarray(tb.goal_obj), np.asarray(tb.goal_ref)
-    offsets, halves = np.asarray(tb.goal_offset), np.asarray(tb.goal_half)
-    rest_z = np.asarray([h[2] for _, h, _ in scene.MOVABLE.values()])
-    out: list[str | None] = []
-    for i, t in enumerate(np.asarray(task_id)):
-        if success[i]:
-            out.append(None)
-            continue
-        mode = "placement"
-        for g in range(tasks.MAX_GOALS):
-            kind, obj = int(kinds[t, g]), int(objs[t, g])
-            if kind in (tasks.OPEN, tasks.CLOSE):
-                opening = final[i, 8, 5]
-                if (kind == tasks.OPEN and opening <= tasks.DRAWER_OPEN) or (
-                    kind == tasks.CLOSE and opening >= tasks.DRAWER_CLOSED
-                ):
-                    mode = "drawer"
-                    break
-            elif kind == tasks.PLACE:
-                pos = final[i, obj, :3]
-                centre = final[i, 5 + refs[t, g], :2] + offsets[t, g]  # receptacle tokens 5..7
-                inside = np.all(np.abs(pos[:2] - centre) <= halves[t, g])
-                resting = abs(pos[2] - rest_z[obj]) < tasks.REST_TOLERANCE
-                if inside and resting:
-                    continue  # this goal holds: judge the next one
-                moved = np.linalg.norm(pos[:2] - initial[i, obj, :2]) > 0.02
-                held = pos[2] > rest_z[obj] + 0.02
-                if not moved:
-                    mode = "grasp"
-                    break
-                mode = "carry" if held else "placement"
-                break
-        out.append(mode)
-    return out
-
-
-def _device() -> str:
-    import jax
-
-    d = jax.devices()[0]
-    kind = str(getattr(d, "device_kind", "") or "")
-    return d.platform if kind.lower() in ("", d.platform) else f"{d.platform}: {kind}"
-
-
-def policy_info(name: str, model: Any = None) -> dict:
-    """The results' "policy" block: its name, encoder, whether it reads the simulator's privileged state
-    (the scripted expert and the "state" encoder do), and the demonstrations per task it learned from."""
-    if model is not None:
-        cfg = model.config
-        return {"name": name, "encoder": cfg.encoder, "privileged": bool(model.privileged),
-                "demos_per_task": int(cfg.demos_per_task)}
-    return {"name": name, "encoder": None, "privileged": name == "expert", "demos_per_task": 0}
-
-
-def policy_name(result: dict) -> str:
-    """The name of a results dict's policy (its "policy" block, or the plain name of older files)."""
-    p = result.get("policy")
-    return p.get("name", "policy") if isinstance(p, dict) else (p or "policy")
-
-
-def _finish(records: list[dict], paths: dict, steps: int, seconds: float, name: str, extra: dict,
-            model: Any = None) -> dict:
-    suites = metrics.summarise(records)
-    for suite, block in suites.items():
-        for t, row in block["per_task"].items():
-            row["mean_tcp_path"] = paths.get(suite, {}).get(t)
-            modes = [r.get("failure") for r in records if r["suite"] == suite and str(r["task_id"]) == t]
-            if any(m is not None for m in modes):  # failed episodes by how they failed (failure_modes)
-                row["failures"] = {m: modes.count(m) for m in FAILURES if m in modes}
-    return {
-        "policy": policy_info(name, model),
-        "suites": suites,
-        "episodes": len(records),
-        "steps_per_second": steps / seconds if seconds > 0 else 0.0,
-        "device": _device(),
-        **extra,
-        "episode_results": records,
-    }
 
 
 def resolve(policy: Any) -> tuple[str, Any]:
@@ -235,7 +117,7 @@ def evaluate_policy(
         seconds += run_steps / result.steps_per_second
         if result.frames is not None:
             frames[s] = result.frames
-    out = _finish(
+    out = finish_results(
         records,
         paths,
         steps,
@@ -246,177 +128,6 @@ def evaluate_policy(
     )
     if frames:
         out["_frames"] = frames
-    return out
-
-
-# ------------------------------------------------------------------------------------------------ host loop
-HostPolicy = Callable[[dict, list], Any]
-_HOST_FNS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # env -> (vreset, vstep), compiled once
-
-
-def _host_fns(env) -> tuple[Callable, Callable]:
-    import jax
-
-    from sedino_jax.sim import xla
-
-    if env not in _HOST_FNS:
-
-        def reset_one(rng, task_id):
-            k_reset, _, _ = jax.random.split(rng, 3)  # the rollout's split: reset, policy init, policy steps
-            return env.reset(k_reset, task_id)
-
-        _HOST_FNS[env] = (xla.jit(jax.vmap(reset_one)), xla.jit(jax.vmap(env.step)))
-    return _HOST_FNS[env]
-
-
-class ModelClient:
-    """A host-side policy made from a `PolicyModel` (a stand-in for a remote VLA client): numpy obs of N
-    worlds and their instructions -> (N, 5) actions, keeping each world's ensemble state between calls.
-    `reset(n)` starts n fresh worlds (`evaluate_host` calls it before each round)."""
-
-    def __init__(self, model: Any, env: Any = None):
-        import jax
-
-        self.model = model
-        self.policy = model.policy(env)  # env: for policies that read the env State (PolicyModel.policy)
-        self.params = model.rollout_params
-        self._act = jax.jit(jax.vmap(self.policy.act, in_axes=(None, 0, 0, 0, 0)))
-        self._rows: dict[str, np.ndarray] = {}
-        self.state = None
-
-    def reset(self, n: int) -> None:
-        import jax
-
-        keys = jax.random.split(jax.random.PRNGKey(0), n)
-        spec = {"proprio": None, "rgb": None} if self.model.config.encoder != "none" else {"proprio": None}
-        self.state = jax.vmap(lambda k: self.policy.init(k, spec))(keys)
-
-    def __call__(self, obs: dict, instructions: list[str]) -> np.ndarray:
-        import jax
-        import jax.numpy as jnp
-
-        missing = [t for t in dict.fromkeys(instructions) if t not in self._rows]
-        if missing:
-            self._rows.update(zip(missing, self.model.instruction_table(missing), strict=True))
-        rows = jnp.asarray(np.stack([self._rows[t] for t in instructions]))
-        n = rows.shape[0]
-        if self.state is None:
-            self.reset(n)
-        keys = jax.random.split(jax.random.PRNGKey(1), n)
-        obs = {k: jnp.asarray(v) for k, v in obs.items() if k in ("proprio", "rgb")}
-        actions, self.state = self._act(self.params, self.state, obs, rows, keys)
-        return np.asarray(actions)
-
-
-def evaluate_host(
-    policy_fn: HostPolicy,
-    suite: str = "spatial",
-    *,
-    env: Any = None,
-    episodes: int = 10,
-    episode_ids: Sequence[int] | None = None,
-    num_envs: int = 64,
-    seed: int = DEFAULT_SEED,
-    max_steps: int | None = None,
-    env_kwargs: dict | None = None,
-    progress: bool = True,
-    name: str = "host",
-) -> dict:
-    """The same evaluation with a host-side policy: `policy_fn(obs, instructions) -> actions (N, 5)`, where
-    obs holds numpy arrays (N, ...) ("proprio", and "rgb"/"depth"/"segmentation" with a camera in
-    `env_kwargs`) and instructions the N worlds' instruction strings; `policy_fn.reset(n)`, if it exists, is
-    called before each round of n worlds. Episodes, seeds, step budgets and metrics are those of
-    `evaluate_policy` (episode e: task e % num_tasks, PRNGKey(seed + e)). `env` replaces the suite's env (its
-    compiled reset/step are reused across calls); `episode_ids` picks the episodes e to run instead of
-    0 .. episodes * num_tasks - 1."""
-    import jax
-    import jax.numpy as jnp
-    from tqdm import tqdm
-
-    from sedino_jax.sim import rollout
-    from sedino_jax.sim.env import EnvConfig, TabletopEnv
-
-    if episodes < 1:
-        raise SedinoError(f"--episodes must be >= 1 (episodes per task), got {episodes}")
-    records, paths, tcp_paths = [], {}, {}
-    steps, seconds = 0, 0.0
-    envs = (
-        [env]
-        if env is not None
-        else [TabletopEnv(EnvConfig(suite=s, **(env_kwargs or {}))) for s in suites_of(suite)]
-    )
-    for env_s in envs:
-        s = env_s.config.suite
-        ids = np.arange(episodes * env_s.num_tasks) if episode_ids is None else np.asarray(episode_ids)
-        worlds, _ = rollout.check_counts(num_envs, len(ids), seed + int(ids.max()) - len(ids) + 1)
-        worlds, rounds, note = rollout.plan_rounds(worlds, len(ids), jax.default_backend())
-        if note:
-            log.info(note)
-        limits = np.asarray(env_s.tables.max_steps)
-        if max_steps is not None:
-            limits = np.minimum(limits, max_steps)
-        num_steps = int(limits.max())
-        vreset, vstep = _host_fns(env_s)
-        parts: dict[str, list] = {k: [] for k in ("task_id", "seed", "success", "length", "tcp")}
-        for r in tqdm(range(rounds), desc=f"{s}/{name} (host)", unit="round", disable=not progress):
-            ep = ids[r * worlds : (r + 1) * worlds]
-            n = len(ep)
-            ep = np.concatenate([ep, np.repeat(ep[-1:], worlds - n)])  # the last round: pad with copies
-            task_ids = (ep % env_s.num_tasks).astype(np.int32)
-            states = vreset(
-                jax.vmap(jax.random.PRNGKey)(jnp.asarray(seed + ep, jnp.int32)), jnp.asarray(task_ids)
-            )
-            instructions = [env_s.instructions[t] for t in task_ids]
-            if hasattr(policy_fn, "reset"):
-                policy_fn.reset(worlds)
-            limit = limits[task_ids]
-            finished, success = np.zeros(worlds, bool), np.zeros(worlds, bool)
-            length = np.zeros(worlds, np.int32)
-            tcp = [np.asarray(states.obs["proprio"][:, :3])]
-            t0 = time.perf_counter()
-            for t in range(num_steps):
-                obs = {k: np.asarray(v) for k, v in states.obs.items()}
-                actions = np.asarray(policy_fn(obs, instructions), np.float32)
-                if actions.shape != (worlds, env_s.action_size):
-                    raise SedinoError(
-                        f"the host policy returned actions of shape {actions.shape}; expected "
-                        f"({worlds}, {env_s.action_size})"
-                    )
-                states = vstep(states, jnp.asarray(actions))
-                ok = np.asarray(states.info["success"])
-                success |= ~finished & ok
-                length = np.where(finished, length, t + 1)
-                finished |= ok | (t + 1 >= limit)
-                tcp.append(np.asarray(states.obs["proprio"][:, :3]))
-            seconds += time.perf_counter() - t0
-            steps += worlds * num_steps
-            parts["task_id"].append(task_ids[:n])
-            parts["seed"].append((seed + ep)[:n])
-            parts["success"].append(success[:n])
-            parts["length"].append(length[:n])
-            parts["tcp"].append(np.stack(tcp, 1)[:n])  # (n, T + 1, 3)
-        cat = {k: np.concatenate(v) for k, v in parts.items()}
-        records += metrics.episode_records(
-            s,
-            cat["task_id"],
-            cat["seed"],
-            cat["success"],
-            cat["length"],
-            cat["tcp"],
-            env_s.instructions,
-            env_s.config.ctrl_dt,
-        )
-        paths[s] = mean_paths(cat["task_id"], cat["tcp"], cat["length"])
-        tcp_paths[s] = cat["tcp"]
-    out = _finish(
-        records,
-        paths,
-        steps,
-        seconds,
-        name,
-        {"episodes_per_task": episodes, "seed": seed, "num_envs": num_envs, "max_steps": max_steps},
-    )
-    out["_tcp_paths"] = tcp_paths  # suite -> (E, T + 1, 3) TCP paths; not written to the JSON
     return out
 
 

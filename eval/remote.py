@@ -181,7 +181,8 @@ def _suite(sess: _Session, env_s, ids: np.ndarray, num_envs: int, seed: int, max
     import jax
     from tqdm import tqdm
 
-    from eval.policy import _host_fns, mean_paths
+    from eval.policy_host import host_fns
+    from eval.policy_results import mean_paths
     from sedino_jax.sim import rollout
 
     s = env_s.config.suite
@@ -193,7 +194,7 @@ def _suite(sess: _Session, env_s, ids: np.ndarray, num_envs: int, seed: int, max
     if max_steps is not None:
         limits = np.minimum(limits, max_steps)
     num_steps = int(limits.max())
-    fns = _host_fns(env_s)
+    fns = host_fns(env_s)
     parts: dict[str, list] = {k: [] for k in ("task_id", "seed", "success", "length", "tcp")}
     recorded = []
     for r in tqdm(range(rounds), desc=f"{s}/remote", unit="round", disable=not progress):
@@ -216,7 +217,7 @@ def _suite(sess: _Session, env_s, ids: np.ndarray, num_envs: int, seed: int, max
 def _envs(env: Any, suite: str, cameras: list[str], size: int) -> list:
     """The env given, else one per suite of `suite` rendering cameras[0] at size x size; an env that does
     not render what the server needs is a SedinoError."""
-    from eval.policy import suites_of
+    from eval.policy_results import suites_of
     from sedino_jax.sim.env import CAMERAS, EnvConfig, TabletopEnv
 
     envs = [env] if env is not None else [
@@ -262,7 +263,7 @@ def evaluate_remote(
     default to what the server's metadata asks for (else agentview + wrist at 224); `execution` /
     `ensemble_decay` to the server's (else "first" / 0.01).
     `send_size` resizes the frames with padding before sending; `image_rotate` turns them (0 or 180)."""
-    from eval.policy import DEFAULT_SEED, _finish
+    from eval.policy_results import DEFAULT_SEED, finish_results
 
     seed = DEFAULT_SEED if seed is None else seed
     if episodes < 1:
@@ -312,7 +313,7 @@ def evaluate_remote(
         "round_trip_ms_per_step": 1000 * client.seconds / sess.asked_steps if sess.asked_steps else None,
         "requests": client.requests,
     }
-    out = _finish(records, paths, sess.steps, sess.seconds, str(meta.get("policy", "remote")), extra)
+    out = finish_results(records, paths, sess.steps, sess.seconds, str(meta.get("policy", "remote")), extra)
     if frames_out:
         out["_frames"] = frames_out
     if sess.error is not None:

@@ -18,10 +18,8 @@ MODULE_LINES = 400
 ALLOWED_FUNCTIONS: dict[str, str] = {
     # the policies' code, being reworked with the policy trainer
     "sedino_jax/policies/collect.py::collect": "demonstration collection in rounds",
-    "eval/policy.py::evaluate_host": "the host-side evaluation loop",
 }
 ALLOWED_MODULES: dict[str, str] = {
-    "eval/policy.py": "the policy evaluation, being reworked",
 }
 
 

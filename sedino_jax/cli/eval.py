@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from eval.datasets import DATASETS
-from eval.policy import DEFAULT_SEED, SUITE_CHOICES, policy_name
+from eval.policy_results import DEFAULT_SEED, SUITE_CHOICES, policy_name
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

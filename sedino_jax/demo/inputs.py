@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 HELD_OUT_RENDER_SEED = 1_000_000  # eval.datasets.SimDataset's default: clear of the training renders
-HELD_OUT_EPISODE_SEED = 10_000  # eval.policy.DEFAULT_SEED: clear of the demonstrations' seeds
+HELD_OUT_EPISODE_SEED = 10_000  # eval.policy_results.DEFAULT_SEED: clear of the demonstrations' seeds
 RANDOM_SOURCE = "random (sedino demo)"
 DEMO_KIND = "demo"  # the owner marker of a demo's --out
 # the sub-folders a re-run replaces, with the owner kind of the stage that writes each

@@ -15,12 +15,8 @@ MODULE_LINES = 400
 
 # Code still over the limits, each with why; an entry goes once its code is split (the last test below fails
 # on an entry that no longer needs to be here). Keys: "path::qualified.name" and "path".
-ALLOWED_FUNCTIONS: dict[str, str] = {
-    # the policies' code, being reworked with the policy trainer
-    "sedino_jax/policies/collect.py::collect": "demonstration collection in rounds",
-}
-ALLOWED_MODULES: dict[str, str] = {
-}
+ALLOWED_FUNCTIONS: dict[str, str] = {}
+ALLOWED_MODULES: dict[str, str] = {}
 
 
 def function_lengths(source: str) -> dict[str, int]:

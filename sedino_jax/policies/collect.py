@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -53,11 +54,8 @@ def collect(
 ) -> dict:
     """Collect and write demonstrations; returns the summary also stored in index.json (counts per suite
     and task, steps/s). `tasks_subset` keeps only those task ids of each suite (e.g. one easy task)."""
-    from tqdm import tqdm
-
-    from sedino_jax.sim import rollout, xla
+    from sedino_jax.sim import rollout
     from sedino_jax.sim.env import EnvConfig, TabletopEnv
-    from sedino_jax.sim.episode import episode_fn
 
     if episodes_per_task < 1:
         raise SedinoError(f"--episodes-per-task must be >= 1, got {episodes_per_task}")
@@ -78,22 +76,7 @@ def collect(
         # episode e runs task e % num_tasks; keep the episodes of the chosen tasks, K of each
         wanted = [t + env.num_tasks * k for k in range(episodes_per_task) for t in chosen]
         wanted = np.sort(np.asarray(wanted))
-        worlds, rounds, note = rollout.plan_rounds(num_envs, len(wanted), jax.default_backend())
-        if note:
-            log.info(note)
-        limits = np.asarray(env.tables.max_steps)
-        num_steps = int(limits.max() if max_steps is None else min(limits.max(), max_steps))
-        run = xla.jit(
-            episode_fn(
-                env,
-                "expert",
-                num_steps,
-                demos=True,
-                cameras=cameras,
-                image_size=(image_size, image_size),
-                max_steps=max_steps,
-            )
-        )
+        plan = _plan(env, len(wanted), num_envs, cameras, image_size, max_steps)
         if writer is None:
             # ours now (claimed above): the writer empties what this run replaces
             writer = EpisodeWriter(out, cameras, image_size, env.config.ctrl_dt, shard_steps, overwrite=True)
@@ -101,52 +84,9 @@ def collect(
             str(t): {"instruction": env.instructions[t], "collected": 0, "kept": 0, "failed": 0}
             for t in chosen
         }
-        compiled = None
-        bar = tqdm(range(rounds), desc=f"collect {name}", unit="round", disable=not progress)
-        for r in bar:
-            ep = wanted[r * worlds : (r + 1) * worlds]
-            n = len(ep)
-            ep_padded = np.concatenate([ep, np.repeat(ep[-1:], worlds - n)])  # last round: pad with copies
-            rngs = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seed + ep_padded, jnp.int32))
-            task_ids = jnp.asarray(ep_padded % env.num_tasks, jnp.int32)
-            if compiled is None:
-                t0 = time.perf_counter()
-                compiled = run.lower(rngs, task_ids).compile()
-                bar.write(
-                    f"compiled the {worlds}-world expert episode ({num_steps} steps) "
-                    f"in {time.perf_counter() - t0:.1f} s"
-                )
-            t0 = time.perf_counter()
-            res = jax.device_get(jax.block_until_ready(compiled(rngs, task_ids)))
-            elapsed += time.perf_counter() - t0
-            total_steps += worlds * num_steps
-            for i in range(n):
-                t, length, ok = int(ep[i] % env.num_tasks), int(res["length"][i]), bool(res["success"][i])
-                row = per_task[str(t)]
-                row["collected"] += 1
-                if not ok:
-                    row["failed"] += 1
-                    continue
-                row["kept"] += 1
-                steps = {
-                    "proprio": res["proprio"][:length, i].astype(np.float32),
-                    "action": res["action"][:length, i].astype(np.float32),
-                }
-                if "state" in res:  # the privileged state (tabletop suites)
-                    steps["state"] = res["state"][:length, i].astype(np.float32)
-                for cam in cameras:
-                    steps[f"image_{cam}"] = res[f"image_{cam}"][:length, i]
-                writer.add(
-                    steps,
-                    suite=name,
-                    task_id=t,
-                    instruction=env.instructions[t],
-                    seed=int(seed + ep[i]),
-                    success=True,
-                )
-            kept = sum(v["kept"] for v in per_task.values())
-            done = sum(v["collected"] for v in per_task.values())
-            bar.set_postfix(kept=f"{kept}/{done}")
+        steps, seconds = _collect_suite(writer, env, plan, wanted, per_task, seed, cameras, progress)
+        total_steps += steps
+        elapsed += seconds
         counts[name] = per_task
     collected = sum(v["collected"] for s in counts.values() for v in s.values())
     kept = sum(v["kept"] for s in counts.values() for v in s.values())
@@ -163,3 +103,101 @@ def collect(
     }
     writer.close(**summary)
     return summary
+
+
+class _Plan(NamedTuple):
+    """One suite's collection: rounds of `worlds` worlds, each the jitted expert episode `run` of
+    `num_steps` steps."""
+
+    worlds: int
+    rounds: int
+    num_steps: int
+    run: Callable
+
+
+def _plan(env, episodes: int, num_envs: int, cameras: tuple[str, ...], image_size: int,
+          max_steps: int | None) -> _Plan:
+    from sedino_jax.sim import rollout, xla
+    from sedino_jax.sim.episode import episode_fn
+
+    worlds, rounds, note = rollout.plan_rounds(num_envs, episodes, jax.default_backend())
+    if note:
+        log.info(note)
+    limits = np.asarray(env.tables.max_steps)
+    num_steps = int(limits.max() if max_steps is None else min(limits.max(), max_steps))
+    run = xla.jit(
+        episode_fn(
+            env,
+            "expert",
+            num_steps,
+            demos=True,
+            cameras=cameras,
+            image_size=(image_size, image_size),
+            max_steps=max_steps,
+        )
+    )
+    return _Plan(worlds, rounds, num_steps, run)
+
+
+def _collect_suite(writer: EpisodeWriter, env, plan: _Plan, wanted: np.ndarray, per_task: dict, seed: int,
+                   cameras: tuple[str, ...], progress: bool) -> tuple[int, float]:
+    """Episodes `wanted` of the suite's env in rounds through the compiled expert episode (the last round
+    padded with copies), their successes written and every episode counted in `per_task`; returns
+    (world-steps run, seconds spent in the compiled rounds)."""
+    from tqdm import tqdm
+
+    worlds, num_steps = plan.worlds, plan.num_steps
+    compiled = None
+    total_steps, elapsed = 0, 0.0
+    bar = tqdm(range(plan.rounds), desc=f"collect {env.config.suite}", unit="round", disable=not progress)
+    for r in bar:
+        ep = wanted[r * worlds : (r + 1) * worlds]
+        n = len(ep)
+        ep_padded = np.concatenate([ep, np.repeat(ep[-1:], worlds - n)])  # last round: pad with copies
+        rngs = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seed + ep_padded, jnp.int32))
+        task_ids = jnp.asarray(ep_padded % env.num_tasks, jnp.int32)
+        if compiled is None:
+            t0 = time.perf_counter()
+            compiled = plan.run.lower(rngs, task_ids).compile()
+            bar.write(
+                f"compiled the {worlds}-world expert episode ({num_steps} steps) "
+                f"in {time.perf_counter() - t0:.1f} s"
+            )
+        t0 = time.perf_counter()
+        res = jax.device_get(jax.block_until_ready(compiled(rngs, task_ids)))
+        elapsed += time.perf_counter() - t0
+        total_steps += worlds * num_steps
+        _write_round(writer, env, res, ep, per_task, seed, cameras)
+        kept = sum(v["kept"] for v in per_task.values())
+        done = sum(v["collected"] for v in per_task.values())
+        bar.set_postfix(kept=f"{kept}/{done}")
+    return total_steps, elapsed
+
+
+def _write_round(writer: EpisodeWriter, env, res: dict, ep: np.ndarray, per_task: dict, seed: int,
+                 cameras: tuple[str, ...]) -> None:
+    """One round's episodes `ep` (the first len(ep) worlds of `res`): counted, and written if successful."""
+    for i in range(len(ep)):
+        t, length, ok = int(ep[i] % env.num_tasks), int(res["length"][i]), bool(res["success"][i])
+        row = per_task[str(t)]
+        row["collected"] += 1
+        if not ok:
+            row["failed"] += 1
+            continue
+        row["kept"] += 1
+        steps = {
+            "proprio": res["proprio"][:length, i].astype(np.float32),
+            "action": res["action"][:length, i].astype(np.float32),
+        }
+        if "state" in res:  # the privileged state (tabletop suites)
+            steps["state"] = res["state"][:length, i].astype(np.float32)
+        for cam in cameras:
+            steps[f"image_{cam}"] = res[f"image_{cam}"][:length, i]
+        writer.add(
+            steps,
+            suite=env.config.suite,
+            task_id=t,
+            instruction=env.instructions[t],
+            seed=int(seed + ep[i]),
+            success=True,
+        )

@@ -290,6 +290,7 @@ def plot_curve(curve: dict, suite: str, path: str) -> None:
     fig, ax = plt.subplots(figsize=(4.2, 3.2))
     ax.errorbar([int(k) for k in ks], y, yerr=[lo, hi], marker="o", capsize=3, label="state (privileged)")
     ax.set_xscale("log")
+    ax.minorticks_off()  # the log axis' minor labels (3x10^1, ...) would overprint the demonstration counts
     ax.set_xticks([int(k) for k in ks], ks)
     ax.set_ylim(0, 1.05)
     ax.set_xlabel("demonstrations per task (collected)")

@@ -19,7 +19,7 @@ import numpy as np
 
 from sedino_jax.sim import goals, scene
 from sedino_jax.sim.env import State
-from sedino_jax.sim.expert import CLOSE_STEPS, GRASP_MIN_Z, OPEN_STEPS, ExpertState, _wrap
+from sedino_jax.sim.expert import CLOSE_STEPS, GRASP_MIN_Z, OPEN_STEPS, ExpertState, _above, _wrap
 
 HOVER_Z = 0.16
 CARRY_CLEARANCE = 0.06  # m between the carried object's bottom and the highest target surface
@@ -79,19 +79,16 @@ def act(env, state: State, es: ExpertState) -> tuple[jax.Array, ExpertState]:
     carry_z = jnp.minimum(carry_z, env.workspace_hi[2] - 0.01)
     lower_z = tcp[2] - (p_obj[2] - rest_z)
 
-    def above(xy, z):
-        return jnp.concatenate([xy, jnp.reshape(z, (1,))])
-
     targets = jnp.stack(
         [
-            above(p_obj[:2], hover_z),
-            above(p_obj[:2], grasp_z),
-            above(p_obj[:2], grasp_z),
-            above(p_obj[:2] + held_offset[:2], carry_z),
-            above(carry_xy, carry_z),
-            above(carry_xy, lower_z),
+            _above(p_obj[:2], hover_z),
+            _above(p_obj[:2], grasp_z),
+            _above(p_obj[:2], grasp_z),
+            _above(p_obj[:2] + held_offset[:2], carry_z),
+            _above(carry_xy, carry_z),
+            _above(carry_xy, lower_z),
             tcp,
-            above(tcp[:2], carry_z),
+            _above(tcp[:2], carry_z),
         ]
     )  # (8, 3)
     grip = jnp.asarray([-1, -1, 1, 1, 1, 1, -1, -1], jnp.float32)

@@ -196,7 +196,14 @@ def _rollout_program(args, settings: Settings, dino, clip, phi) -> _Rollouts:
     )
     untrained = PolicyModel(config, init_head_params(config, args.seed), towers)
     state_towers = Towers("none", clip=clip, max_tags=towers.max_tags)  # the same packed instruction rows
-    state_config = PolicyConfig(**STATE_HEAD, text_dim=towers.text_dim, max_tags=towers.max_tags)
+    # as many state tokens as the env's scene has (10 on the hand-written suites; a LIBERO scene's own
+    # count), so that the cloned state policy's params fit the compiled program
+    from sedino_jax.sim.privileged import STATE_FIELDS, state_tokens
+
+    tokens = jax.eval_shape(lambda: state_tokens(env, env.reset(jax.random.PRNGKey(0), 0))).shape[0]
+    state_config = PolicyConfig(**STATE_HEAD, text_dim=towers.text_dim, max_tags=towers.max_tags,
+                                state_mean=(0.0,) * (tokens * STATE_FIELDS),
+                                state_std=(1.0,) * (tokens * STATE_FIELDS))
     untrained_state = PolicyModel(state_config, init_params(state_config, args.seed), state_towers)
     limits = np.asarray(env.tables.max_steps)
     num_steps = int(limits.max() if settings.max_steps is None else min(limits.max(), settings.max_steps))

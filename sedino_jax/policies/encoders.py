@@ -10,7 +10,7 @@ Every `--encoder` of `sedino train policy` is an `Encoder` in the registry below
 `obs` is a batch dict (the trainer's batches and the rollout's one-world observation with a batch of one):
     "images":  {camera: (B, H, W, 3) uint8}  every camera of `encoder.cameras(config)`
     "proprio": (B, 12) float32 raw (not normalised)
-    "state":   (B, STATE_TOKENS, STATE_FIELDS) float32 privileged object state (`state_tokens`)
+    "state":   (B, n, STATE_FIELDS) float32 privileged object state (`state_tokens`; n = `state_token_count`)
     "rows":    (B, F) packed instruction rows (`features.Towers.instruction_table`)
 An encoder only reads the keys it declares (`cameras`, `privileged`); the others may be absent.
 
@@ -120,18 +120,26 @@ class StateEncoder:
         return ()
 
     def token_shape(self, config: Any) -> tuple[int, int]:
-        return STATE_TOKENS, STATE_FIELDS + 3 + STATE_TOKENS
+        n = state_token_count(config)
+        return n, STATE_FIELDS + 3 + n
 
     def init(self, rng: jax.Array, config: Any) -> dict:
         return {}
 
     def apply(self, params, obs, train, rng):
-        x = obs["state"].astype(jnp.float32)  # (B, 10, 6) standardised
+        x = obs["state"].astype(jnp.float32)  # (B, n, 6) standardised (n = 10 on the hand-written suites)
         raw = obs.get("state_raw", obs["state"]).astype(jnp.float32)
-        rel = (raw[..., :3] - obs["proprio"][:, None, :3]) / RELATIVE_SCALE  # (B, 10, 3)
-        eye = jnp.eye(STATE_TOKENS, dtype=jnp.float32)
-        ident = jnp.broadcast_to(eye, (x.shape[0], STATE_TOKENS, STATE_TOKENS))
-        return jnp.concatenate([x, rel, ident], -1)  # (B, 10, 19)
+        rel = (raw[..., :3] - obs["proprio"][:, None, :3]) / RELATIVE_SCALE  # (B, n, 3)
+        n = x.shape[1]
+        ident = jnp.broadcast_to(jnp.eye(n, dtype=jnp.float32), (x.shape[0], n, n))
+        return jnp.concatenate([x, rel, ident], -1)  # (B, n, 9 + n)
+
+
+def state_token_count(config: Any) -> int:
+    """Tokens of the privileged state a policy reads: the hand-written suites' STATE_TOKENS, or as many as
+    its demonstrations had (a LIBERO suite's scene: its objects, fixtures, first handle and the TCP target),
+    read from the length of the per-field statistics `config.state_mean` (tokens x STATE_FIELDS)."""
+    return len(getattr(config, "state_mean", ()) or ()) // STATE_FIELDS or STATE_TOKENS
 
 
 # ------------------------------------------------------------------------------------------ registry

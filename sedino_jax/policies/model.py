@@ -130,10 +130,8 @@ class PolicyModel:
             "action_std": _vec(config.action_std, a, 1.0),
         }
         if self.encoder.privileged:
-            shape, n = (
-                (encoders.STATE_TOKENS, encoders.STATE_FIELDS),
-                encoders.STATE_TOKENS * encoders.STATE_FIELDS,
-            )
+            tokens = encoders.state_token_count(config)  # 10, or a LIBERO scene's count
+            shape, n = (tokens, encoders.STATE_FIELDS), tokens * encoders.STATE_FIELDS
             self._norm["state_mean"] = _vec(config.state_mean, n, 0.0).reshape(shape)
             self._norm["state_std"] = _vec(config.state_std, n, 1.0).reshape(shape)
         self._sample = jax.jit(self.apply)

@@ -44,7 +44,7 @@ class PolicyConfig:
     text_std: tuple = ()
     action_mean: tuple = ()  # the head predicts (action - mean) / std; () = raw actions
     action_std: tuple = ()
-    state_mean: tuple = ()  # the privileged state's per-field mean and std, flattened (STATE_TOKENS x FIELDS)
+    state_mean: tuple = ()  # the privileged state's per-field mean and std, flattened (tokens x FIELDS)
     state_std: tuple = ()
     encoder_options: dict = dataclasses.field(default_factory=dict)  # JSON-able options of the encoder
     encoder_lr: float = 0.0  # learning rate of a trainable encoder's params (0: the head's)

@@ -274,11 +274,31 @@ def sim_object_lut() -> np.ndarray:
     return np.asarray([names.index(SIM_CLASS_OF_OBJECT[o]) for o in scene.OBJECT_NAMES], np.uint8)
 
 
+def sim_vocabulary(suite: str) -> tuple[tuple[str, ...], list[list[str]], np.ndarray]:
+    """(the renderer's object names by id, class names as synonym lists, (objects,) uint8 object id -> class
+    label) of a suite's scenes: the hand-written suites' share sim.txt (`sim_object_lut`); a LIBERO suite's
+    classes are its BDDL categories (`sim.libero_labels`)."""
+    from sedino_jax.sim import libero
+
+    if suite in libero.LIBERO_SUITES:
+        from sedino_jax.sim import libero_labels
+
+        return libero_labels.vocabulary(suite)
+    from sedino_jax.sim import scene, tasks
+
+    if suite not in tasks.SUITES:
+        raise SedinoError(f"sim: unknown suite {suite!r}; expected one of "
+                          f"{', '.join(tasks.SUITES + libero.LIBERO_SUITES)}")
+    return scene.OBJECT_NAMES, dataset_class_names("sim"), sim_object_lut()
+
+
 class SimDataset(SegDataset):
     """Held-out MJX renders: image i is `env.reset(PRNGKey(seed + i), task i % tasks)` of `suite`, seen
-    from `camera` at size×size; the label is the renderer's per-pixel object id mapped through
-    `sim_object_lut` (the scene's object names; the two bowls and the two boxes share a class each).
-    Deterministic per seed; the default seed keeps clear of the seeds training data is drawn from."""
+    from `camera` at size×size; the label is the renderer's per-pixel object id mapped through the suite's
+    `sim_vocabulary` (hand-written suites: the scene's object names, the two bowls and the two boxes
+    sharing a class each; LIBERO suites: one id per object and fixture instance, classed by its BDDL
+    category). Deterministic per seed; the default seed keeps clear of the seeds training data is drawn
+    from."""
 
     name = "sim"
     has_background = True
@@ -289,8 +309,7 @@ class SimDataset(SegDataset):
             raise SedinoError(f"sim: count must be at least 1, got {count}")
         self.size_px, self.count, self.seed = int(size), int(count), int(seed)
         self.suite, self.camera, self.chunk = suite, camera, chunk
-        self.class_names = dataset_class_names("sim")
-        self.lut = sim_object_lut()
+        self.object_names, self.class_names, self.lut = sim_vocabulary(suite)
         self.ids = [f"{suite}_{seed + i:08d}" for i in range(count)]
         self._rendered: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
@@ -300,6 +319,10 @@ class SimDataset(SegDataset):
 
         indices = np.arange(start, start + self.chunk, dtype=np.int32)
         return reset_renders(self.suite, self.camera, self.size_px, self.seed + indices, indices)
+
+    def class_of(self, obj: str) -> str:
+        """The class name (first synonym) of a scene object's label."""
+        return self.class_names[int(self.lut[self.object_names.index(obj)])][0]
 
     def size(self, index: int) -> tuple[int, int]:
         return self.size_px, self.size_px

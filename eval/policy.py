@@ -31,6 +31,7 @@ import numpy as np
 from eval.policy_host import ModelClient, evaluate_host  # noqa: F401
 from eval.policy_results import (
     DEFAULT_SEED,
+    SUITE_CHOICES,
     failure_modes,
     finish_results,
     mean_paths,
@@ -73,6 +74,10 @@ def evaluate_policy(
     if episodes < 1:
         raise SedinoError(f"--episodes must be >= 1 (episodes per task), got {episodes}")
     name, kind = resolve(policy)
+    if kind == "expert":  # the scripted expert runs on the suites it covers, any other policy on every suite
+        from sedino_jax.policies.collect import check_expert
+
+        check_expert(suite)
     records, paths, frames = [], {}, {}
     steps, seconds = 0, 0.0
     for s in suites_of(suite):
@@ -179,9 +184,7 @@ def plot_success(results: dict[str, dict], path: str | Path) -> None:
     import matplotlib.pyplot as plt
 
     results = {display_name(k, v): v for k, v in results.items()}
-    suites = [
-        s for s in ("spatial", "object", "goal", "long") if any(s in r["suites"] for r in results.values())
-    ]
+    suites = [s for s in SUITE_CHOICES[:-1] if any(s in r["suites"] for r in results.values())]
     names = list(results)
     width = 0.8 / max(1, len(names))
     fig, ax = plt.subplots(figsize=(1.6 + 1.6 * len(suites), 3.6))
@@ -212,9 +215,7 @@ def plot_paths(results: dict[str, dict], path: str | Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    suites = [
-        s for s in ("spatial", "object", "goal", "long") if any(s in r["suites"] for r in results.values())
-    ]
+    suites = [s for s in SUITE_CHOICES[:-1] if any(s in r["suites"] for r in results.values())]
     fig, axes = plt.subplots(1, len(suites), figsize=(max(4.8, 3.4 * len(suites)), 3.8), squeeze=False)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for j, s in enumerate(suites):

@@ -223,26 +223,34 @@ def sim_captions(suite: str, worlds: int, size: int, seed: int) -> tuple[np.ndar
     """Render `worlds` reset states of the suite from the agent-view camera: world w is
     `reset(PRNGKey(seed + w), task w % tasks)`, as `sim.env.reset_renders` numbers them.
 
-    Returns rgb (W, S, S, 3) uint8, segmentation (W, S, S) int32 (indices of scene.OBJECT_NAMES) and, per
-    world, {object name: caption} for the objects the world contains. The arrays are read-only: the renders
-    of a setting are made (and their program compiled) once per process."""
+    Returns rgb (W, S, S, 3) uint8, segmentation (W, S, S) int32 (indices of the suite's object names,
+    `eval.datasets.sim_vocabulary`) and, per world, {object name: caption} for the objects the world may
+    contain (a LIBERO suite's: every instance, captioned by its BDDL category). The arrays are read-only:
+    the renders of a setting are made (and their program compiled) once per process."""
     rgb, seg, names = _sim_renders(suite, worlds, size, seed)
     return rgb, seg, [dict(world) for world in names]
 
 
 @functools.lru_cache(maxsize=4)
 def _sim_renders(suite: str, worlds: int, size: int, seed: int) -> tuple[np.ndarray, np.ndarray, list]:
-    from sedino_jax.sim import scene
+    from sedino_jax.sim import libero, scene
     from sedino_jax.sim.env import reset_renders
     from sedino_jax.sim.tasks import SUITES, suite_tasks
 
-    if suite not in SUITES:
-        raise SedinoError(f"sim:{suite}: unknown suite; expected sim:{' | sim:'.join(SUITES)}")
+    if suite not in SUITES + libero.LIBERO_SUITES:
+        raise SedinoError(
+            f"sim:{suite}: unknown suite; expected sim:{' | sim:'.join(SUITES + libero.LIBERO_SUITES)}"
+        )
     indices = np.arange(worlds)
-    task_list = suite_tasks(suite)
     out = reset_renders(suite, "agentview", size, seed + indices, indices)  # world w: task w % tasks
     rgb, seg = out["rgb"], out["segmentation"]  # (W, S, S, 3) uint8, (W, S, S) int32
     rgb.flags.writeable = seg.flags.writeable = False
+    if suite in libero.LIBERO_SUITES:  # every instance, by its category; the parked ones are out of view
+        from sedino_jax.sim import libero_labels
+
+        world = dict(libero_labels.captions(suite), robot=_SIM_NAMES["robot"])
+        return rgb, seg, [dict(world) for _ in indices]
+    task_list = suite_tasks(suite)
     names = []
     for w in indices:
         colours = task_list[w % len(task_list)].colours
@@ -270,25 +278,23 @@ def sim_source(suite: str, *, worlds: int, size: int, min_pixels: int, seed: int
     class names in the sim benchmark's class-name file written with Talk2DINO's templates ("itap of a
     bowl."), crop k taking template k % 7 and synonym k // 7 (so that φ learns the text the evaluation
     embeds its classes with: the mean over those templates of each class name)."""
-    from sedino_jax.sim import scene
+    from eval.datasets import sim_vocabulary
 
     if captions not in ("objects", "templates"):
         raise SedinoError(f"sim:{suite}:{captions}: unknown captions; expected objects or templates")
     if captions == "templates":
-        from eval.datasets import SIM_CLASS_OF_OBJECT, dataset_class_names
         from sedino_jax.towers.prompts import TALK2DINO_TEMPLATES
 
-        synonyms = {names[0]: names for names in dataset_class_names("sim")}
-
     rgb, seg, names = renders if renders is not None else sim_captions(suite, worlds, size, seed)
+    object_names, class_names, lut = sim_vocabulary(suite)
     crops, image_names, texts = [], [], []
     for w in range(worlds):
         for obj, caption in names[w].items():
-            mask = seg[w] == scene.OBJECT_NAMES.index(obj)
+            mask = seg[w] == object_names.index(obj)
             if mask.sum() < min_pixels:  # out of view or hidden behind something
                 continue
             if captions == "templates":
-                k, names_of = len(crops), synonyms[SIM_CLASS_OF_OBJECT[obj]]
+                k, names_of = len(crops), class_names[int(lut[object_names.index(obj)])]
                 caption = TALK2DINO_TEMPLATES[k % len(TALK2DINO_TEMPLATES)].format(
                     names_of[k // len(TALK2DINO_TEMPLATES) % len(names_of)])
             crops.append(np.array(region_crop(rgb[w], mask)))

@@ -6,9 +6,11 @@ import argparse
 import dataclasses
 
 from sedino_jax.cli.encode import add_preset_argument
+from sedino_jax.cli.env import ENV_SUITES
 
-# = sedino_jax.sim.tasks.SUITES, written out so that `sedino --help` does not import jax
-SUITES = ("spatial", "object", "goal", "long")
+# every suite; the demo refuses, before any work, one the scripted expert does not cover
+# (policies.collect.check_expert), as it collects expert demonstrations
+SUITES = ENV_SUITES
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

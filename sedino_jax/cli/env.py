@@ -7,9 +7,6 @@ import argparse
 import json
 import os
 
-# = sedino_jax.policies.collect.SUITE_CHOICES, written out so that `sedino --help` does not import jax
-SUITE_CHOICES = ("spatial", "object", "goal", "long", "libero_spatial", "libero_object", "all")
-
 # = sedino_jax.sim.tasks.SUITES + sedino_jax.sim.libero.LIBERO_SUITES, written out so that `sedino --help`
 # does not import jax
 ENV_SUITES = (
@@ -23,6 +20,9 @@ ENV_SUITES = (
     "libero_10",
     "libero_90",
 )
+LIBERO_SUITES = ENV_SUITES[4:]  # = sedino_jax.sim.libero.LIBERO_SUITES
+# = sedino_jax.policies.collect.SUITE_CHOICES: every suite; `collect` refuses those the expert does not cover
+SUITE_CHOICES = (*ENV_SUITES, "all")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -83,6 +83,43 @@ def _register_env(subparsers: argparse._SubParsersAction) -> None:
         help='print [{"task", "instruction", "goal"}] as JSON instead of a table',
     )
     listing.set_defaults(func=_tasks)
+
+    coverage = env_sub.add_parser(
+        "coverage", help="which tasks of a LIBERO suite the scripted expert covers (by their goals' kinds)"
+    )
+    coverage.add_argument("--suite", choices=LIBERO_SUITES, required=True)
+    coverage.add_argument(
+        "--json",
+        action="store_true",
+        help='print {"suite", "expert_suite", "scripted_goal_kinds", "tasks", "scripted", "per_task": '
+        '[{"task", "instruction", "goal_kinds", "scripted"}]} as JSON instead of a table',
+    )
+    coverage.set_defaults(func=_coverage)
+
+
+def _coverage(args: argparse.Namespace) -> int:
+    from sedino_jax.policies import collect
+
+    rows = collect.expert_coverage(args.suite)
+    report = {
+        "suite": args.suite,
+        "expert_suite": args.suite in collect.LIBERO_EXPERT_SUITES,  # collect and eval run the expert on it
+        "scripted_goal_kinds": list(collect.SCRIPTED_GOAL_KINDS),
+        "tasks": len(rows),
+        "scripted": sum(row["scripted"] for row in rows),
+        "per_task": rows,
+    }
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    for row in rows:
+        mark = "scripted" if row["scripted"] else "not scripted"
+        print(f"{row['task']:2d}  {mark:12s}  {','.join(row['goal_kinds']):16s}  {row['instruction']}")
+    print(
+        f"{args.suite}: the expert scripts the goal kinds of {report['scripted']} of {report['tasks']} tasks "
+        f"(it scripts {', '.join(collect.SCRIPTED_GOAL_KINDS)})"
+    )
+    return 0
 
 
 def _tasks(args: argparse.Namespace) -> int:
@@ -181,7 +218,9 @@ def _rollout(args: argparse.Namespace) -> int:
 
 def _register_collect(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("collect", help="collect expert demonstrations (images, proprio, actions)")
-    p.add_argument("--suite", choices=SUITE_CHOICES, required=True)
+    p.add_argument("--suite", choices=SUITE_CHOICES, required=True,
+                   help="a suite the scripted expert covers (all four hand-written and "
+                   "policies.collect.LIBERO_EXPERT_SUITES), or all (the hand-written four)")
     p.add_argument("--episodes-per-task", type=int, default=10, metavar="K")
     p.add_argument("--cameras", default="agentview,wrist",
                    help="comma-separated (default agentview,wrist); 'none': no images (the state is kept)")
@@ -189,7 +228,7 @@ def _register_collect(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--num-envs", type=int, default=32, help="worlds in parallel (default 32)")
     p.add_argument("--seed", type=int, default=0, help="episode e uses PRNGKey(seed + e) (default 0)")
-    p.add_argument("--tasks", default=None, help="comma-separated task ids per suite (default: all ten)")
+    p.add_argument("--tasks", default=None, help="comma-separated task ids per suite (default: all)")
     p.add_argument("--max-steps", type=int, default=None, help="cap on every task's step budget")
     p.add_argument("--shard-steps", type=int, default=1000, help="steps per episodes-NNNNN.npz shard")
     p.add_argument("--overwrite", action="store_true", help="replace demonstrations already in DIR")

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from eval.datasets import DATASETS
 from eval.policy_results import DEFAULT_SEED, SUITE_CHOICES, policy_name
+from sedino_jax.cli.env import ENV_SUITES
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -58,7 +59,8 @@ def _register_seg(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--markdown", metavar="OUT", help="the printed table as a Markdown file")
     p.add_argument("--sim-count", type=int, default=64, help="sim: number of renders")
     p.add_argument("--sim-seed", type=int, default=1_000_000, help="sim: first seed (held out)")
-    p.add_argument("--sim-suite", default="object", choices=("spatial", "object", "goal", "long"))
+    p.add_argument("--sim-suite", default="object", choices=ENV_SUITES,
+                   help="sim: the suite rendered (LIBERO's: classes named by their BDDL categories)")
     p.add_argument("--sim-size", type=int, default=224, help="sim: render side (<= 224)")
     p.set_defaults(func=_eval_seg)
 

@@ -180,7 +180,6 @@ def segmentation_vocabularies(dataset, config, size: int) -> dict[str, tuple[lis
     "captions": per class the captions the aligner was trained on (e.g. "a black bowl; a white bowl"),
     as they are. A class the captions never name keeps its class names. The second shows what φ learned
     even where the text tower cannot carry it to new words (random weights)."""
-    from eval.datasets import SIM_CLASS_OF_OBJECT
     from eval.segmentation import EvalConfig, scored_classes
     from train.data import parse_source
 
@@ -189,7 +188,7 @@ def segmentation_vocabularies(dataset, config, size: int) -> dict[str, tuple[lis
     captions: dict[str, set[str]] = {}
     for image, caption in zip(data.pair_image, data.captions, strict=True):
         obj = data.image_names[int(image)].rsplit(":", 1)[1]
-        captions.setdefault(SIM_CLASS_OF_OBJECT[obj], set()).add(caption)
+        captions.setdefault(dataset.class_of(obj), set()).add(caption)
     classes = scored_classes(dataset, names_cfg)
     caption_classes = [sorted(captions[names[0]]) if names[0] in captions else names for names in classes]
     return {

@@ -122,6 +122,11 @@ def check_inputs(args: DemoOptions) -> tuple[Settings, Path, Weights]:
 
     base = QUICK if args.quick else FULL
     changes: dict[str, Any] = {}
+    if args.suite == "all":
+        raise SedinoError("the demo runs one suite; --suite all is not one")
+    from sedino_jax.policies.collect import check_expert
+
+    check_expert(args.suite)  # the demo collects expert demonstrations: a suite the expert covers
     if args.size is not None:
         if args.size % 14 or not 56 <= args.size <= 224:
             raise SedinoError(

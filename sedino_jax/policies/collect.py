@@ -19,22 +19,49 @@ import numpy as np
 from sedino_jax.errors import SedinoError
 from sedino_jax.log import get_logger
 from sedino_jax.policies.data import EpisodeWriter, claim_demos_dir
-from sedino_jax.sim import tasks
+from sedino_jax.sim import libero, tasks
 
 log = get_logger(__name__)
 
 # LIBERO suites whose tasks the scripted expert solves (sim/libero_expert.py; bench/RESULTS.md has its table)
 LIBERO_EXPERT_SUITES = ("libero_spatial", "libero_object")
-SUITE_CHOICES = (*tasks.SUITES, *LIBERO_EXPERT_SUITES, "all")
+# BDDL goal predicates the LIBERO expert scripts: a task whose goals are all of these kinds is covered
+SCRIPTED_GOAL_KINDS = ("on", "in")
+# every suite a command's --suite takes; those the expert runs on are `EXPERT_SUITES` (`check_expert`)
+SUITE_CHOICES = (*tasks.SUITES, *libero.LIBERO_SUITES, "all")
+EXPERT_SUITES = (*tasks.SUITES, *LIBERO_EXPERT_SUITES)
 
 
 def suites_of(suite: str) -> tuple[str, ...]:
     """The suites `suite` names: itself, or the hand-written four for "all"."""
     if suite == "all":
         return tasks.SUITES
-    if suite not in tasks.SUITES + LIBERO_EXPERT_SUITES:
+    if suite not in tasks.SUITES + libero.LIBERO_SUITES:
         raise SedinoError(f"unknown suite {suite!r}; expected one of {', '.join(SUITE_CHOICES)}")
     return (suite,)
+
+
+def check_expert(suite: str) -> tuple[str, ...]:
+    """`suites_of(suite)`, refused with the suites the scripted expert covers when it names another."""
+    names = suites_of(suite)
+    for name in names:
+        if name not in EXPERT_SUITES:
+            raise SedinoError(
+                f"the scripted expert does not cover {name!r}; it covers {', '.join(EXPERT_SUITES)} "
+                f"(`sedino env coverage --suite {name}` lists which of its tasks it scripts)"
+            )
+    return names
+
+
+def expert_coverage(suite: str) -> list[dict]:
+    """Per task of a LIBERO suite: its instruction, its goals' predicate kinds, and whether the expert
+    scripts every one of them ("scripted", by SCRIPTED_GOAL_KINDS)."""
+    rows = []
+    for i, (task, text) in enumerate(zip(libero.suite_tasks(suite), libero.instructions(suite), strict=True)):
+        kinds = sorted({p.name for p in task.goal})
+        rows.append({"task": i, "instruction": text, "goal_kinds": kinds,
+                     "scripted": all(k in SCRIPTED_GOAL_KINDS for k in kinds)})
+    return rows
 
 
 def collect(
@@ -61,6 +88,7 @@ def collect(
         raise SedinoError(f"--episodes-per-task must be >= 1, got {episodes_per_task}")
     if num_envs < 1:
         raise SedinoError(f"--num-envs must be >= 1, got {num_envs}")
+    names = check_expert(suite)  # a suite the expert cannot solve is refused before DIR is touched
     # the folder is claimed before any work: a user's folder is refused with nothing deleted
     claim_demos_dir(out, overwrite=overwrite)
     # no camera at all is allowed: the privileged state (for `--encoder state`) is always stored
@@ -68,7 +96,7 @@ def collect(
     writer = None
     counts: dict[str, dict] = {}
     total_steps, elapsed = 0, 0.0
-    for name in suites_of(suite):
+    for name in names:
         env = TabletopEnv(EnvConfig(suite=name))
         chosen = list(range(env.num_tasks)) if tasks_subset is None else sorted(set(tasks_subset))
         if any(t < 0 or t >= env.num_tasks for t in chosen):

@@ -83,6 +83,11 @@ MUTANTS = [
            "    return STATE_TOKENS",
            "a state policy reads the hand-written suites' 10 tokens whatever its demonstrations hold",
            ("tests/test_libero_cli.py::test_a_state_policy_trains_on_a_libero_scenes_token_count",)),
+    Mutant("policy-plots-hand-written-only", "eval/policy.py",
+           '    return [s for s in SUITE_CHOICES[:-1] if any(s in r["suites"] for r in results.values())]',
+           '    return [s for s in SUITE_CHOICES[:4] if any(s in r["suites"] for r in results.values())]',
+           "eval policy --plots draws only the hand-written suites (a LIBERO evaluation's paths plot fails)",
+           ("tests/test_libero_cli.py::test_policy_plots_draw_the_libero_suites",)),
     # ------------------------------------------------------------------ the BDDL goal predicates
     Mutant("goal-on-no-contact", "sedino_jax/sim/goals.py",
            "    return above & inside_xy & touching & (speed < REST_SPEED)",

@@ -176,6 +176,11 @@ def policy_table(results: dict[str, dict]) -> str:
     ]) + "\n"
 
 
+def _suites_in(results: dict[str, dict]) -> list[str]:
+    """The suites any of the results has, in SUITE_CHOICES' order (the hand-written four, then LIBERO's)."""
+    return [s for s in SUITE_CHOICES[:-1] if any(s in r["suites"] for r in results.values())]
+
+
 def plot_success(results: dict[str, dict], path: str | Path) -> None:
     """Grouped bars: success per suite, one bar per policy, whiskers = 95% Wilson interval."""
     import matplotlib
@@ -184,7 +189,7 @@ def plot_success(results: dict[str, dict], path: str | Path) -> None:
     import matplotlib.pyplot as plt
 
     results = {display_name(k, v): v for k, v in results.items()}
-    suites = [s for s in SUITE_CHOICES[:-1] if any(s in r["suites"] for r in results.values())]
+    suites = _suites_in(results)
     names = list(results)
     width = 0.8 / max(1, len(names))
     fig, ax = plt.subplots(figsize=(1.6 + 1.6 * len(suites), 3.6))
@@ -215,7 +220,7 @@ def plot_paths(results: dict[str, dict], path: str | Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    suites = [s for s in SUITE_CHOICES[:-1] if any(s in r["suites"] for r in results.values())]
+    suites = _suites_in(results)
     fig, axes = plt.subplots(1, len(suites), figsize=(max(4.8, 3.4 * len(suites)), 3.8), squeeze=False)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for j, s in enumerate(suites):

@@ -235,3 +235,27 @@ def test_a_state_policy_trains_on_a_libero_scenes_token_count(tmp_path, clip_pat
     one_hot = np.broadcast_to(np.eye(n_tok), (2, n_tok, n_tok))
     expected = np.concatenate([(state - mean) / std, rel, one_hot], -1)
     np.testing.assert_allclose(tokens, expected, rtol=1e-5, atol=1e-5)
+
+
+# ------------------------------------------------------------------ eval policy's plots of LIBERO suites
+def test_policy_plots_draw_the_libero_suites(tmp_path):
+    """--plots of a LIBERO evaluation: every suite of the results, hand-written first, gets its bar and
+    its panel of mean TCP paths (the files are written, the results table names the suite)."""
+    from eval import policy as ev
+    from eval.policy_results import finish_results, mean_paths
+    from sedino_jax.policies import metrics
+
+    task_id, seed = np.asarray([0, 1, 0, 1]), np.arange(4)
+    success, length = np.asarray([True, False, True, True]), np.asarray([3, 4, 2, 4])
+    tcp = np.cumsum(np.random.default_rng(0).normal(0, 0.01, (4, 5, 3)), 1)  # (episodes, T + 1, 3)
+    records = metrics.episode_records("libero_spatial", task_id, seed, success, length, tcp,
+                                      ["pick a", "pick b"], 0.05)
+    paths = {"libero_spatial": mean_paths(task_id, tcp, length)}
+    result = finish_results(records, paths, 16, 1.0, "random", {})
+    other = {"suites": {"libero_10": {}, "goal": {}, "all": {}}}
+    assert ev._suites_in({"a": result}) == ["libero_spatial"]
+    assert ev._suites_in({"a": result, "b": other}) == ["goal", "libero_spatial", "libero_10"]
+    ev.write_outputs(result, None, plots=tmp_path / "plots")
+    assert (tmp_path / "plots" / "success.png").stat().st_size > 0
+    assert (tmp_path / "plots" / "trajectories.png").stat().st_size > 0
+    assert "libero_spatial" in (tmp_path / "plots" / "results.md").read_text()

@@ -88,6 +88,10 @@ MUTANTS = [
            '    return [s for s in SUITE_CHOICES[:4] if any(s in r["suites"] for r in results.values())]',
            "eval policy --plots draws only the hand-written suites (a LIBERO evaluation's paths plot fails)",
            ("tests/test_libero_cli.py::test_policy_plots_draw_the_libero_suites",)),
+    Mutant("demo-libero-capped-at-90-steps", "sedino_jax/demo/inputs.py",
+           '        changes["max_steps"] = None', "        pass",
+           "the demo caps a LIBERO suite's expert at the hand-written tasks' 90 steps (it solves none)",
+           ("tests/test_libero_cli.py::test_the_demo_gives_a_libero_suites_expert_its_tasks_step_budgets",)),
     # ------------------------------------------------------------------ the BDDL goal predicates
     Mutant("goal-on-no-contact", "sedino_jax/sim/goals.py",
            "    return above & inside_xy & touching & (speed < REST_SPEED)",

@@ -259,3 +259,16 @@ def test_policy_plots_draw_the_libero_suites(tmp_path):
     assert (tmp_path / "plots" / "success.png").stat().st_size > 0
     assert (tmp_path / "plots" / "trajectories.png").stat().st_size > 0
     assert "libero_spatial" in (tmp_path / "plots" / "results.md").read_text()
+
+
+def test_the_demo_gives_a_libero_suites_expert_its_tasks_step_budgets(tmp_path, monkeypatch):
+    """The demo's step cap (90 with --quick) is for the hand-written tasks; LIBERO's expert takes 100-220
+    steps, so a LIBERO suite runs to each task's own budget."""
+    from sedino_jax.demo.inputs import DemoOptions, check_inputs
+
+    monkeypatch.setenv("SEDINO_HOME", str(tmp_path / "home"))
+    settings, _, _ = check_inputs(DemoOptions(out=str(tmp_path / "a"), quick=True, suite="goal"))
+    assert settings.max_steps == 90
+    for suite in collect.LIBERO_EXPERT_SUITES:
+        settings, _, _ = check_inputs(DemoOptions(out=str(tmp_path / suite), quick=True, suite=suite))
+        assert settings.max_steps is None

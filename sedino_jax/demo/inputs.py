@@ -127,6 +127,10 @@ def check_inputs(args: DemoOptions) -> tuple[Settings, Path, Weights]:
     from sedino_jax.policies.collect import check_expert
 
     check_expert(args.suite)  # the demo collects expert demonstrations: a suite the expert covers
+    from sedino_jax.sim.libero import LIBERO_SUITES
+
+    if args.suite in LIBERO_SUITES:  # LIBERO's expert takes 100-220 steps a task: the tasks' own budgets
+        changes["max_steps"] = None
     if args.size is not None:
         if args.size % 14 or not 56 <= args.size <= 224:
             raise SedinoError(

@@ -19,7 +19,6 @@ from sedino_jax.sim import goals, libero, libero_scene, render, scene
 from sedino_jax.sim.env import SUITE_ENVS, EnvConfig, State, TabletopEnv, yaw_quat
 from sedino_jax.sim.libero_categories import category
 from sedino_jax.sim.libero_tables import (
-    MAX_GOALS,
     PLACE_ON_OBJECT,
     PLACE_ON_REGION,
     PLACE_TABLE,
@@ -64,6 +63,12 @@ class LiberoEnv(TabletopEnv):
         self.joint_names = tuple(j for n, c in sc.fixtures for j in libero_scene.fixture_joints(n, c))
         self.joint_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in self.joint_names], np.int32)
         self.joint_is_door = np.array(["door" in j for j in self.joint_names])
+        joint_ids = [m.joint(j).id for j in self.joint_names]
+        self.joint_ids = np.array(joint_ids or [0], np.int32)  # (J,) for data.xaxis / data.xanchor
+        self.joint_body = np.array([m.jnt_bodyid[j] for j in joint_ids] or [0], np.int32)  # (J,)
+        self.joint_grip = np.array(  # (J,) the geom the fingers hold or push: handle, knob grip, door panel
+            [m.geom(libero_scene.joint_grip(j)).id for j in self.joint_names] or [0], np.int32
+        )
         self.joint_kind = tuple(
             "drawer" if "drawer" in j else "door" if "door" in j else "knob" for j in self.joint_names
         )
@@ -300,23 +305,35 @@ class LiberoEnv(TabletopEnv):
 
     def goals_met(self, state: State) -> jax.Array:
         """(G,) bool per goal predicate of the world's task (padding goals hold)."""
-        tb, data, t = self.tables, state.data, state.info["task_id"]
+        tb, t = self.tables, state.info["task_id"]
+        rows = (tb.goal_kind, tb.goal_obj, tb.goal_joint, tb.region_body, tb.region_centre, tb.region_half)
+        return self._predicates(state, *(column[t] for column in rows))
+
+    def plan_met(self, state: State) -> jax.Array:
+        """(P,) bool per step of the scripted expert's plan (tables.plan_*) of the world's task."""
+        tb, t = self.tables, state.info["task_id"]
+        rows = (tb.plan_kind, tb.plan_obj, tb.plan_joint, tb.plan_body, tb.plan_centre, tb.plan_half)
+        return self._predicates(state, *(column[t] for column in rows))
+
+    def _predicates(self, state: State, kind, obj, joint, body, centre, half) -> jax.Array:
+        """(R,) bool: rows of predicates, each column (R,) (centre, half (R, 3)) as in the tables."""
+        data = state.data
         pos, speed = self.object_state(data)
         q = self.joint_state(data) if len(self.joint_qpos) else jnp.zeros((1,))
         is_door = jnp.asarray(self.joint_is_door if len(self.joint_qpos) else np.zeros(1, bool))
+        half_z = jnp.asarray(self.obj_half[:, 2])
         out = []
-        for g in range(MAX_GOALS):
-            kind, obj, body = tb.goal_kind[t, g], tb.goal_obj[t, g], tb.region_body[t, g]
-            args = (data.xpos[body], data.xmat[body], tb.region_centre[t, g], tb.region_half[t, g])
-            on = goals.on(pos[obj], jnp.asarray(self.obj_half[:, 2])[obj], speed[obj], *args)
-            inside = goals.inside(pos[obj], speed[obj], *args)
-            j = tb.goal_joint[t, g]
-            joint = goals.joint(kind, q[j], is_door[j])
+        for r in range(kind.shape[0]):
+            o, b = obj[r], body[r]
+            args = (data.xpos[b], data.xmat[b], centre[r], half[r])
+            on = goals.on(pos[o], half_z[o], speed[o], *args)
+            inside = goals.inside(pos[o], speed[o], *args)
+            joint_holds = goals.joint(kind[r], q[joint[r]], is_door[joint[r]])
             out.append(
                 jnp.select(
-                    [kind == goals.NONE, kind == goals.ON, kind == goals.IN],
+                    [kind[r] == goals.NONE, kind[r] == goals.ON, kind[r] == goals.IN],
                     [True, on, inside],
-                    default=joint,
+                    default=joint_holds,
                 )
             )
         return jnp.stack(out)

@@ -1,17 +1,27 @@
 """The scripted expert of the LIBERO suites (LiberoEnv), driven by the task's BDDL goal predicates.
 
-Goals are worked on one after the other (libero_10's two-goal tasks: the first, then the second). On(a, b)
-and In(a, r) are grasp-and-place: hover over a with the fingers across its narrow side, descend to its
-centre, close, lift, carry a's centre over the target's centre (the region's centre in its body's frame:
-an object's box, a fixture's surface, a basket's or drawer's volume), lower a until its bottom is just over
-the target's support surface (the top of an On target, the floor of an In volume) or it stops descending,
-open, retreat. If the fingers close on nothing while carrying, the goal starts again. A goal that already
-holds when its turn comes is skipped. Open / Close / TurnOn / TurnOff goals are not scripted: the expert
-idles on them (the task then fails), which the success table reports. The expert reads only the simulator
-state (object poses, region frames, controller target) and commands the same 5-D actions as a policy.
+It works through the task's plan (`tables.plan_*`: the goals, Open and TurnOn first, Close and TurnOff last,
+each placement into a closed drawer preceded by opening it), one step after the other; a step that already
+holds when its turn comes is skipped. Each step is a phase machine of at most PHASES phases, picked by its
+predicate and what it acts on:
+- PLACE (On / In): hover over the object with the fingers across its narrow side, descend to its centre,
+  close, lift, carry its centre over the target's centre (the region's centre in its body's frame), lower it
+  until its bottom is just over the support surface (or it stops descending), open, retreat. Fingers that
+  close on nothing while carrying start the step again.
+- PUSH (On of an object wider than the open fingers, LIBERO's plate): set the closed fingers behind it on
+  the line to the target, push it there, retreat; the push starts again when the object slides off the line.
+- OPEN / CLOSE a drawer: straddle its handle with the fingers across the pull direction, close, pull past
+  LIBERO's open threshold, open, retreat / push the handle in with the closed fingers until shut.
+- CLOSE the microwave door: set the closed fingers outside the open door and push it shut along its arc.
+- TURNON / TURNOFF the stove knob: straddle the knob's grip, close, twist the wrist, open, retreat.
+Opening a door is not scripted (none of the four suites needs it); the expert then idles, and the task fails.
+The expert reads only the simulator state (object poses, joint frames and positions, controller target) and
+commands the same 5-D actions as a policy.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -26,7 +36,17 @@ CARRY_CLEARANCE = 0.06  # m between the carried object's bottom and the highest 
 CARRY_MIN_Z = 0.2
 RELEASE_GAP = 0.006  # m between the object's bottom and the support surface when the fingers open
 LOWER_MAX_STEPS = 30  # the object stopped descending (a floor under it): open anyway
-PLACE_PHASES = 8
+STUCK_STEPS = 60  # a phase that has not ended after this many steps starts its step again
+PHASES = 8
+PUSH_MIN_HALF = 0.045  # m: objects whose narrow half width exceeds this are pushed (open fingers: 0.047)
+PUSH_Z = 0.035  # TCP height while pushing: the finger tips just over the table
+PUSH_BEHIND = 0.025  # m between the object's edge and the fingers before a push
+PUSH_LEAD = 0.03  # m the push target leads the contact point, on the line from the object to the goal
+TWIST = 0.9  # rad the wrist turns on a knob
+DOOR_RADIUS = 0.18  # m from the hinge where the fingers push the door
+DOOR_LEAD = 0.35  # rad the push point leads the door's angle
+PLACE, PUSH, OPEN_DRAWER, CLOSE_DRAWER, CLOSE_DOOR, TURN_ON, TURN_OFF, IDLE = range(8)
+N_PHASES = np.array([8, 4, 6, 4, 4, 6, 6, 0])
 
 
 def init(state: State | None = None) -> ExpertState:
@@ -34,52 +54,69 @@ def init(state: State | None = None) -> ExpertState:
     return ExpertState(zero, zero, zero)
 
 
-def _target(env, data, tb, task: jax.Array, g: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """World centre (3,), support surface height () and kind () of goal g's region."""
-    kind = tb.goal_kind[task, g]
-    body = tb.region_body[task, g]
-    centre, half = tb.region_centre[task, g], tb.region_half[task, g]
-    frame_pos, frame_mat = data.xpos[body], data.xmat[body]
-    world = frame_pos + frame_mat @ centre  # (3,)
-    surface = jnp.where(kind == goals.IN, world[2] - half[2], world[2] + half[2])
-    return world, surface, kind
+class _Motion(NamedTuple):
+    """One motion's script, a row per phase (PHASES; the motions with fewer pad)."""
+
+    targets: jax.Array  # (8, 3) TCP target position
+    yaw: jax.Array  # (8,) TCP target yaw
+    grip: jax.Array  # (8,) -1 open, 1 closed
+    speed: jax.Array  # (8,) the largest action per translation axis
+    done: jax.Array  # (8,) bool: the phase's exit condition, in the present state
+    restart: jax.Array  # () bool: start the step again (the object dropped or slid off)
 
 
-def act(env, state: State, es: ExpertState) -> tuple[jax.Array, ExpertState]:
-    """(5,) action and the next expert state for one world of a LiberoEnv."""
-    from sedino_jax.sim.libero_tables import MAX_GOALS
+def _pad(rows: list, fill) -> jax.Array:
+    rows = [jnp.asarray(r, jnp.float32) for r in rows]
+    return jnp.stack(rows + [jnp.asarray(fill, jnp.float32)] * (PHASES - len(rows)))
 
-    data, info, tb = state.data, state.info, env.tables
-    task = info["task_id"]
-    g = jnp.minimum(es.goal, MAX_GOALS - 1)
-    kind = jnp.where(es.goal < MAX_GOALS, tb.goal_kind[task, g], goals.NONE)
-    met = env.goals_met(state)[g]
-    tcp, tcp_yaw = env.tcp_pose(data)
-    slot_pos, slot_yaw, _ = env.slot_state(data)
-    obj = tb.goal_obj[task, g]
-    p_obj, y_obj = slot_pos[obj], slot_yaw[obj]
-    half = jnp.asarray(env.obj_half)[obj]  # (3,)
-    region, surface, _ = _target(env, data, tb, task, g)
-    fingers = jnp.mean(data.qpos[env.finger_qpos])  # 0 open .. FINGER_OPEN_HALF_GAP closed
-    empty = fingers > scene.FINGER_OPEN_HALF_GAP - 0.006  # closed on nothing
 
+def _motion(targets, yaw, grip, speed, done, restart=False) -> _Motion:
+    return _Motion(
+        _pad(targets, targets[-1]),
+        _pad(yaw, yaw[-1]),
+        _pad(grip, grip[-1]),
+        _pad(speed, 0.0),
+        jnp.stack([jnp.asarray(d, bool) for d in done] + [jnp.asarray(True)] * (PHASES - len(done))),
+        jnp.asarray(restart, bool),
+    )
+
+
+class _Scene(NamedTuple):
+    """What every motion reads of the present state."""
+
+    tcp: jax.Array  # (3,)
+    tcp_yaw: jax.Array  # ()
+    target_yaw: jax.Array  # () the controller's yaw target
+    timer: jax.Array  # () steps in this phase
+    phase: jax.Array  # ()
+
+
+def _yaw_ok(sc: _Scene, yaw) -> jax.Array:
+    return jnp.abs(_wrap(sc.tcp_yaw - yaw, 2 * np.pi)) < 0.06
+
+
+def _at(sc: _Scene, point, xy_tol: float, z_tol: float) -> jax.Array:
+    return (jnp.linalg.norm(sc.tcp[:2] - point[:2]) < xy_tol) & (jnp.abs(sc.tcp[2] - point[2]) < z_tol)
+
+
+def _place(env, sc: _Scene, p_obj, y_obj, half, region, surface, empty) -> _Motion:
     # the fingers close across the box's narrow side (along the gripper's y at yaw 0, as sim/expert.py)
     grasp_yaw = jnp.where(
         half[0] < half[1],
         _wrap(y_obj - np.pi / 2, np.pi),
         jnp.where(half[0] > half[1], _wrap(y_obj, np.pi), _wrap(y_obj - np.pi / 2, np.pi / 2)),
     )
+    tcp = sc.tcp
     grasp_z = jnp.maximum(p_obj[2], GRASP_MIN_Z)
     hover_z = jnp.maximum(HOVER_Z, grasp_z + 0.08)  # over an object standing on a cabinet or a box
     held_offset = tcp - p_obj  # keeps the object's (not the TCP's) xy on the place point while carrying
     carry_xy = region[:2] + held_offset[:2]
     rest_z = surface + half[2] + RELEASE_GAP  # object centre height at release
     carry_z = jnp.maximum(CARRY_MIN_Z, jnp.maximum(surface, 0.0) + CARRY_CLEARANCE + half[2] + held_offset[2])
-    carry_z = jnp.maximum(carry_z, grasp_z + 0.05)
-    carry_z = jnp.minimum(carry_z, env.workspace_hi[2] - 0.01)
+    carry_z = jnp.minimum(jnp.maximum(carry_z, grasp_z + 0.05), env.workspace_hi[2] - 0.01)
     lower_z = tcp[2] - (p_obj[2] - rest_z)
-
-    targets = jnp.stack(
+    xy_err = jnp.linalg.norm(tcp[:2] - p_obj[:2])
+    return _motion(
         [
             _above(p_obj[:2], hover_z),
             _above(p_obj[:2], grasp_z),
@@ -89,44 +126,214 @@ def act(env, state: State, es: ExpertState) -> tuple[jax.Array, ExpertState]:
             _above(carry_xy, lower_z),
             tcp,
             _above(tcp[:2], carry_z),
-        ]
-    )  # (8, 3)
-    grip = jnp.asarray([-1, -1, 1, 1, 1, 1, -1, -1], jnp.float32)
-    speed = jnp.asarray([1.0, 0.5, 0.0, 0.6, 1.0, 0.4, 0.0, 0.6])
-    xy_err = jnp.linalg.norm(tcp[:2] - p_obj[:2])
-    yaw_ok = jnp.abs(_wrap(tcp_yaw - grasp_yaw, 2 * np.pi)) < 0.06
-    done = jnp.stack(
+        ],
+        [grasp_yaw] * 6 + [sc.target_yaw] * 2,
+        [-1, -1, 1, 1, 1, 1, -1, -1],
+        [1.0, 0.5, 0.0, 0.6, 1.0, 0.4, 0.0, 0.6],
         [
-            (xy_err < 0.008) & yaw_ok & (jnp.abs(tcp[2] - hover_z) < 0.03),
+            (xy_err < 0.008) & _yaw_ok(sc, grasp_yaw) & (jnp.abs(tcp[2] - hover_z) < 0.03),
             (xy_err < 0.01) & (jnp.abs(tcp[2] - grasp_z) < 0.006),
-            es.timer >= CLOSE_STEPS,
+            sc.timer >= CLOSE_STEPS,
             tcp[2] > carry_z - 0.02,
             jnp.linalg.norm(p_obj[:2] - region[:2]) < 0.01,
-            (p_obj[2] - rest_z < 0.006) | (es.timer >= LOWER_MAX_STEPS),
-            es.timer >= OPEN_STEPS,
+            (p_obj[2] - rest_z < 0.006) | (sc.timer >= LOWER_MAX_STEPS),
+            sc.timer >= OPEN_STEPS,
             tcp[2] > carry_z - 0.03,
-        ]
+        ],
+        restart=(sc.phase >= 3) & (sc.phase <= 5) & empty,
     )
-    yaws = jnp.where(jnp.arange(PLACE_PHASES) < 6, grasp_yaw, info["target_yaw"])
-    dropped = (es.phase >= 3) & (es.phase <= 5) & empty
 
-    p = jnp.minimum(es.phase, PLACE_PHASES - 1)
+
+def _push(sc: _Scene, p_obj, half, region) -> _Motion:
+    radius = jnp.maximum(half[0], half[1])
+    to_goal = region[:2] - p_obj[:2]
+    u = to_goal / jnp.maximum(jnp.linalg.norm(to_goal), 1e-6)  # (2,) push direction
+    behind = p_obj[:2] - u * (radius + PUSH_BEHIND)
+    rel = sc.tcp[:2] - p_obj[:2]
+    off_line = jnp.abs(u[0] * rel[1] - u[1] * rel[0]) > 0.035
+    return _motion(
+        [
+            _above(behind, HOVER_Z),
+            _above(behind, PUSH_Z),
+            _above(p_obj[:2] - u * (radius + 0.008) + u * PUSH_LEAD, PUSH_Z),
+            _above(sc.tcp[:2] - u * 0.04, HOVER_Z),
+        ],
+        [sc.target_yaw] * 4,
+        [1, 1, 1, 1],
+        [1.0, 0.5, 0.3, 0.6],
+        [
+            _at(sc, _above(behind, HOVER_Z), 0.01, 0.03),
+            _at(sc, _above(behind, PUSH_Z), 0.01, 0.006),
+            jnp.linalg.norm(to_goal) < 0.012,
+            sc.tcp[2] > HOVER_Z - 0.03,
+        ],
+        restart=(sc.phase == 2) & off_line,
+    )
+
+
+def _drawer(sc: _Scene, handle, pull, q, opening: bool) -> _Motion:
+    """OPEN (`opening`) or CLOSE a drawer: its handle (3,), pull direction (3,) (increasing q), opening q."""
+    straddle = _wrap(jnp.arctan2(pull[1], pull[0]), np.pi)  # the gripper's x along the pull
+    hover_z = jnp.maximum(HOVER_Z, handle[2] + 0.08)
+    if opening:
+        return _motion(
+            [_above(handle[:2], hover_z), handle, handle, handle + pull * 0.05, sc.tcp,
+             _above(sc.tcp[:2], hover_z)],
+            [straddle] * 4 + [sc.target_yaw] * 2,
+            [-1, -1, 1, 1, -1, -1],
+            [1.0, 0.5, 0.0, 0.4, 0.0, 0.6],
+            [
+                _at(sc, _above(handle[:2], hover_z), 0.006, 0.03) & _yaw_ok(sc, straddle),
+                _at(sc, handle, 0.01, 0.006),
+                sc.timer >= CLOSE_STEPS,
+                q > goals.DRAWER_OPEN + 0.01,
+                sc.timer >= OPEN_STEPS,
+                sc.tcp[2] > hover_z - 0.03,
+            ],
+        )
+    front = handle + pull * 0.035  # the closed fingers just in front of the handle
+    shut = handle - pull * q  # where the handle is when the drawer is shut
+    return _motion(
+        [
+            _above(front[:2], hover_z),
+            front,
+            shut + pull * 0.005,
+            _above(sc.tcp[:2] + pull[:2] * 0.03, hover_z),
+        ],
+        [straddle] * 3 + [sc.target_yaw],
+        [1, 1, 1, 1],
+        [1.0, 0.5, 0.4, 0.6],
+        [
+            _at(sc, _above(front[:2], hover_z), 0.008, 0.03) & _yaw_ok(sc, straddle),
+            _at(sc, front, 0.01, 0.008),
+            q < goals.DRAWER_CLOSED - 0.002,
+            sc.tcp[2] > hover_z - 0.03,
+        ],
+    )
+
+
+def _close_door(sc: _Scene, hinge, frame, q) -> _Motion:
+    """CLOSE the microwave door: its hinge (3,), frame (3, 3) (columns: the panel's normal into the oven when
+    shut, the panel's direction from the hinge), angle q."""
+    normal, along = frame[:, 0], frame[:, 1]
+    lead_along = jnp.cos(DOOR_LEAD) * along + jnp.sin(DOOR_LEAD) * normal  # the panel DOOR_LEAD further shut
+    lead_normal = jnp.cos(DOOR_LEAD) * normal - jnp.sin(DOOR_LEAD) * along
+    start = hinge + DOOR_RADIUS * along - 0.04 * normal
+    hover_z = hinge[2] + 0.14
+    return _motion(
+        [_above(start[:2], hover_z), start, hinge + DOOR_RADIUS * lead_along - 0.012 * lead_normal,
+         _above(sc.tcp[:2] - 0.05 * normal[:2], hover_z)],
+        [sc.target_yaw] * 4,
+        [1, 1, 1, 1],
+        [1.0, 0.5, 0.5, 0.6],
+        [
+            _at(sc, _above(start[:2], hover_z), 0.01, 0.03),
+            _at(sc, start, 0.012, 0.01),
+            q < goals.DOOR_CLOSED - 0.002,
+            sc.tcp[2] > hover_z - 0.03,
+        ],
+    )
+
+
+def _turn(sc: _Scene, grip, knob_yaw, q, sign: float) -> _Motion:
+    """TURNON (`sign` +1) or TURNOFF (-1) the knob: its grip geom's centre (3,), its yaw, its angle q."""
+    # the fingers across the grip's thin (x) side, at a wrist yaw that leaves room for the twist in the
+    # controller's [-pi/2, pi/2]
+    room = TWIST / 2 * sign
+    straddle = _wrap(knob_yaw + np.pi / 2 + room, np.pi) - room
+    straddle = jnp.clip(straddle, -np.pi / 2, np.pi / 2)
+    hover_z = jnp.maximum(0.12, grip[2] + 0.08)
+    turned = q > goals.KNOB_ON + 0.2 if sign > 0 else q < goals.KNOB_OFF - 0.003
+    return _motion(
+        [_above(grip[:2], hover_z), grip, grip, grip, sc.tcp, _above(sc.tcp[:2], hover_z)],
+        [straddle] * 3 + [straddle + sign * TWIST] + [sc.target_yaw] * 2,
+        [-1, -1, 1, 1, -1, -1],
+        [1.0, 0.4, 0.0, 0.0, 0.0, 0.6],
+        [
+            _at(sc, _above(grip[:2], hover_z), 0.005, 0.03) & _yaw_ok(sc, straddle),
+            _at(sc, grip, 0.006, 0.005),
+            sc.timer >= CLOSE_STEPS,
+            turned,
+            sc.timer >= OPEN_STEPS,
+            sc.tcp[2] > hover_z - 0.03,
+        ],
+    )
+
+
+def _region(data, body, centre, half, kind) -> tuple[jax.Array, jax.Array]:
+    """World centre (3,) and support surface height () of a plan step's region."""
+    world = data.xpos[body] + data.xmat[body] @ centre  # (3,)
+    return world, jnp.where(kind == goals.IN, world[2] - half[2], world[2] + half[2])
+
+
+def act(env, state: State, es: ExpertState) -> tuple[jax.Array, ExpertState]:
+    """(5,) action and the next expert state for one world of a LiberoEnv."""
+    from sedino_jax.sim.libero_tables import MAX_PLAN
+
+    data, info, tb = state.data, state.info, env.tables
+    task = info["task_id"]
+    step = jnp.minimum(es.goal, MAX_PLAN - 1)
+    kind = jnp.where(es.goal < MAX_PLAN, tb.plan_kind[task, step], goals.NONE)
+    met = env.plan_met(state)[step]
+    tcp, tcp_yaw = env.tcp_pose(data)
+    sc = _Scene(tcp, tcp_yaw, info["target_yaw"], es.timer, es.phase)
+
+    slot_pos, slot_yaw, _ = env.slot_state(data)
+    obj = tb.plan_obj[task, step]
+    p_obj, half = slot_pos[obj], jnp.asarray(env.obj_half)[obj]  # (3,), (3,)
+    region, surface = _region(data, tb.plan_body[task, step], tb.plan_centre[task, step],
+                              tb.plan_half[task, step], kind)
+    fingers = jnp.mean(data.qpos[env.finger_qpos])  # 0 open .. FINGER_OPEN_HALF_GAP closed
+    empty = fingers > scene.FINGER_OPEN_HALF_GAP - 0.006  # closed on nothing
+
+    j = tb.plan_joint[task, step]
+    q = env.joint_state(data)[j] if len(env.joint_qpos) else jnp.zeros(())
+    grip_at = data.geom_xpos[jnp.asarray(env.joint_grip)[j]]  # (3,) handle, knob grip or door panel
+    jid, body = jnp.asarray(env.joint_ids)[j], jnp.asarray(env.joint_body)[j]
+    frame = data.xmat[body]
+    part_yaw = jnp.arctan2(frame[1, 0], frame[0, 0])
+    motions = [
+        _place(env, sc, p_obj, slot_yaw[obj], half, region, surface, empty),
+        _push(sc, p_obj, half, region),
+        _drawer(sc, grip_at, data.xaxis[jid], q, True),
+        _drawer(sc, grip_at, data.xaxis[jid], q, False),
+        _close_door(sc, data.xanchor[jid], frame, q),
+        _turn(sc, grip_at, part_yaw, q, 1.0),
+        _turn(sc, grip_at, part_yaw, q, -1.0),
+    ]
+    is_door = jnp.asarray(env.joint_is_door if len(env.joint_qpos) else np.zeros(1, bool))[j]
+    wide = jnp.minimum(half[0], half[1]) > PUSH_MIN_HALF
+    motion = jnp.select(
+        [
+            (kind == goals.ON) & wide,
+            (kind == goals.ON) | (kind == goals.IN),
+            (kind == goals.OPEN) & ~is_door,
+            (kind == goals.CLOSE) & ~is_door,
+            kind == goals.CLOSE,
+            kind == goals.TURNON,
+            kind == goals.TURNOFF,
+        ],
+        [PUSH, PLACE, OPEN_DRAWER, CLOSE_DRAWER, CLOSE_DOOR, TURN_ON, TURN_OFF],
+        default=IDLE,
+    )
+    m = jax.tree.map(lambda *xs: jnp.stack(xs)[jnp.minimum(motion, len(motions) - 1)], *motions)
+
+    p = jnp.minimum(es.phase, PHASES - 1)
     scale = jnp.asarray([env.config.pos_scale] * 3)
-    move = jnp.clip((targets[p] - info["target_pos"]) / scale, -speed[p], speed[p])
-    turn = jnp.clip(_wrap(yaws[p] - info["target_yaw"], 2 * np.pi) / env.config.yaw_scale, -1.0, 1.0)
-    action = jnp.concatenate([move, jnp.stack([turn, grip[p]])])
-    placing = (kind == goals.ON) | (kind == goals.IN)
-    idle = ~placing
-    # the fingers stay closed while idling on a goal left unscripted, open otherwise
+    move = jnp.clip((m.targets[p] - info["target_pos"]) / scale, -m.speed[p], m.speed[p])
+    turn = jnp.clip(_wrap(m.yaw[p] - info["target_yaw"], 2 * np.pi) / env.config.yaw_scale, -1.0, 1.0)
+    action = jnp.concatenate([move, jnp.stack([turn, m.grip[p]])])
+    idle = motion == IDLE
     action = jnp.where(idle, jnp.asarray([0.0, 0.0, 0.0, 0.0, -1.0]), action)
 
-    # ---- phase bookkeeping: a goal is done after its last phase, or skipped if it holds before it starts
-    next_phase = jnp.where(done[p], es.phase + 1, es.phase)
-    next_phase = jnp.where(dropped | idle, 0, next_phase)
-    goal_done = (next_phase >= PLACE_PHASES) | ((es.phase == 0) & met)
-    new_goal = jnp.where(goal_done & (es.goal < MAX_GOALS), es.goal + 1, es.goal)
-    next_phase = jnp.where(goal_done, 0, next_phase)
-    timer = jnp.where(next_phase == es.phase, es.timer + 1, 0)
+    # ---- phase bookkeeping: a step is done after its last phase, or skipped if it holds before it starts
+    restart = m.restart | (es.timer >= STUCK_STEPS) | idle
+    next_phase = jnp.where(m.done[p], es.phase + 1, es.phase)
+    next_phase = jnp.where(restart, 0, next_phase)
+    step_done = (next_phase >= jnp.asarray(N_PHASES)[motion]) & ~idle | ((es.phase == 0) & met)
+    new_step = jnp.where(step_done & (es.goal < MAX_PLAN), es.goal + 1, es.goal)
+    next_phase = jnp.where(step_done, 0, next_phase)
+    timer = jnp.where((next_phase == es.phase) & ~restart, es.timer + 1, 0)
     return action, ExpertState(
-        new_goal.astype(jnp.int32), next_phase.astype(jnp.int32), timer.astype(jnp.int32)
+        new_step.astype(jnp.int32), next_phase.astype(jnp.int32), timer.astype(jnp.int32)
     )

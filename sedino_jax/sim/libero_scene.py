@@ -105,6 +105,15 @@ def fixture_joints(instance: str, cat_name: str) -> tuple[str, ...]:
     return ()
 
 
+def joint_grip(joint: str) -> str:
+    """The geom of an articulated joint that the fingers hold or push (grip_geoms names them all)."""
+    grips = (("_slide", "_handle"), ("_knob_hinge", "_knob_grip"), ("_door_hinge", "_door_panel"))
+    for suffix, grip in grips:
+        if joint.endswith(suffix):
+            return joint[: -len(suffix)] + grip
+    raise ValueError(f"no grip geom for joint {joint!r}")
+
+
 # ---------------------------------------------------------------- the suite's instances
 @dataclasses.dataclass(frozen=True)
 class SuiteScene:

@@ -1,7 +1,9 @@
 """A LIBERO suite's tasks as arrays (`LiberoTables`), read once from the BDDL files when the env is built:
 where each instance of each task is placed at reset (a table region, on another object, or on a fixture's
 region), the initial states of the articulated joints, and the goal predicates with the frame, centre and
-half extents of each goal's region.
+half extents of each goal's region, and the scripted expert's plan: the goal predicates in the order it
+works on them (Open and TurnOn first, then the placements, each into a drawer preceded by opening that
+drawer, then Close and TurnOff), in the same columns as the goals.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from sedino_jax.sim.env import EnvConfig
 from sedino_jax.sim.libero_categories import category
 
 MAX_GOALS = 3
+MAX_PLAN = 2 * MAX_GOALS  # each goal, and before each placement into a drawer the drawer's Open
 # initial joint states for Open/Close/TurnOn in :init (drawers m, door and knob rad)
 INIT_OPEN = {"drawer": (0.145, 0.16), "door": (1.5, 2.0), "knob": (0.7, 1.0)}
 PLACE_TABLE, PLACE_ON_OBJECT, PLACE_ON_REGION = 0, 1, 2
@@ -37,12 +40,18 @@ class LiberoTables(NamedTuple):
     joint_init: jax.Array  # (T, J, 2) initial range
     goal_kind: jax.Array  # (T, G) int32 goals.KINDS
     goal_obj: jax.Array  # (T, G) int32 object index (On / In)
-    goal_region: jax.Array  # (T, G) int32 region slot (On / In)
     goal_joint: jax.Array  # (T, G) int32 joint index (Open / Close / TurnOn / TurnOff)
     region_body: jax.Array  # (T, G) int32 body id of the goal region's frame (0 = world: a table region)
     region_centre: jax.Array  # (T, G, 3)
     region_half: jax.Array  # (T, G, 3)
     max_steps: jax.Array  # (T,) int32
+    # the expert's plan, P = MAX_PLAN steps, the goal columns' meanings (kind NONE pads)
+    plan_kind: jax.Array  # (T, P) int32
+    plan_obj: jax.Array  # (T, P) int32
+    plan_joint: jax.Array  # (T, P) int32
+    plan_body: jax.Array  # (T, P) int32
+    plan_centre: jax.Array  # (T, P, 3)
+    plan_half: jax.Array  # (T, P, 3)
 
 
 class BodyRegion(NamedTuple):
@@ -52,6 +61,7 @@ class BodyRegion(NamedTuple):
     centre: tuple
     half: tuple
     support_z: float  # height of the surface in the body frame (for placing)
+    joint: str = ""  # the articulated joint that opens the region (a drawer's slide)
 
 
 class SuiteIndex(Protocol):
@@ -82,7 +92,7 @@ def body_regions(env: SuiteIndex) -> dict[str, BodyRegion]:
     for name, cat in env.suite_scene.fixtures + env.suite_scene.objects:
         for full, sub in libero_scene.sub_regions(name, cat).items():
             body = m.body(sub.body or name).id
-            out[full] = BodyRegion(body, sub.centre, sub.half, sub.centre[2] - sub.half[2])
+            out[full] = BodyRegion(body, sub.centre, sub.half, sub.centre[2] - sub.half[2], sub.joint)
     return out
 
 
@@ -137,8 +147,10 @@ class _Rows:
                 fix_rect=(T, F, 4),
                 fix_yaw=(T, F, 2),
                 joint_init=(T, J, 2),
-                region_centre=(T, G, 3),
-                region_half=(T, G, 3),
+                goal_centre=(T, G, 3),
+                goal_half=(T, G, 3),
+                plan_centre=(T, MAX_PLAN, 3),
+                plan_half=(T, MAX_PLAN, 3),
             ).items()
         }
         self.i = {
@@ -148,9 +160,12 @@ class _Rows:
                 obj_target=(T, M),
                 goal_kind=(T, G),
                 goal_obj=(T, G),
-                goal_region=(T, G),
                 goal_joint=(T, G),
-                region_body=(T, G),
+                goal_body=(T, G),
+                plan_kind=(T, MAX_PLAN),
+                plan_obj=(T, MAX_PLAN),
+                plan_joint=(T, MAX_PLAN),
+                plan_body=(T, MAX_PLAN),
             ).items()
         }
         self.obj_present, self.fix_present = np.zeros((T, M), bool), np.zeros((T, F), bool)
@@ -193,46 +208,65 @@ class _Rows:
                     rng = INIT_OPEN[self.env.joint_kind[j]] if p.name in ("open", "turnon") else (0.0, 0.0)
                     a["joint_init"][t, j] = rng
 
+    def _row(self, task: bddl.Task, p: bddl.Predicate, shift: float) -> dict:
+        """One goal predicate as a row: kind, object, joint, and an On/In region's frame body, centre, half
+        extents and opening joint (-1: none)."""
+        obj_index, regions = self.obj_index, self.regions
+        row = dict(kind=goals.KINDS[p.name], obj=0, joint=0, body=0, centre=(0.0, 0.0, 0.0),
+                   half=(0.0, 0.0, 0.0), opens=-1)
+        if p.name not in ("on", "in"):
+            joints = joints_of(self.env, p.args[0])
+            if not joints:
+                raise SedinoError(f"{task.source}:{p.line}: {p.args[0]!r} has no joint for {p.name}")
+            return row | dict(joint=joints[0])
+        n, target = p.args
+        if n not in obj_index:
+            raise SedinoError(f"{task.source}:{p.line}: {p.name} of {n!r}; expected a movable object")
+        row["obj"] = obj_index[n]
+        region = task.regions.get(target)
+        if target in obj_index:  # On another object: its collision box
+            k = obj_index[target]
+            row |= dict(body=self.env.obj_bodies[k], half=tuple(self.env.obj_half[k]))
+        elif target in regions:
+            r = regions[target]
+            opens = self.env.joint_names.index(r.joint) if r.joint in self.env.joint_names else -1
+            row |= dict(body=r.body, centre=r.centre, half=r.half, opens=opens)
+        elif region is not None and region.ranges:  # a table region
+            x0, y0, x1, y1 = _rect(region, shift)
+            row |= dict(centre=((x0 + x1) / 2, (y0 + y1) / 2, 0.0), half=((x1 - x0) / 2, (y1 - y0) / 2, 0.0))
+        elif region_owner(self.env, target) is not None:  # a region of a category outside the table
+            body, half = region_owner(self.env, target)
+            row |= dict(body=body, centre=(0.0, 0.0, half[2]), half=tuple(half))
+        else:
+            raise SedinoError(f"{task.source}:{p.line}: no region {target!r} in this scene")
+        return row
+
+    def _write(self, prefix: str, t: int, k: int, row: dict) -> None:
+        a, i = self.a, self.i
+        i[f"{prefix}_kind"][t, k], i[f"{prefix}_obj"][t, k] = row["kind"], row["obj"]
+        i[f"{prefix}_joint"][t, k], i[f"{prefix}_body"][t, k] = row["joint"], row["body"]
+        a[f"{prefix}_centre"][t, k], a[f"{prefix}_half"][t, k] = row["centre"], row["half"]
+
     def goals(self, t: int, task: bddl.Task, shift: float) -> None:
-        """Task t's goal predicates: their kinds, objects, joints, and each On/In region's frame and box."""
-        a, i, obj_index, regions, G = self.a, self.i, self.obj_index, self.regions, MAX_GOALS
-        if len(task.goal) > G:
+        """Task t's goal predicates (their kinds, objects, joints, each On/In region's frame and box), and
+        the expert's plan of them."""
+        if len(task.goal) > MAX_GOALS:
             raise SedinoError(
-                f"{task.source}: {len(task.goal)} goal predicates; at most {G} are supported"
+                f"{task.source}: {len(task.goal)} goal predicates; at most {MAX_GOALS} are supported"
             )
-        for g, p in enumerate(task.goal):
-            i["goal_kind"][t, g] = goals.KINDS[p.name]
-            if p.name in ("on", "in"):
-                n, target = p.args
-                if n not in obj_index:
-                    raise SedinoError(
-                        f"{task.source}:{p.line}: {p.name} of {n!r}; expected a movable object"
-                    )
-                i["goal_obj"][t, g] = obj_index[n]
-                region = task.regions.get(target)
-                if target in obj_index:  # On another object: its collision box
-                    k = obj_index[target]
-                    i["region_body"][t, g] = self.env.obj_bodies[k]
-                    a["region_half"][t, g] = self.env.obj_half[k]
-                elif target in regions:
-                    r = regions[target]
-                    i["region_body"][t, g] = r.body
-                    a["region_centre"][t, g], a["region_half"][t, g] = r.centre, r.half
-                elif region is not None and region.ranges:  # a table region
-                    x0, y0, x1, y1 = _rect(region, shift)
-                    a["region_centre"][t, g] = ((x0 + x1) / 2, (y0 + y1) / 2, 0.0)
-                    a["region_half"][t, g] = ((x1 - x0) / 2, (y1 - y0) / 2, 0.0)
-                elif region_owner(self.env, target) is not None:  # a region of a category outside the table
-                    body, half = region_owner(self.env, target)
-                    i["region_body"][t, g] = body
-                    a["region_centre"][t, g], a["region_half"][t, g] = (0.0, 0.0, half[2]), half
-                else:
-                    raise SedinoError(f"{task.source}:{p.line}: no region {target!r} in this scene")
-            else:
-                joints = joints_of(self.env, p.args[0])
-                if not joints:
-                    raise SedinoError(f"{task.source}:{p.line}: {p.args[0]!r} has no joint for {p.name}")
-                i["goal_joint"][t, g] = joints[0]
+        rows = [self._row(task, p, shift) for p in task.goal]
+        for g, row in enumerate(rows):
+            self._write("goal", t, g, row)
+        first = [r for r in rows if r["kind"] in (goals.OPEN, goals.TURNON)]
+        last = [r for r in rows if r["kind"] in (goals.CLOSE, goals.TURNOFF)]
+        plan = list(first)
+        for r in rows:
+            if r["kind"] in (goals.ON, goals.IN):
+                if r["opens"] >= 0:  # into a drawer: open it first (skipped when it already is)
+                    plan.append(dict(r, kind=goals.OPEN, joint=r["opens"]))
+                plan.append(r)
+        for k, row in enumerate(plan + last):
+            self._write("plan", t, k, row)
 
 
 def build_tables(env: SuiteIndex) -> tuple[LiberoTables, list[BodyRegion]]:
@@ -245,11 +279,12 @@ def build_tables(env: SuiteIndex) -> tuple[LiberoTables, list[BodyRegion]]:
         rows.init(t, task, shift)
         rows.goals(t, task, shift)
     max_steps = np.full(env.num_tasks, libero.MAX_STEPS[env.config.suite], np.int32)
+    renamed = {"goal_body": "region_body", "goal_centre": "region_centre", "goal_half": "region_half"}
+    columns = {renamed.get(k, k): jnp.asarray(v) for k, v in (rows.a | rows.i).items()}
     tables = LiberoTables(
         obj_present=jnp.asarray(rows.obj_present),
         fix_present=jnp.asarray(rows.fix_present),
-        **{k: jnp.asarray(v) for k, v in rows.a.items()},
-        **{k: jnp.asarray(v) for k, v in rows.i.items()},
+        **columns,
         max_steps=jnp.asarray(max_steps),
     )
     return tables, rows.slots

@@ -2,9 +2,10 @@
 
 One jitted program (vmap(reset) then lax.scan of vmap(step) over the suite's step limit) runs `--worlds`
 worlds per round: per task, `--per-task` expert worlds and one random-action world. Rounds draw fresh
-layouts from `--seed` on (held-out: the tests use other seeds). Each failure gets a reason: `grasp` (the goal
-object never rose 3 cm), `placement` (the expert went through every goal and the goal does not hold),
-`timeout` (the step limit came mid-goal). Prints one JSON line per round and the table at the end.
+layouts from `--seed` on (held-out: the tests use other seeds). Each failure gets a reason: `grasp` (stuck
+on a placement whose object never rose 3 cm), `finished` (the expert went through its whole plan and a goal
+does not hold), or `<step kind> phase <p>` (the step limit came in that phase of that plan step). Prints one
+JSON line per round and the table at the end.
 
     python bench/libero_expert.py --suite libero_spatial --rounds 5 --per-task 2
 """
@@ -30,22 +31,23 @@ def main() -> None:
     ap.add_argument("--json", default="", help="write the table to this JSON file")
     args = ap.parse_args()
 
-    from sedino_jax.sim import libero_expert, xla
+    from sedino_jax.sim import goals, libero_expert, xla
     from sedino_jax.sim.env import EnvConfig, TabletopEnv
-    from sedino_jax.sim.libero_tables import MAX_GOALS
 
     env = TabletopEnv(EnvConfig(suite=args.suite))
     tasks = [int(t) for t in args.tasks.split(",")] if args.tasks else list(range(env.num_tasks))
     task_ids = np.array([t for t in tasks for _ in range(args.per_task + 1)], np.int32)  # (W,)
     is_random = np.array([k == args.per_task for t in tasks for k in range(args.per_task + 1)])
     steps = int(env.tables.max_steps[0])
-    n_goals = np.asarray(jnp.sum(env.tables.goal_kind != 0, axis=1))
+    n_steps = np.asarray(jnp.sum(env.tables.plan_kind != 0, axis=1))  # the expert's plan length per task
+    plan_kind = np.asarray(env.tables.plan_kind)
+    kind_name = {v: k for k, v in goals.KINDS.items()}
 
     def episode(rng):
         keys = jax.random.split(rng, len(task_ids) + 1)
         states = jax.vmap(env.reset)(keys[1:], jnp.asarray(task_ids))
         es = jax.vmap(libero_expert.init)(states)
-        obj = env.tables.goal_obj[jnp.asarray(task_ids), 0]
+        obj = env.tables.plan_obj[jnp.asarray(task_ids), 0]
         z0 = jax.vmap(lambda s, o: s.data.xpos[jnp.asarray(env.obj_bodies)[o], 2])(states, obj)
 
         def body(carry, key):
@@ -59,20 +61,26 @@ def main() -> None:
 
         init = (states, es, jnp.zeros(len(task_ids), bool), jnp.zeros(len(task_ids)))
         (states, es, ever, lift), _ = jax.lax.scan(body, init, jax.random.split(keys[0], steps))
-        return ever, lift, es.goal
+        return ever, lift, es.goal, es.phase
 
     run = xla.jit(episode)
     table = {t: {"expert": [0, 0], "random": [0, 0], "reasons": {}} for t in tasks}
     t0 = time.time()
     for r in range(args.rounds):
-        ever, lift, goal = jax.device_get(run(jax.random.PRNGKey(args.seed + r)))
+        ever, lift, step, phase = jax.device_get(run(jax.random.PRNGKey(args.seed + r)))
         for w, t in enumerate(task_ids):
             row = table[int(t)]["random" if is_random[w] else "expert"]
             row[0] += int(ever[w])
             row[1] += 1
             if not is_random[w] and not ever[w]:
-                finished = goal[w] >= min(n_goals[t], MAX_GOALS)
-                why = "grasp" if lift[w] < 0.03 else "placement" if finished else "timeout"
+                k = min(int(step[w]), plan_kind.shape[1] - 1)
+                kind = kind_name.get(int(plan_kind[t, k]), "none")
+                if step[w] >= n_steps[t]:
+                    why = "finished"
+                elif k == 0 and kind in ("on", "in") and lift[w] < 0.03:
+                    why = "grasp"
+                else:
+                    why = f"{kind} phase {int(phase[w])}"
                 reasons = table[int(t)]["reasons"]
                 reasons[why] = reasons.get(why, 0) + 1
         print(json.dumps({"round": r, "seconds": round(time.time() - t0, 1), "table": table}), flush=True)

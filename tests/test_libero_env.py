@@ -142,40 +142,100 @@ def test_cli_tasks_json_of_a_hand_written_suite():
     assert rows[9]["goal"] == "(And (In box_1 basket) (On bowl_1 plate_left_region))"
 
 
-@pytest.mark.slow
-def test_the_expert_solves_a_libero_spatial_task(envs):
-    """ExpertPolicy on libero_spatial's "from table center" task from two held-out layouts: the bowl ends On
-    the plate (the env's goal test, which tests/test_goals.py checks against LIBERO's predicates by hand),
-    within the step limit; random actions from a third layout do not. One program: vmap(reset), lax.scan of
-    vmap(expert + step)."""
+def test_expert_plans_hand_read(envs):
+    """The expert's plan (tables.plan_*): Open and TurnOn goals first, a drawer opened before a placement into
+    it, Close last; the rows are the goal rows they come from."""
+    kinds = {v: k for k, v in goals.KINDS.items()}
+
+    def plan(suite, t):
+        env = envs[suite]
+        tb = env.tables
+        steps = []
+        for k in range(tb.plan_kind.shape[1]):
+            kind = kinds[int(tb.plan_kind[t, k])]
+            if kind in ("on", "in"):
+                steps.append((kind, env.object_instances[int(tb.plan_obj[t, k])]))
+            elif kind != "none":
+                steps.append((kind, env.joint_names[int(tb.plan_joint[t, k])]))
+        return steps
+
+    # "open the top drawer and put the bowl inside": (In akita_black_bowl_1 wooden_cabinet_1_top_region)
+    assert plan("libero_goal", 3) == [
+        ("open", "wooden_cabinet_1_drawer_top_slide"),
+        ("in", "akita_black_bowl_1"),
+    ]
+    # the goal lists Close before In; the drawer is open at init, so its Open is skipped when the run comes
+    assert plan("libero_10", 3) == [
+        ("open", "white_cabinet_1_drawer_bottom_slide"),
+        ("in", "akita_black_bowl_1"),
+        ("close", "white_cabinet_1_drawer_bottom_slide"),
+    ]
+    assert plan("libero_10", 9) == [("in", "white_yellow_mug_1"), ("close", "microwave_1_door_hinge")]
+    assert plan("libero_10", 8) == [
+        ("turnon", "flat_stove_1_knob_hinge"),
+        ("on", "moka_pot_1"),
+        ("on", "moka_pot_2"),
+    ]
+    tb = envs["libero_10"].tables
+    # a plan row is its goal row: libero_10 task 9's In is goal 0, its Close goal 1
+    np.testing.assert_array_equal(np.asarray(tb.plan_body[9, 0]), np.asarray(tb.region_body[9, 0]))
+    np.testing.assert_array_equal(np.asarray(tb.plan_centre[9, 0]), np.asarray(tb.region_centre[9, 0]))
+    assert int(tb.plan_joint[9, 1]) == int(tb.goal_joint[9, 1])
+
+
+def _expert_episodes(env, task_ids, is_random, steps: int, seed: int):
+    """`ever` and final success per world: the expert (random actions where `is_random`) from held-out
+    layouts of `task_ids`, in one program: vmap(reset), lax.scan of vmap(expert + step)."""
     import jax.numpy as jnp
 
     from sedino_jax.sim.policy import ExpertPolicy
 
-    env = envs["libero_spatial"]
     policy = ExpertPolicy(env)
-    task = 2
-    assert "from table center" in env.instructions[task]
-    is_random = jnp.asarray([False, False, True])
-    steps = int(env.tables.max_steps[task])
+    n = len(task_ids)
 
     def episode(rng):
-        keys = jax.random.split(rng, 4)
-        states = jax.vmap(env.reset)(keys[1:], jnp.full(3, task))
+        keys = jax.random.split(rng, n + 1)
+        states = jax.vmap(env.reset)(keys[1:], jnp.asarray(task_ids))
         ps = jax.vmap(lambda k: policy.init(k, {}))(keys[1:])
 
         def body(carry, key):
             states, ps, ever = carry
             obs = dict(states.obs, privileged=states)
             act, ps = jax.vmap(lambda o, p: policy.act(None, p, o, None, None))(obs, ps)
-            act = jnp.where(is_random[:, None], jax.random.uniform(key, act.shape, minval=-1, maxval=1), act)
+            rand = jax.random.uniform(key, act.shape, minval=-1, maxval=1)
+            act = jnp.where(jnp.asarray(is_random)[:, None], rand, act)
             states = jax.vmap(env.step)(states, act)
             return (states, ps, ever | states.info["success"]), None
 
-        init = (states, ps, jnp.zeros(3, bool))
+        init = (states, ps, jnp.zeros(n, bool))
         (states, _, ever), _ = jax.lax.scan(body, init, jax.random.split(keys[0], steps))
         return ever, states.info["success"]
 
-    ever, final = jax.device_get(xla.jit(episode)(jax.random.key(7)))
-    assert ever[:2].all() and final[:2].all()  # solved, and the bowl stays on the plate after the release
-    assert not ever[2]
+    return jax.device_get(xla.jit(episode)(jax.random.key(seed)))
+
+
+@pytest.mark.slow
+def test_the_expert_opens_turns_pushes_and_places_on_libero_goal(envs):
+    """ExpertPolicy on held-out layouts of libero_goal: "open the top drawer and put the bowl inside" (pull
+    the handle, then pick and place into the drawer), "turn on the stove" (twist the knob), "push the plate
+    to the front of the stove" (the plate is wider than the fingers), "open the middle drawer" and "put the
+    bowl on the plate". Each ends with the env's goal test holding (tests/test_goals.py checks it against
+    LIBERO's predicates by hand), within the suite's step limit; random actions on the first task do not."""
+    env = envs["libero_goal"]
+    tasks = [3, 7, 5, 0, 8, 3]
+    assert env.instructions[3] == "open the top drawer and put the bowl inside"
+    assert env.instructions[7] == "turn on the stove" and "push the plate" in env.instructions[5]
+    ever, final = _expert_episodes(env, tasks, [False] * 5 + [True], int(env.tables.max_steps[0]), seed=7)
+    assert ever[:5].all() and final[:5].all(), (ever, final)  # solved, and still solved at the end
+    assert not ever[5]
+
+
+@pytest.mark.slow
+def test_the_expert_closes_the_drawer_and_the_microwave_on_libero_10(envs):
+    """libero_10: "put the black bowl in the bottom drawer of the cabinet and close it" (the drawer starts
+    open: place, then push the handle in) and "put the yellow and white mug in the microwave and close it"
+    (place, then push the open door shut along its arc). Both take the expert under 240 of the 520 steps."""
+    env = envs["libero_10"]
+    assert "close it" in env.instructions[3] and "microwave" in env.instructions[9]
+    ever, final = _expert_episodes(env, [3, 9], [False, False], 240, seed=11)
+    assert ever.all() and final.all(), (ever, final)

@@ -5,6 +5,14 @@ A file is one s-expression `(define (problem NAME) (:domain D) (:language ...) (
 object they sit on, as LIBERO names them (`main_table_plate_region`, `wooden_cabinet_1_top_region`); the
 init and goal predicates refer to objects, fixtures and those region names. Every error is a SedinoError
 naming the file, the line and what was expected.
+
+One section beyond LIBERO's, `(:sedino ...)`, optional, says what the hand-written tabletop suites (their
+files are `bddl_files/sedino/SUITE/NN_*.bddl`, read by `sim.tasks`) need and BDDL has no words for; every
+field is optional and the section is read into `Task.sedino` (None without it; LIBERO's files have none):
+    (:shuffle OBJ ...)         these objects swap their `:init` places per seed (a random permutation)
+    (:drawer (MIN MAX))        the cabinet drawer's initial opening is drawn from this range (m)
+    (:place OBJ (DX DY))       where the expert sets OBJ down, relative to its goal region's centre (m)
+    (:max_steps N)             the episode's step limit
 """
 
 from __future__ import annotations
@@ -19,6 +27,8 @@ from sedino_jax.errors import SedinoError
 PREDICATES = {"on": 2, "in": 2, "open": 1, "close": 1, "turnon": 1, "turnoff": 1}
 SPELLING = dict(on="On", **{"in": "In"}, open="Open", close="Close", turnon="TurnOn", turnoff="TurnOff")
 SECTIONS = (":domain", ":language", ":regions", ":fixtures", ":objects", ":obj_of_interest", ":init", ":goal")
+SECTIONS += (":sedino",)  # this project's extension (the module's docstring)
+SEDINO_FIELDS = (":shuffle", ":drawer", ":place", ":max_steps")
 REQUIRED = (":language", ":regions", ":fixtures", ":objects", ":init", ":goal")
 _NUMBER = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
 
@@ -49,6 +59,17 @@ class Predicate:
 
 
 @dataclasses.dataclass(frozen=True)
+class Sedino:
+    """The `(:sedino ...)` section (see the module's docstring); `line` is where it opens."""
+
+    shuffle: tuple[str, ...] = ()
+    drawer: tuple[float, float] | None = None
+    place: dict[str, tuple[float, float]] = dataclasses.field(default_factory=dict)
+    max_steps: int | None = None
+    line: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
 class Task:
     problem: str
     domain: str
@@ -60,6 +81,7 @@ class Task:
     init: tuple[Predicate, ...]
     goal: tuple[Predicate, ...]  # a conjunction
     source: str = "<text>"
+    sedino: Sedino | None = None  # the (:sedino ...) section, if the file has one
 
 
 def instruction_from_filename(filename: str) -> str:
@@ -256,6 +278,46 @@ def _goal(node: _List, source: str) -> tuple[Predicate, ...]:
     return (_predicate(body, source),)
 
 
+def _sedino(node: _List, objects: dict[str, str], source: str) -> Sedino:
+    """The (:sedino ...) section; names must be declared objects."""
+    fields: dict = {"place": {}}
+    for field in node.items[1:]:
+        key = _keyword(field, source) if isinstance(field, _List) else ""
+        if key not in SEDINO_FIELDS:
+            shown = key or _atom(field, source, "a field")
+            raise _fail(
+                source, field.line, f"unknown field {shown!r}; expected one of {', '.join(SEDINO_FIELDS)}"
+            )
+        if key != ":place" and key[1:] in fields:
+            raise _fail(source, field.line, f"({key} ...) appears twice")
+        args = field.items[1:]
+        if key == ":shuffle":
+            names = tuple(_atom(a, source, "an object name") for a in args)
+            if not names or any(n not in objects for n in names):
+                raise _fail(source, field.line, "expected (:shuffle OBJECT ...) naming declared objects")
+            fields["shuffle"] = names
+        elif key == ":drawer":
+            if len(args) != 1:
+                raise _fail(source, field.line, "expected (:drawer (MIN MAX))")
+            lo, hi = _numbers(args[0], 2, source, "(MIN MAX)")
+            if hi < lo:
+                raise _fail(source, field.line, f"drawer range ({lo} {hi}) has max < min; expected (MIN MAX)")
+            fields["drawer"] = (lo, hi)
+        elif key == ":place":
+            obj = _atom(args[0], source, "an object name") if len(args) == 2 else None
+            if obj not in objects:
+                raise _fail(source, field.line, "expected (:place OBJECT (DX DY)) naming a declared object")
+            if obj in fields["place"]:
+                raise _fail(source, field.line, f"(:place {obj} ...) appears twice")
+            fields["place"][obj] = _numbers(args[1], 2, source, "(DX DY)")
+        else:
+            text = _atom(args[0], source, "a step count") if len(args) == 1 else ""
+            if not text.isdigit() or int(text) < 1:
+                raise _fail(source, field.line, "expected (:max_steps N) with N a positive integer")
+            fields["max_steps"] = int(text)
+    return Sedino(**fields, line=node.line)
+
+
 def parse(text: str, source: str = "<text>") -> Task:
     """The task a BDDL text describes; `source` names it in errors."""
     root = _read(text, source)
@@ -311,7 +373,8 @@ def parse(text: str, source: str = "<text>") -> Task:
                     f"{p.name} refers to {arg!r}; expected a declared object, fixture or "
                     "region (TARGET_REGION)",
                 )
-    return Task(problem, domain, language, regions, fixtures, objects, interest, init, goal, source)
+    sedino = _sedino(found[":sedino"], objects, source) if ":sedino" in found else None
+    return Task(problem, domain, language, regions, fixtures, objects, interest, init, goal, source, sedino)
 
 
 def parse_file(path: str | os.PathLike) -> Task:

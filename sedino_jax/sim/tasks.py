@@ -1,6 +1,20 @@
 """Four task suites that mirror LIBERO's (spatial, object, goal, long): layouts, colours, instructions,
 goals, randomised initial states from a seed, and success predicates computed from the simulator state.
 
+The suites are BDDL files, `bddl_files/sedino/SUITE/NN_*.bddl` (task NN of the suite), read by the same
+reader as LIBERO's (`bddl.parse_file`). What a file says, in BDDL's terms:
+- objects: the five movable slots under their names here (`bowl_1 bowl_2 mug box_1 box_2`), each of
+  category COLOUR_KIND (`black_bowl`, `red_box`: a colour of `scene.COLOURS`, then the slot's kind), and
+  `plate - plate`, `basket - basket`; fixtures `main_table - table` and `cabinet - cabinet`;
+- `:init`: (On NAME main_table_REGION) for each of the eight. A grid spot's region is `spot_XX_region` (XX a
+  key of SPOTS) with the range spot ± JITTER; the basket's and the cabinet's are named after them, the
+  cabinet's range of zero size (it does not move); regions under a slot carry yaw_rotation ± YAW_JITTER;
+- `:goal`: (On SLOT R) or (In SLOT R) with R a region on the plate or the basket whose one range, in the
+  receptacle's frame, is the success rectangle; (Open cabinet_drawer_region), (Close cabinet_drawer_region);
+- `(:sedino ...)` (bddl.py's docstring): `:shuffle` (the five slots and the plate, or absent), `:drawer`,
+  `:place`, `:max_steps`.
+A file that says anything else is refused with a SedinoError naming it (and the line where it is known).
+
 Every task has one or two goals; the task succeeds when all its goals hold at the same time. A goal is
 - PLACE: a movable object rests on the table inside a rectangle fixed to a receptacle (plate, basket, ...);
 - OPEN / CLOSE: the cabinet's drawer is pulled out past `DRAWER_OPEN` / pushed in below `DRAWER_CLOSED`.
@@ -10,6 +24,7 @@ Directions follow the robot's view: the robot stands at -x facing +x, so its lef
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -17,11 +32,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from sedino_jax.errors import SedinoError
-from sedino_jax.sim import scene
+from sedino_jax.sim import bddl, scene
 
 SUITES = ("spatial", "object", "goal", "long")
+SUITE_ROOT = Path(__file__).resolve().parent / "bddl_files" / "sedino"
+DOMAIN = "sedino_tabletop"
 SLOTS = tuple(scene.MOVABLE)  # movable objects: bowl_1, bowl_2, mug, box_1, box_2
 RECEPTACLES = scene.RECEPTACLES  # plate, basket, cabinet
+SHUFFLED = (*SLOTS, "plate")  # what a shuffled task permutes over its spots (sample_layout)
 NONE, PLACE, OPEN, CLOSE = 0, 1, 2, 3
 MAX_GOALS = 2
 DRAWER_OPEN, DRAWER_CLOSED = 0.12, 0.015
@@ -36,12 +54,8 @@ SPOTS = {
     for r, x in zip("nmf", GRID_X, strict=False)
     for c, y in zip("abcde", GRID_Y, strict=False)
 }  # n=near, f=far
-BASKET_SPOT, CABINET_SPOT = (0.17, -0.19), (0.19, 0.2)
 JITTER = 0.015  # uniform position jitter (m)
 YAW_JITTER = 0.35  # uniform yaw jitter of movable objects (rad)
-
-PLATE_REGION = (0.05, 0.05)
-BASKET_REGION = (scene.BASKET_HALF[0] - 0.015, scene.BASKET_HALF[1] - 0.015)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,20 +64,8 @@ class Goal:
     obj: str = "bowl_1"
     ref: str = "plate"  # the receptacle the region is fixed to
     offset: tuple = (0.0, 0.0)  # region centre relative to the receptacle
-    half: tuple = PLATE_REGION  # region half extents
+    half: tuple = (0.05, 0.05)  # region half extents (OPEN / CLOSE goals keep these defaults, unused)
     place: tuple = (0.0, 0.0)  # where the expert sets the object down, relative to the region centre
-
-
-def on_plate(obj: str) -> Goal:
-    return Goal(PLACE, obj, "plate", half=PLATE_REGION)
-
-
-def in_basket(obj: str, place: tuple = (0.0, 0.0)) -> Goal:
-    return Goal(PLACE, obj, "basket", half=BASKET_REGION, place=place)
-
-
-def beside(obj: str, ref: str, offset: tuple) -> Goal:
-    return Goal(PLACE, obj, ref, offset=offset, half=(0.05, 0.05))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,175 +79,136 @@ class Task:
     max_steps: int = 160
 
 
-SPATIAL_COLOURS = {"bowl_1": "black", "bowl_2": "black", "mug": "white", "box_1": "red", "box_2": "yellow"}
-OBJECT_COLOURS = ("red", "green", "blue", "yellow", "orange", "purple", "pink", "white", "black", "grey")
+# ---------------------------------------------------------------- reading a suite's BDDL files
+def task_files(suite: str) -> list[Path]:
+    """The suite's files in task order: `NN_*.bddl`, NN = 00, 01, ... without gaps."""
+    files = sorted((SUITE_ROOT / suite).glob("*.bddl"))
+    if not files:
+        raise SedinoError(f"no task files in {SUITE_ROOT / suite}; expected NN_*.bddl files")
+    for k, path in enumerate(files):
+        if not path.name.startswith(f"{k:02d}_"):
+            raise SedinoError(f"{path}: expected the name of task {k} to start with {k:02d}_")
+    return files
 
 
-def _spatial() -> list[Task]:
-    pick = "pick up the black bowl {} and place it on the plate"
-    rows = [  # relation, bowl_1 (target), bowl_2, plate, mug, box_1, box_2
-        ("between the plate and the mug", "mc", "fa", "nc", "fc", "ne", "ma"),
-        ("next to the red box", "md", "mb", "nb", "fa", "me", "fc"),
-        ("at the table centre", "mc", "na", "ne", "fb", "fc", "nb"),
-        ("next to the mug", "ma", "ne", "nc", "mb", "fc", "md"),
-        ("on the left side of the table", "me", "ma", "nc", "fb", "fc", "nb"),
-        ("on the right side of the table", "ma", "me", "nc", "fc", "fb", "nd"),
-        ("next to the cabinet", "fd", "nb", "mc", "ma", "ne", "fb"),
-        ("next to the basket", "fb", "nd", "mc", "me", "na", "fc"),
-        ("between the red box and the yellow box", "mb", "me", "nd", "fd", "ma", "mc"),
-        ("closest to the robot", "nc", "fb", "me", "ma", "fc", "nb"),
-    ]
-    tasks = []
-    for relation, b1, b2, plate, mug, box1, box2 in rows:
-        layout = {
-            "bowl_1": b1,
-            "bowl_2": b2,
-            "plate": plate,
-            "mug": mug,
-            "box_1": box1,
-            "box_2": box2,
-            "basket": BASKET_SPOT,
-            "cabinet": CABINET_SPOT,
-        }
-        tasks.append(Task(pick.format(relation), (on_plate("bowl_1"),), layout, SPATIAL_COLOURS))
-    return tasks
+def _fail(t: bddl.Task, line: int | None, message: str) -> SedinoError:
+    return SedinoError(f"{t.source}:{line}: {message}" if line else f"{t.source}: {message}")
 
 
-def _object() -> list[Task]:
-    """Ten target objects (category x colour) with distractors in other colours; target into the basket."""
-    spots = {
-        "bowl_1": "na",
-        "bowl_2": "ne",
-        "mug": "mc",
-        "box_1": "ma",
-        "box_2": "me",
-        "plate": "fc",
-        "basket": BASKET_SPOT,
-        "cabinet": CABINET_SPOT,
-    }
-    targets = [
-        ("box_1", "red"),
-        ("box_1", "green"),
-        ("box_2", "blue"),
-        ("box_2", "yellow"),
-        ("mug", "white"),
-        ("mug", "orange"),
-        ("bowl_1", "black"),
-        ("bowl_1", "pink"),
-        ("box_1", "purple"),
-        ("bowl_1", "grey"),
-    ]
-    tasks = []
-    for k, (slot, colour) in enumerate(targets):
-        others = [c for c in OBJECT_COLOURS if c != colour]
-        colours = {s: others[(k + i) % len(others)] for i, s in enumerate(SLOTS)}
-        colours[slot] = colour
-        if slot.startswith("box"):  # the other box must not share the target's colour
-            other = "box_2" if slot == "box_1" else "box_1"
-            colours[other] = others[(k + 7) % len(others)]
-        if slot == "bowl_1":
-            colours["bowl_2"] = others[(k + 3) % len(others)]
-        category = scene.MOVABLE[slot][0]
-        tasks.append(
-            Task(
-                f"pick up the {colour} {category} and place it in the basket",
-                (in_basket(slot),),
-                spots,
-                colours,
-                shuffle=True,
+def _um(v: float) -> float:
+    # to the micrometre, so that a range written as centre ± half gives back the decimals; + 0.0: no -0.0
+    return round(v, 6) + 0.0
+
+
+def _rectangle(t: bddl.Task, region: bddl.Region, line: int) -> tuple[tuple, tuple]:
+    """(centre, half extents) of a region's single range."""
+    if len(region.ranges) != 1:
+        raise _fail(t, line, f"region {region.name} has {len(region.ranges)} ranges; expected one")
+    x0, y0, x1, y1 = region.ranges[0]
+    return (_um((x0 + x1) / 2), _um((y0 + y1) / 2)), (_um((x1 - x0) / 2), _um((y1 - y0) / 2))
+
+
+def _layout(t: bddl.Task) -> dict:
+    """name -> grid spot name or (x, y), from the (On NAME main_table_REGION) predicates of `:init`."""
+    layout: dict = {}
+    for p in t.init:
+        name, where = (p.args + ("",))[:2]
+        region = t.regions.get(where)
+        if (
+            p.name != "on"
+            or name not in SLOTS + RECEPTACLES
+            or region is None
+            or region.target != "main_table"
+        ):
+            raise _fail(
+                t, p.line, f"{p} in :init; expected (On OBJECT main_table_REGION) for a slot or receptacle"
             )
+        if name in layout:
+            raise _fail(t, p.line, f"{name} placed twice in :init")
+        centre, half = _rectangle(t, region, p.line)
+        jitter = 0.0 if name == "cabinet" else JITTER  # the cabinet is fixed
+        yaw = ((-YAW_JITTER, YAW_JITTER),) if name in SLOTS else ()
+        if half != (jitter, jitter) or region.yaw_rotation != yaw:
+            raise _fail(
+                t,
+                p.line,
+                f"region {where} of {name}: expected a range of its centre ± {jitter} m and "
+                f"yaw_rotation {yaw[0] if yaw else 'none'}, as the env samples them",
+            )
+        spot = region.local.removeprefix("spot_").removesuffix("_region")
+        if region.local.startswith("spot_"):
+            if SPOTS.get(spot) != centre:
+                raise _fail(t, p.line, f"region {where} centred at {centre}; expected a grid spot of SPOTS")
+            layout[name] = spot
+        else:
+            layout[name] = centre
+    missing = [n for n in SLOTS + RECEPTACLES if n not in layout]
+    if missing:
+        raise _fail(t, None, f"{', '.join(missing)} not placed in :init; expected every slot and receptacle")
+    return layout
+
+
+def _colours(t: bddl.Task) -> dict:
+    """slot -> colour name, from the slots' categories COLOUR_KIND."""
+    expected = {**{s: "" for s in SLOTS}, "plate": "plate", "basket": "basket"}
+    if set(t.objects) != set(expected) or t.fixtures != {"main_table": "table", "cabinet": "cabinet"}:
+        raise _fail(
+            t, None, f"expected the objects {', '.join(expected)} and the fixtures main_table, cabinet"
         )
-    return tasks
+    colours = {}
+    for s in SLOTS:
+        colour, _, kind = t.objects[s].rpartition("_")
+        if kind != scene.MOVABLE[s][0] or colour not in scene.COLOURS:
+            raise _fail(t, None, f"{s} of category {t.objects[s]!r}; expected COLOUR_{scene.MOVABLE[s][0]}")
+        colours[s] = colour
+    if any(t.objects[r] != r for r in ("plate", "basket")):
+        raise _fail(t, None, "expected the categories plate - plate and basket - basket")
+    return colours
 
 
-GOAL_COLOURS = {"bowl_1": "black", "bowl_2": "white", "mug": "yellow", "box_1": "red", "box_2": "blue"}
-GOAL_LAYOUT = {
-    "bowl_1": "mc",
-    "bowl_2": "na",
-    "mug": "ne",
-    "box_1": "ma",
-    "box_2": "fb",
-    "plate": "nc",
-    "basket": BASKET_SPOT,
-    "cabinet": CABINET_SPOT,
-}
+def _goal(t: bddl.Task, p: bddl.Predicate, place: dict) -> Goal:
+    region = t.regions.get(p.args[-1])
+    if p.name in ("open", "close") and region is not None and region.target == "cabinet":
+        return Goal(OPEN if p.name == "open" else CLOSE)
+    if p.name in ("on", "in") and p.args[0] in SLOTS and region is not None and region.target in RECEPTACLES:
+        offset, half = _rectangle(t, region, p.line)
+        return Goal(PLACE, p.args[0], region.target, offset, half, place.get(p.args[0], (0.0, 0.0)))
+    raise _fail(
+        t, p.line, f"goal {p}; expected (On|In SLOT RECEPTACLE_REGION) or (Open|Close cabinet_drawer_region)"
+    )
 
 
-def _goal() -> list[Task]:
-    """One layout (the drawer half open), ten goals."""
-    rows = [
-        ("open the drawer of the cabinet", (Goal(OPEN),)),
-        ("close the drawer of the cabinet", (Goal(CLOSE),)),
-        ("put the black bowl on the plate", (on_plate("bowl_1"),)),
-        ("put the black bowl in the basket", (in_basket("bowl_1"),)),
-        ("put the red box in the basket", (in_basket("box_1"),)),
-        ("put the red box on the plate", (on_plate("box_1"),)),
-        ("put the yellow mug on the plate", (on_plate("mug"),)),
-        ("put the yellow mug in the basket", (in_basket("mug"),)),
-        ("put the blue box on the plate", (on_plate("box_2"),)),
-        ("put the white bowl to the right of the plate", (beside("bowl_2", "plate", (0.0, -0.14)),)),
-    ]
-    return [Task(text, goals, GOAL_LAYOUT, GOAL_COLOURS, drawer=(0.06, 0.09)) for text, goals in rows]
-
-
-def _long() -> list[Task]:
-    """Two-stage tasks in the goal suite's scene, with the movable objects shuffled per seed."""
-    rows = [
-        (
-            "put both the red box and the blue box in the basket",
-            (in_basket("box_1", (0.0, 0.05)), in_basket("box_2", (0.0, -0.05))),
-        ),
-        (
-            "put the black bowl on the plate and put the red box in the basket",
-            (on_plate("bowl_1"), in_basket("box_1")),
-        ),
-        ("open the drawer of the cabinet and put the yellow mug on the plate", (Goal(OPEN), on_plate("mug"))),
-        (
-            "close the drawer of the cabinet and put the black bowl in the basket",
-            (Goal(CLOSE), in_basket("bowl_1")),
-        ),
-        (
-            "put both the black bowl and the yellow mug in the basket",
-            (in_basket("bowl_1", (0.0, 0.05)), in_basket("mug", (0.0, -0.05))),
-        ),
-        (
-            "put the yellow mug on the plate and put the blue box in the basket",
-            (on_plate("mug"), in_basket("box_2")),
-        ),
-        (
-            "put the red box on the plate and close the drawer of the cabinet",
-            (on_plate("box_1"), Goal(CLOSE)),
-        ),
-        (
-            "open the drawer of the cabinet and put the blue box in the basket",
-            (Goal(OPEN), in_basket("box_2")),
-        ),
-        (
-            "put the white bowl on the plate and put the yellow mug in the basket",
-            (on_plate("bowl_2"), in_basket("mug")),
-        ),
-        (
-            "put the red box in the basket and put the black bowl to the left of the plate",
-            (in_basket("box_1"), beside("bowl_1", "plate", (0.0, 0.14))),
-        ),
-    ]
-    layout = dict(GOAL_LAYOUT, plate="nb", bowl_2="nd")
-    return [
-        Task(text, goals, layout, GOAL_COLOURS, shuffle=True, drawer=(0.06, 0.09), max_steps=300)
-        for text, goals in rows
-    ]
-
-
-_BUILDERS = {"spatial": _spatial, "object": _object, "goal": _goal, "long": _long}
+def read_task(path: str | Path) -> Task:
+    """One task of the hand-written suites from its BDDL file."""
+    t = bddl.parse_file(path)
+    if t.domain != DOMAIN:
+        raise _fail(t, None, f"domain {t.domain!r}; expected (:domain {DOMAIN})")
+    ext = t.sedino or bddl.Sedino()
+    if ext.shuffle and sorted(ext.shuffle) != sorted(SHUFFLED):
+        raise _fail(
+            t, ext.line, f"(:shuffle {' '.join(ext.shuffle)}); expected (:shuffle {' '.join(SHUFFLED)})"
+        )
+    goals = tuple(_goal(t, p, ext.place) for p in t.goal)
+    if len(goals) > MAX_GOALS or set(ext.place) - {g.obj for g in goals if g.kind == PLACE}:
+        raise _fail(t, ext.line, f"expected at most {MAX_GOALS} goals and :place only for a goal's object")
+    return Task(
+        t.language,
+        goals,
+        _layout(t),
+        _colours(t),
+        shuffle=bool(ext.shuffle),
+        drawer=ext.drawer or Task.drawer,
+        max_steps=ext.max_steps or Task.max_steps,
+    )
 
 
 def suite_tasks(suite: str) -> list[Task]:
     """The tasks of a suite; "all" = the four suites in a row (task 10 k + i is task i of SUITES[k])."""
     if suite == "all":
-        return [t for name in SUITES for t in _BUILDERS[name]()]
-    if suite not in _BUILDERS:
+        return [t for name in SUITES for t in suite_tasks(name)]
+    if suite not in SUITES:
         raise SedinoError(f"unknown suite {suite!r}; expected one of {', '.join(SUITES)} or all")
-    return _BUILDERS[suite]()
+    return [read_task(path) for path in task_files(suite)]
 
 
 def goal_text(task: Task) -> str:

@@ -8,8 +8,8 @@ predicate and what it acts on:
   close, lift, carry its centre over the target's centre (the region's centre in its body's frame), lower it
   until its bottom is just over the support surface (or it stops descending), open, retreat. Fingers that
   close on nothing while carrying start the step again.
-- PUSH (On of an object wider than the open fingers, LIBERO's plate): set the closed fingers behind it on
-  the line to the target, push it there, retreat; the push starts again when the object slides off the line.
+- PUSH (On of an object wider than the open fingers, LIBERO's plate): set the open fingers behind it,
+  across the line to the target, push it there, retreat; the push starts again when it slides off the line.
 - OPEN / CLOSE a drawer: straddle its handle with the fingers across the pull direction, close, pull past
   LIBERO's open threshold, open, retreat / push the handle in with the closed fingers until shut.
 - CLOSE the microwave door: set the closed fingers outside the open door and push it shut along its arc.
@@ -29,7 +29,7 @@ import numpy as np
 
 from sedino_jax.sim import goals, scene
 from sedino_jax.sim.env import State
-from sedino_jax.sim.expert import CLOSE_STEPS, GRASP_MIN_Z, OPEN_STEPS, ExpertState, _above, _wrap
+from sedino_jax.sim.expert import CLOSE_STEPS, GRASP_MIN_Z, OPEN_STEPS, _above, _wrap
 
 HOVER_Z = 0.16
 CARRY_CLEARANCE = 0.06  # m between the carried object's bottom and the highest target surface
@@ -39,9 +39,9 @@ LOWER_MAX_STEPS = 30  # the object stopped descending (a floor under it): open a
 STUCK_STEPS = 60  # a phase that has not ended after this many steps starts its step again
 PHASES = 8
 PUSH_MIN_HALF = 0.045  # m: objects whose narrow half width exceeds this are pushed (open fingers: 0.047)
-PUSH_Z = 0.035  # TCP height while pushing: the finger tips just over the table
+PUSH_Z = GRASP_MIN_Z  # TCP height while pushing: the finger tips just over the table
 PUSH_BEHIND = 0.025  # m between the object's edge and the fingers before a push
-PUSH_LEAD = 0.03  # m the push target leads the contact point, on the line from the object to the goal
+PUSH_LEAD = 0.03  # m the push leads the contact point, on the line from the object to the goal
 TWIST = 0.9  # rad the wrist turns on a knob
 DOOR_RADIUS = 0.18  # m from the hinge where the fingers push the door
 DOOR_LEAD = 0.35  # rad the push point leads the door's angle
@@ -49,9 +49,16 @@ PLACE, PUSH, OPEN_DRAWER, CLOSE_DRAWER, CLOSE_DOOR, TURN_ON, TURN_OFF, IDLE = ra
 N_PHASES = np.array([8, 4, 6, 4, 4, 6, 6, 0])
 
 
+class ExpertState(NamedTuple):
+    goal: jax.Array  # () int32 index of the plan step being worked on
+    phase: jax.Array  # () int32
+    timer: jax.Array  # () int32 steps spent in this phase
+    carry_floor: jax.Array  # () float32 lowest carry height: 5 cm over where the object was grasped
+
+
 def init(state: State | None = None) -> ExpertState:
     zero = jnp.zeros((), jnp.int32)
-    return ExpertState(zero, zero, zero)
+    return ExpertState(zero, zero, zero, jnp.zeros((), jnp.float32))
 
 
 class _Motion(NamedTuple):
@@ -87,6 +94,7 @@ class _Scene(NamedTuple):
     tcp: jax.Array  # (3,)
     tcp_yaw: jax.Array  # ()
     target_yaw: jax.Array  # () the controller's yaw target
+    target_pos: jax.Array  # (3,) the controller's position target
     timer: jax.Array  # () steps in this phase
     phase: jax.Array  # ()
 
@@ -99,7 +107,7 @@ def _at(sc: _Scene, point, xy_tol: float, z_tol: float) -> jax.Array:
     return (jnp.linalg.norm(sc.tcp[:2] - point[:2]) < xy_tol) & (jnp.abs(sc.tcp[2] - point[2]) < z_tol)
 
 
-def _place(env, sc: _Scene, p_obj, y_obj, half, region, surface, empty) -> _Motion:
+def _place(env, sc: _Scene, p_obj, y_obj, half, region, surface, empty, carry_floor) -> _Motion:
     # the fingers close across the box's narrow side (along the gripper's y at yaw 0, as sim/expert.py)
     grasp_yaw = jnp.where(
         half[0] < half[1],
@@ -113,7 +121,7 @@ def _place(env, sc: _Scene, p_obj, y_obj, half, region, surface, empty) -> _Moti
     carry_xy = region[:2] + held_offset[:2]
     rest_z = surface + half[2] + RELEASE_GAP  # object centre height at release
     carry_z = jnp.maximum(CARRY_MIN_Z, jnp.maximum(surface, 0.0) + CARRY_CLEARANCE + half[2] + held_offset[2])
-    carry_z = jnp.minimum(jnp.maximum(carry_z, grasp_z + 0.05), env.workspace_hi[2] - 0.01)
+    carry_z = jnp.minimum(jnp.maximum(carry_z, carry_floor), env.workspace_hi[2] - 0.01)
     lower_z = tcp[2] - (p_obj[2] - rest_z)
     xy_err = jnp.linalg.norm(tcp[:2] - p_obj[:2])
     return _motion(
@@ -145,24 +153,29 @@ def _place(env, sc: _Scene, p_obj, y_obj, half, region, surface, empty) -> _Moti
 
 
 def _push(sc: _Scene, p_obj, half, region) -> _Motion:
+    """PUSH: the open fingers side by side behind the object (3,), across the line to the region's centre
+    (3,), then a push whose controller target leads the TCP itself (not the controller's target, which would
+    stop where the object resists), so the push force grows until the object slides."""
     radius = jnp.maximum(half[0], half[1])
     to_goal = region[:2] - p_obj[:2]
     u = to_goal / jnp.maximum(jnp.linalg.norm(to_goal), 1e-6)  # (2,) push direction
+    across = _wrap(jnp.arctan2(u[1], u[0]), np.pi)  # the gripper's x along the push: both fingers touch
     behind = p_obj[:2] - u * (radius + PUSH_BEHIND)
+    lead = jnp.minimum(PUSH_LEAD, jnp.linalg.norm(to_goal))  # eases off near the goal: no overshoot
     rel = sc.tcp[:2] - p_obj[:2]
     off_line = jnp.abs(u[0] * rel[1] - u[1] * rel[0]) > 0.035
     return _motion(
         [
             _above(behind, HOVER_Z),
             _above(behind, PUSH_Z),
-            _above(p_obj[:2] - u * (radius + 0.008) + u * PUSH_LEAD, PUSH_Z),
+            sc.target_pos + _above(p_obj[:2] - u * (radius + 0.008) + u * lead, PUSH_Z) - sc.tcp,
             _above(sc.tcp[:2] - u * 0.04, HOVER_Z),
         ],
-        [sc.target_yaw] * 4,
-        [1, 1, 1, 1],
+        [across] + [sc.target_yaw] * 3,  # the wrist keeps its yaw once down: no flip mid-push
+        [-1, -1, -1, -1],
         [1.0, 0.5, 0.3, 0.6],
         [
-            _at(sc, _above(behind, HOVER_Z), 0.01, 0.03),
+            _at(sc, _above(behind, HOVER_Z), 0.01, 0.03) & _yaw_ok(sc, across),
             _at(sc, _above(behind, PUSH_Z), 0.01, 0.006),
             jnp.linalg.norm(to_goal) < 0.012,
             sc.tcp[2] > HOVER_Z - 0.03,
@@ -276,7 +289,7 @@ def act(env, state: State, es: ExpertState) -> tuple[jax.Array, ExpertState]:
     kind = jnp.where(es.goal < MAX_PLAN, tb.plan_kind[task, step], goals.NONE)
     met = env.plan_met(state)[step]
     tcp, tcp_yaw = env.tcp_pose(data)
-    sc = _Scene(tcp, tcp_yaw, info["target_yaw"], es.timer, es.phase)
+    sc = _Scene(tcp, tcp_yaw, info["target_yaw"], info["target_pos"], es.timer, es.phase)
 
     slot_pos, slot_yaw, _ = env.slot_state(data)
     obj = tb.plan_obj[task, step]
@@ -292,8 +305,10 @@ def act(env, state: State, es: ExpertState) -> tuple[jax.Array, ExpertState]:
     jid, body = jnp.asarray(env.joint_ids)[j], jnp.asarray(env.joint_body)[j]
     frame = data.xmat[body]
     part_yaw = jnp.arctan2(frame[1, 0], frame[0, 0])
+    # the carry height clears where the object was grasped (fixed once it is lifted: it moves with it)
+    carry_floor = jnp.where(es.phase <= 2, jnp.maximum(p_obj[2], GRASP_MIN_Z) + 0.05, es.carry_floor)
     motions = [
-        _place(env, sc, p_obj, slot_yaw[obj], half, region, surface, empty),
+        _place(env, sc, p_obj, slot_yaw[obj], half, region, surface, empty, carry_floor),
         _push(sc, p_obj, half, region),
         _drawer(sc, grip_at, data.xaxis[jid], q, True),
         _drawer(sc, grip_at, data.xaxis[jid], q, False),
@@ -335,5 +350,5 @@ def act(env, state: State, es: ExpertState) -> tuple[jax.Array, ExpertState]:
     next_phase = jnp.where(step_done, 0, next_phase)
     timer = jnp.where((next_phase == es.phase) & ~restart, es.timer + 1, 0)
     return action, ExpertState(
-        new_step.astype(jnp.int32), next_phase.astype(jnp.int32), timer.astype(jnp.int32)
+        new_step.astype(jnp.int32), next_phase.astype(jnp.int32), timer.astype(jnp.int32), carry_floor
     )

@@ -72,26 +72,33 @@ def _goal_kinds(path) -> set[str]:
     return {name.lower() for name in re.findall(r"\(\s*([A-Za-z]+)\s", goal)} - {"and", ":goal"}
 
 
+def _opens_the_microwave(path) -> bool:
+    text = path.read_text()
+    return re.search(r"\(\s*Open\s+microwave", text[text.index("(:goal") :], re.IGNORECASE) is not None
+
+
 def test_coverage_counts_the_tasks_whose_goals_the_expert_scripts(capsys, monkeypatch):
     files = libero.task_files("libero_90")
-    expected = [_goal_kinds(f) <= set(collect.SCRIPTED_GOAL_KINDS) for f in files]
+    expected = [
+        _goal_kinds(f) <= set(collect.SCRIPTED_GOAL_KINDS) and not _opens_the_microwave(f) for f in files
+    ]
     assert main(["env", "coverage", "--suite", "libero_90", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["tasks"] == 90 and report["suite"] == "libero_90" and not report["expert_suite"]
     assert [row["scripted"] for row in report["per_task"]] == expected
-    assert report["scripted"] == sum(expected) and 0 < sum(expected) < 90
+    assert report["scripted"] == sum(expected) == 89  # all but "open the microwave"
     assert [set(row["goal_kinds"]) for row in report["per_task"]] == [_goal_kinds(f) for f in files]
     assert report["per_task"][3]["instruction"] == libero.instructions("libero_90")[3]
-    # the set is the library's: with open and close scripted too, more tasks are covered
-    monkeypatch.setattr(collect, "SCRIPTED_GOAL_KINDS", ("on", "in", "open", "close"))
-    more = [_goal_kinds(f) <= {"on", "in", "open", "close"} for f in files]
+    assert main(["env", "coverage", "--suite", "libero_goal", "--json"]) == 0
+    goal = json.loads(capsys.readouterr().out)
+    assert goal["expert_suite"] and goal["scripted"] == 10
+    # the set is the library's: with only placements scripted, fewer tasks are covered
+    monkeypatch.setattr(collect, "SCRIPTED_GOAL_KINDS", ("on", "in"))
+    fewer = [_goal_kinds(f) <= {"on", "in"} for f in files]
     assert main(["env", "coverage", "--suite", "libero_90"]) == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]
-    assert last.startswith(f"libero_90: the expert scripts the goal kinds of {sum(more)} of 90 tasks")
-    assert sum(more) > sum(expected)
-    assert main(["env", "coverage", "--suite", "libero_spatial", "--json"]) == 0
-    spatial = json.loads(capsys.readouterr().out)
-    assert spatial["expert_suite"] and spatial["scripted"] == 10
+    assert last.startswith(f"libero_90: the expert scripts the goal kinds of {sum(fewer)} of 90 tasks")
+    assert sum(fewer) < sum(expected)
 
 
 # ------------------------------------------------------------------ libero_90

@@ -24,9 +24,11 @@ from sedino_jax.sim import libero, tasks
 log = get_logger(__name__)
 
 # LIBERO suites whose tasks the scripted expert solves (sim/libero_expert.py; bench/RESULTS.md has its table)
-LIBERO_EXPERT_SUITES = ("libero_spatial", "libero_object")
-# BDDL goal predicates the LIBERO expert scripts: a task whose goals are all of these kinds is covered
-SCRIPTED_GOAL_KINDS = ("on", "in")
+LIBERO_EXPERT_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
+# BDDL goal predicates the LIBERO expert scripts: a task whose goals are all of these kinds is covered,
+# except an Open of a door (the microwave), which it does not script
+SCRIPTED_GOAL_KINDS = ("on", "in", "open", "close", "turnon", "turnoff")
+UNSCRIPTED_OPEN = ("microwave",)  # fixture categories whose Open the expert does not script
 # every suite a command's --suite takes; those the expert runs on are `EXPERT_SUITES` (`check_expert`)
 SUITE_CHOICES = (*tasks.SUITES, *libero.LIBERO_SUITES, "all")
 EXPERT_SUITES = (*tasks.SUITES, *LIBERO_EXPERT_SUITES)
@@ -55,12 +57,13 @@ def check_expert(suite: str) -> tuple[str, ...]:
 
 def expert_coverage(suite: str) -> list[dict]:
     """Per task of a LIBERO suite: its instruction, its goals' predicate kinds, and whether the expert
-    scripts every one of them ("scripted", by SCRIPTED_GOAL_KINDS)."""
+    scripts every one of them ("scripted", by SCRIPTED_GOAL_KINDS and UNSCRIPTED_OPEN)."""
     rows = []
     for i, (task, text) in enumerate(zip(libero.suite_tasks(suite), libero.instructions(suite), strict=True)):
         kinds = sorted({p.name for p in task.goal})
-        rows.append({"task": i, "instruction": text, "goal_kinds": kinds,
-                     "scripted": all(k in SCRIPTED_GOAL_KINDS for k in kinds)})
+        door = any(p.name == "open" and task.fixtures.get(p.args[0]) in UNSCRIPTED_OPEN for p in task.goal)
+        scripted = all(k in SCRIPTED_GOAL_KINDS for k in kinds) and not door
+        rows.append({"task": i, "instruction": text, "goal_kinds": kinds, "scripted": scripted})
     return rows
 
 

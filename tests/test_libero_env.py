@@ -152,7 +152,7 @@ def test_expert_plans_hand_read(envs):
         tb = env.tables
         steps = []
         for k in range(tb.plan_kind.shape[1]):
-            kind = kinds[int(tb.plan_kind[t, k])]
+            kind = kinds.get(int(tb.plan_kind[t, k]), "none")
             if kind in ("on", "in"):
                 steps.append((kind, env.object_instances[int(tb.plan_obj[t, k])]))
             elif kind != "none":

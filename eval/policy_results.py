@@ -11,21 +11,10 @@ from typing import Any
 
 import numpy as np
 
+from sedino_jax import suite_names
 from sedino_jax.policies import metrics
 
-# = sedino_jax.policies.collect.SUITE_CHOICES, written out so that `sedino --help` does not import jax
-SUITE_CHOICES = (
-    "spatial",
-    "object",
-    "goal",
-    "long",
-    "libero_spatial",
-    "libero_object",
-    "libero_goal",
-    "libero_10",
-    "libero_90",
-    "all",
-)
+SUITE_CHOICES = suite_names.SUITE_CHOICES  # every suite (written out: `sedino --help` imports no jax)
 DEFAULT_SEED = 10_000  # held out from `sedino collect`'s default seeds 0, 1, ...
 PATH_POINTS = 32  # mean TCP paths are resampled to this many points over each episode's own duration
 

@@ -3,7 +3,8 @@ to a higher one.
 
 Layers, low to high (a module may import its own layer and any lower one):
     base        sedino_jax._version, sedino_jax.errors, sedino_jax.log, sedino_jax.io, sedino_jax.checkpoint,
-                sedino_jax.checkpoint_manifest, sedino_jax.model_config, sedino_jax.home
+                sedino_jax.checkpoint_manifest, sedino_jax.model_config, sedino_jax.home,
+                sedino_jax.suite_names
     towers      sedino_jax.towers.*
     encoder     sedino_jax.encoder.*
     conversion  weights_conversion.* (reads PyTorch weights into the towers' and the aligner's configs)
@@ -75,7 +76,7 @@ def layer(name: str) -> str:
         return "commands"
     if name in ("sedino_jax._version", "sedino_jax.errors", "sedino_jax.log", "sedino_jax.io",
                 "sedino_jax.checkpoint", "sedino_jax.checkpoint_manifest", "sedino_jax.model_config",
-                "sedino_jax.home"):
+                "sedino_jax.home", "sedino_jax.suite_names"):
         return "base"
     if name in ("sedino_jax", "sedino_jax.loading"):
         return "loading"
@@ -183,12 +184,15 @@ def test_the_command_parser_is_built_without_jax():
 
 
 def test_the_choices_written_out_for_the_parser_are_the_librarys():
+    from sedino_jax import suite_names
     from sedino_jax.cli.env import SUITE_CHOICES
     from sedino_jax.cli.train import ENCODER_CHOICES
     from sedino_jax.policies.collect import SUITE_CHOICES as collect_suites
     from sedino_jax.policies.encoders import NAMES
+    from sedino_jax.sim import libero, tasks
 
     assert SUITE_CHOICES == collect_suites and ENCODER_CHOICES == NAMES
+    assert suite_names.HAND_WRITTEN == tasks.SUITES and suite_names.LIBERO == libero.LIBERO_SUITES
 
 
 def test_a_cycle_and_an_upward_import_would_be_caught(tmp_path):

@@ -7,22 +7,8 @@ import argparse
 import json
 import os
 
-# = sedino_jax.sim.tasks.SUITES + sedino_jax.sim.libero.LIBERO_SUITES, written out so that `sedino --help`
-# does not import jax
-ENV_SUITES = (
-    "spatial",
-    "object",
-    "goal",
-    "long",
-    "libero_spatial",
-    "libero_object",
-    "libero_goal",
-    "libero_10",
-    "libero_90",
-)
-LIBERO_SUITES = ENV_SUITES[4:]  # = sedino_jax.sim.libero.LIBERO_SUITES
-# = sedino_jax.policies.collect.SUITE_CHOICES: every suite; `collect` refuses those the expert does not cover
-SUITE_CHOICES = (*ENV_SUITES, "all")
+from sedino_jax.suite_names import ENV_SUITES, SUITE_CHOICES
+from sedino_jax.suite_names import LIBERO as LIBERO_SUITES
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -60,6 +60,7 @@ class LiberoEnv(TabletopEnv):
         self.obj_dofs = np.array([m.jnt_dofadr[m.joint(f"{n}_joint").id] for n in self.object_instances])
         self.obj_half = np.array([category(c, False).half for _, c in sc.objects], np.float32)
         self.fix_bodies = np.array([m.body(n).id for n in self.fixture_instances], np.int32)
+        self.fix_height = np.array([2 * category(c, True).half[2] for _, c in sc.fixtures], np.float32)
         self.joint_names = tuple(j for n, c in sc.fixtures for j in libero_scene.fixture_joints(n, c))
         self.joint_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in self.joint_names], np.int32)
         self.joint_is_door = np.array(["door" in j for j in self.joint_names])

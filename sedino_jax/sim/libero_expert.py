@@ -31,7 +31,8 @@ from sedino_jax.sim import goals, scene
 from sedino_jax.sim.env import State
 from sedino_jax.sim.expert import CLOSE_STEPS, GRASP_MIN_Z, OPEN_STEPS, _above, _wrap
 
-HOVER_Z = 0.16
+HOVER_Z = 0.16  # lowest hover height
+FINGER_CLEAR = 0.045  # m from the TCP down past the finger tips, with a margin: hovers clear a top by it
 CARRY_CLEARANCE = 0.06  # m between the carried object's bottom and the highest target surface
 CARRY_MIN_Z = 0.2
 RELEASE_GAP = 0.006  # m between the object's bottom and the support surface when the fingers open
@@ -95,6 +96,7 @@ class _Scene(NamedTuple):
     tcp_yaw: jax.Array  # ()
     target_yaw: jax.Array  # () the controller's yaw target
     target_pos: jax.Array  # (3,) the controller's position target
+    hover_z: jax.Array  # () TCP height at which the fingers clear every object's top
     timer: jax.Array  # () steps in this phase
     phase: jax.Array  # ()
 
@@ -107,7 +109,7 @@ def _at(sc: _Scene, point, xy_tol: float, z_tol: float) -> jax.Array:
     return (jnp.linalg.norm(sc.tcp[:2] - point[:2]) < xy_tol) & (jnp.abs(sc.tcp[2] - point[2]) < z_tol)
 
 
-def _place(env, sc: _Scene, p_obj, y_obj, half, region, surface, empty, carry_floor) -> _Motion:
+def _place(env, sc: _Scene, p_obj, y_obj, half, region, surface, empty, carry_floor, clear_top) -> _Motion:
     # the fingers close across the box's narrow side (along the gripper's y at yaw 0, as sim/expert.py)
     grasp_yaw = jnp.where(
         half[0] < half[1],
@@ -116,11 +118,12 @@ def _place(env, sc: _Scene, p_obj, y_obj, half, region, surface, empty, carry_fl
     )
     tcp = sc.tcp
     grasp_z = jnp.maximum(p_obj[2], GRASP_MIN_Z)
-    hover_z = jnp.maximum(HOVER_Z, grasp_z + 0.08)  # over an object standing on a cabinet or a box
+    hover_z = jnp.maximum(sc.hover_z, grasp_z + 0.08)  # over an object standing on a cabinet or a box
     held_offset = tcp - p_obj  # keeps the object's (not the TCP's) xy on the place point while carrying
     carry_xy = region[:2] + held_offset[:2]
     rest_z = surface + half[2] + RELEASE_GAP  # object centre height at release
     carry_z = jnp.maximum(CARRY_MIN_Z, jnp.maximum(surface, 0.0) + CARRY_CLEARANCE + half[2] + held_offset[2])
+    carry_z = jnp.maximum(carry_z, clear_top + 0.02 + half[2] + held_offset[2])  # over the other things
     carry_z = jnp.minimum(jnp.maximum(carry_z, carry_floor), env.workspace_hi[2] - 0.01)
     lower_z = tcp[2] - (p_obj[2] - rest_z)
     xy_err = jnp.linalg.norm(tcp[:2] - p_obj[:2])
@@ -166,19 +169,19 @@ def _push(sc: _Scene, p_obj, half, region) -> _Motion:
     off_line = jnp.abs(u[0] * rel[1] - u[1] * rel[0]) > 0.035
     return _motion(
         [
-            _above(behind, HOVER_Z),
+            _above(behind, sc.hover_z),
             _above(behind, PUSH_Z),
             sc.target_pos + _above(p_obj[:2] - u * (radius + 0.008) + u * lead, PUSH_Z) - sc.tcp,
-            _above(sc.tcp[:2] - u * 0.04, HOVER_Z),
+            _above(sc.tcp[:2] - u * 0.04, sc.hover_z),
         ],
         [across] + [sc.target_yaw] * 3,  # the wrist keeps its yaw once down: no flip mid-push
         [-1, -1, -1, -1],
         [1.0, 0.5, 0.3, 0.6],
         [
-            _at(sc, _above(behind, HOVER_Z), 0.01, 0.03) & _yaw_ok(sc, across),
+            _at(sc, _above(behind, sc.hover_z), 0.01, 0.03) & _yaw_ok(sc, across),
             _at(sc, _above(behind, PUSH_Z), 0.01, 0.006),
             jnp.linalg.norm(to_goal) < 0.012,
-            sc.tcp[2] > HOVER_Z - 0.03,
+            sc.tcp[2] > sc.hover_z - 0.03,
         ],
         restart=(sc.phase == 2) & off_line,
     )
@@ -187,7 +190,7 @@ def _push(sc: _Scene, p_obj, half, region) -> _Motion:
 def _drawer(sc: _Scene, handle, pull, q, opening: bool) -> _Motion:
     """OPEN (`opening`) or CLOSE a drawer: its handle (3,), pull direction (3,) (increasing q), opening q."""
     straddle = _wrap(jnp.arctan2(pull[1], pull[0]), np.pi)  # the gripper's x along the pull
-    hover_z = jnp.maximum(HOVER_Z, handle[2] + 0.08)
+    hover_z = jnp.maximum(sc.hover_z, handle[2] + 0.08)
     if opening:
         return _motion(
             [_above(handle[:2], hover_z), handle, handle, handle + pull * 0.05, sc.tcp,
@@ -232,7 +235,7 @@ def _close_door(sc: _Scene, hinge, frame, q) -> _Motion:
     lead_along = jnp.cos(DOOR_LEAD) * along + jnp.sin(DOOR_LEAD) * normal  # the panel DOOR_LEAD further shut
     lead_normal = jnp.cos(DOOR_LEAD) * normal - jnp.sin(DOOR_LEAD) * along
     start = hinge + DOOR_RADIUS * along - 0.04 * normal
-    hover_z = hinge[2] + 0.14
+    hover_z = jnp.maximum(sc.hover_z, hinge[2] + 0.14)
     return _motion(
         [_above(start[:2], hover_z), start, hinge + DOOR_RADIUS * lead_along - 0.012 * lead_normal,
          _above(sc.tcp[:2] - 0.05 * normal[:2], hover_z)],
@@ -255,7 +258,7 @@ def _turn(sc: _Scene, grip, knob_yaw, q, sign: float) -> _Motion:
     room = TWIST / 2 * sign
     straddle = _wrap(knob_yaw + np.pi / 2 + room, np.pi) - room
     straddle = jnp.clip(straddle, -np.pi / 2, np.pi / 2)
-    hover_z = jnp.maximum(0.12, grip[2] + 0.08)
+    hover_z = jnp.maximum(sc.hover_z, grip[2] + 0.08)
     turned = q > goals.KNOB_ON + 0.2 if sign > 0 else q < goals.KNOB_OFF - 0.003
     return _motion(
         [_above(grip[:2], hover_z), grip, grip, grip, sc.tcp, _above(sc.tcp[:2], hover_z)],
@@ -289,10 +292,20 @@ def act(env, state: State, es: ExpertState) -> tuple[jax.Array, ExpertState]:
     kind = jnp.where(es.goal < MAX_PLAN, tb.plan_kind[task, step], goals.NONE)
     met = env.plan_met(state)[step]
     tcp, tcp_yaw = env.tcp_pose(data)
-    sc = _Scene(tcp, tcp_yaw, info["target_yaw"], info["target_pos"], es.timer, es.phase)
-
     slot_pos, slot_yaw, _ = env.slot_state(data)
     obj = tb.plan_obj[task, step]
+    # hovers and carries clear the tops of the things on the table (a wine bottle stands 20 cm tall)
+    tops = slot_pos[:, 2] + jnp.asarray(env.obj_half[:, 2])  # (M,)
+    present = tb.obj_present[task]
+    hover_z = jnp.max(jnp.where(present, tops, 0.0)) + FINGER_CLEAR
+    others = present & (jnp.arange(len(env.obj_bodies)) != obj)
+    clear_top = jnp.max(jnp.where(others, tops, 0.0))
+    if len(env.fix_bodies):
+        fix_tops = data.xpos[env.fix_bodies, 2] + jnp.asarray(env.fix_height)  # (F,)
+        clear_top = jnp.maximum(clear_top, jnp.max(jnp.where(tb.fix_present[task], fix_tops, 0.0)))
+    hover_z = jnp.clip(hover_z, HOVER_Z, env.workspace_hi[2] - 0.02)
+    sc = _Scene(tcp, tcp_yaw, info["target_yaw"], info["target_pos"], hover_z, es.timer, es.phase)
+
     p_obj, half = slot_pos[obj], jnp.asarray(env.obj_half)[obj]  # (3,), (3,)
     region, surface = _region(data, tb.plan_body[task, step], tb.plan_centre[task, step],
                               tb.plan_half[task, step], kind)
@@ -308,7 +321,7 @@ def act(env, state: State, es: ExpertState) -> tuple[jax.Array, ExpertState]:
     # the carry height clears where the object was grasped (fixed once it is lifted: it moves with it)
     carry_floor = jnp.where(es.phase <= 2, jnp.maximum(p_obj[2], GRASP_MIN_Z) + 0.05, es.carry_floor)
     motions = [
-        _place(env, sc, p_obj, slot_yaw[obj], half, region, surface, empty, carry_floor),
+        _place(env, sc, p_obj, slot_yaw[obj], half, region, surface, empty, carry_floor, clear_top),
         _push(sc, p_obj, half, region),
         _drawer(sc, grip_at, data.xaxis[jid], q, True),
         _drawer(sc, grip_at, data.xaxis[jid], q, False),

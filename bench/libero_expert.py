@@ -3,9 +3,9 @@
 One jitted program (vmap(reset) then lax.scan of vmap(step) over the suite's step limit) runs `--worlds`
 worlds per round: per task, `--per-task` expert worlds and one random-action world. Rounds draw fresh
 layouts from `--seed` on (held-out: the tests use other seeds). Each failure gets a reason: `grasp` (stuck
-on a placement whose object never rose 3 cm), `finished` (the expert went through its whole plan and a goal
-does not hold), or `<step kind> phase <p>` (the step limit came in that phase of that plan step). Prints one
-JSON line per round and the table at the end.
+on a placement whose object never rose 3 cm; not for a pushed object), `finished` (the expert went through
+its whole plan and a goal does not hold), or `<step kind> phase <p>` (the step limit came in that phase of
+that plan step). Prints one JSON line per round and the table at the end.
 
     python bench/libero_expert.py --suite libero_spatial --rounds 5 --per-task 2
 """
@@ -42,6 +42,9 @@ def main() -> None:
     n_steps = np.asarray(jnp.sum(env.tables.plan_kind != 0, axis=1))  # the expert's plan length per task
     plan_kind = np.asarray(env.tables.plan_kind)
     kind_name = {v: k for k, v in goals.KINDS.items()}
+    # tasks whose first step pushes its object (wider than the fingers): it is never lifted
+    wide = np.min(env.obj_half[:, :2], axis=1) > libero_expert.PUSH_MIN_HALF
+    pushed = wide[np.asarray(env.tables.plan_obj)[:, 0]]
 
     def episode(rng):
         keys = jax.random.split(rng, len(task_ids) + 1)
@@ -77,7 +80,7 @@ def main() -> None:
                 kind = kind_name.get(int(plan_kind[t, k]), "none")
                 if step[w] >= n_steps[t]:
                     why = "finished"
-                elif k == 0 and kind in ("on", "in") and lift[w] < 0.03:
+                elif k == 0 and kind in ("on", "in") and lift[w] < 0.03 and not pushed[t]:
                     why = "grasp"
                 else:
                     why = f"{kind} phase {int(phase[w])}"

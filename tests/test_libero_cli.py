@@ -193,17 +193,9 @@ def test_sim_segmentation_and_captions_of_a_libero_suite():
 # ------------------------------------------------------------------ state policies of LIBERO scenes
 @pytest.fixture(scope="module")
 def clip_path(tmp_path_factory) -> str:
-    from sedino_jax.checkpoint import save_checkpoint
-    from sedino_jax.towers.clip import ClipConfig, ClipTextConfig, ClipVisionConfig, init_params
+    from tiny_towers import save_random_clip
 
-    config = ClipConfig(
-        text=ClipTextConfig(width=32, mlp_dim=64, depth=1, num_heads=2),
-        vision=ClipVisionConfig(image_size=32, patch_size=16, width=32, mlp_dim=64, depth=1, num_heads=2),
-        projection_dim=16,
-    )
-    path = tmp_path_factory.mktemp("clip") / "clip"
-    save_checkpoint(path, init_params(config, 0), {**config.to_dict(), "source": "random"})
-    return str(path)
+    return save_random_clip(tmp_path_factory.mktemp("clip") / "clip")
 
 
 def test_a_state_policy_trains_on_a_libero_scenes_token_count(tmp_path, clip_path):

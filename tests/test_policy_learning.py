@@ -19,18 +19,12 @@ from sedino_jax.policies.data import DemoDataset, EpisodeWriter
 @pytest.fixture(scope="module")
 def clip_towers(tmp_path_factory):
     """Text-only towers on a small random CLIP (the instruction embedding of the state policy)."""
-    from sedino_jax.checkpoint import save_checkpoint
-    from sedino_jax.policies.features import load_towers
-    from sedino_jax.towers.clip import ClipConfig, ClipTextConfig, ClipVisionConfig, init_params
+    from tiny_towers import save_random_clip
 
-    config = ClipConfig(
-        text=ClipTextConfig(width=32, mlp_dim=64, depth=1, num_heads=2),
-        vision=ClipVisionConfig(image_size=32, patch_size=16, width=32, mlp_dim=64, depth=1, num_heads=2),
-        projection_dim=16,
-    )
-    path = tmp_path_factory.mktemp("clip") / "clip"
-    save_checkpoint(path, init_params(config, 0), {**config.to_dict(), "source": "random"})
-    return load_towers("none", clip=str(path)), str(path)
+    from sedino_jax.policies.features import load_towers
+
+    path = save_random_clip(tmp_path_factory.mktemp("clip") / "clip")
+    return load_towers("none", clip=path), path
 
 
 # ------------------------------------------------------------------------------------------ state

@@ -48,3 +48,17 @@ def hf_towers(
     dino.save_pretrained(Path(root) / names[0])
     clip.save_pretrained(Path(root) / names[1])
     return dino, clip
+
+
+def save_random_clip(path) -> str:
+    """A tiny random CLIP checkpoint (text and vision towers of width 32) saved at `path`; its path as str."""
+    from sedino_jax.checkpoint import save_checkpoint
+    from sedino_jax.towers.clip import ClipConfig, ClipTextConfig, ClipVisionConfig, init_params
+
+    config = ClipConfig(
+        text=ClipTextConfig(width=32, mlp_dim=64, depth=1, num_heads=2),
+        vision=ClipVisionConfig(image_size=32, patch_size=16, width=32, mlp_dim=64, depth=1, num_heads=2),
+        projection_dim=16,
+    )
+    save_checkpoint(path, init_params(config, 0), {**config.to_dict(), "source": "random"})
+    return str(path)

@@ -99,6 +99,35 @@ def test_layouts_inside_the_regions(envs, suite):
     assert np.abs(obj_xyz[0] - obj_xyz[env.num_tasks]).max() > 1e-4
 
 
+def test_a_sunk_tilted_plate_rises_flat_onto_the_table(envs):
+    """The plate (16 x 16 x 1.6 cm) set down tilted 1 to 4 degrees about a slanted axis, its centre 4 to 8 mm
+    too low, rises and settles flat at its half height within 100 physics steps, under MJX and CPU MuJoCo.
+    On its collision box alone both kept only the corners within 1 mm of the deepest: such a plate rested on
+    one corner, sunk (as pushing it left it), and On(plate, region) failed wherever it was pushed."""
+    import mujoco
+    from mujoco import mjx
+
+    env = envs["libero_goal"]
+    m = env.mj_model
+    k = env.object_instances.index("plate_1")
+    adr, body = int(env.obj_qpos[k]), int(env.obj_bodies[k])
+    half_z = float(env.obj_half[k, 2])
+    step = jax.jit(lambda data: jax.lax.fori_loop(0, 100, lambda _, x: mjx.step(env.mjx_model, x), data))
+    upright = lambda xmat: float(np.asarray(xmat).reshape(3, 3)[2, 2])  # noqa: E731
+    for z, degrees, axis in [(0.004, 2.0, (1.0, 1.0)), (0.0, 4.0, (1.0, 0.3)), (0.002, 1.0, (1.0, 0.5))]:
+        axis = np.array([*axis, 0.0]) / np.linalg.norm(axis)
+        angle = np.deg2rad(degrees)
+        d = mujoco.MjData(m)
+        d.qpos[:] = m.qpos0
+        d.qpos[adr : adr + 7] = [0.1, 0.2, z, np.cos(angle / 2), *(np.sin(angle / 2) * axis)]
+        data = jax.device_get(step(mjx.put_data(m, d)))
+        for _ in range(100):
+            mujoco.mj_step(m, d)
+        assert abs(d.xpos[body, 2] - half_z) < 1e-3 and upright(d.xmat[body]) > np.cos(np.deg2rad(0.5))
+        assert abs(float(data.xpos[body, 2]) - half_z) < 1e-3, (z, degrees, float(data.xpos[body, 2]))
+        assert upright(data.xmat[body]) > np.cos(np.deg2rad(0.5)), (z, degrees)
+
+
 def test_table_region_shift_follows_the_problem_class(envs):
     """libero_spatial (tabletop, robot at x = -0.66 in LIBERO) shifts x by 0.16; libero_object (floor, -0.6)
     by 0.1: the plate region of spatial task 0 is x (0.05, 0.07) in the file."""

@@ -2,11 +2,12 @@
 the MJCF body each category builds into (`object_body`, `fixture_body`), from primitives.
 
 Sizes are approximate real sizes of LIBERO's assets (metres, half extents of the collision box `half`),
-colours their dominant colour. Movable objects are free bodies whose collision geom is that box; fixtures
-are static bodies (placed per world by `libero_scene` and the env), with articulated parts on joints:
-drawers (slide), the microwave door (hinge), the stove knob (hinge). A fixture's support surfaces (cabinet
-top, drawer floors, stove top, rack shelf, microwave floor) are invisible collision boxes, its handles, knob
-and door the geoms the finger pads touch; everything else is visual.
+colours their dominant colour. Movable objects are free bodies whose collision geom is that box (the plate
+stands on the table on four small spheres at its bottom corners: `table_geoms`); fixtures are static bodies
+(placed per world by `libero_scene` and the env), with articulated parts on joints: drawers (slide), the
+microwave door (hinge), the stove knob (hinge). A fixture's support surfaces (cabinet top, drawer floors,
+stove top, rack shelf, microwave floor) are invisible collision boxes, its handles, knob and door the geoms
+the finger pads touch; everything else is visual.
 """
 
 from __future__ import annotations
@@ -178,13 +179,37 @@ def _object_visual(name: str, cat: Category) -> str:
     return _box(f"{name}_visual", cat.half, rgb)  # box, and categories outside the table
 
 
+FOOT_RADIUS = 0.004  # m
+
+
+def _has_feet(cat: Category) -> bool:
+    """Thin, wide objects (the plate) stand on four small spheres rather than on their box: the plane-box
+    contact (MJX's and MuJoCo's) keeps only the corners within 1 mm of the deepest, so a box this flat that is
+    pushed down at a slight tilt rests on one corner and stays a centimetre deep in the table."""
+    return min(cat.half[0], cat.half[1]) > 4 * cat.half[2]
+
+
+def table_geoms(name: str, cat: Category) -> list[str]:
+    """The geoms of an object that touch the table plane: its box, or its feet."""
+    return [f"{name}_foot{k}" for k in range(4)] if _has_feet(cat) else [f"{name}_hull"]
+
+
 def object_body(name: str, cat: Category) -> str:
-    hull = (
-        f'<geom name="{name}_hull" type="box" size="{vec(*cat.half)}" mass="{cat.mass}" contype="0" '
+    hx, hy, hz = cat.half
+    geoms = [
+        f'<geom name="{name}_hull" type="box" size="{vec(hx, hy, hz)}" mass="{cat.mass}" contype="0" '
         f'conaffinity="0" group="{COLLISION_GROUP}" rgba="1 1 1 0"/>'
-    )
+    ]
+    if _has_feet(cat):  # at the box's bottom corners, so the object stands as high as its box would
+        r = FOOT_RADIUS
+        corners = [(sx * (hx - r), sy * (hy - r), -hz + r) for sx in (-1, 1) for sy in (-1, 1)]
+        geoms += [
+            f'<geom name="{foot}" type="sphere" size="{r}" pos="{vec(*xyz)}" mass="0" contype="0" '
+            f'conaffinity="0" group="{COLLISION_GROUP}" rgba="1 1 1 0"/>'
+            for foot, xyz in zip(table_geoms(name, cat), corners, strict=True)
+        ]
     return (
-        f'<body name="{name}" pos="0 0 {cat.half[2]}"><freejoint name="{name}_joint"/>{hull}\n'
+        f'<body name="{name}" pos="0 0 {hz}"><freejoint name="{name}_joint"/>{"".join(geoms)}\n'
         f"{_object_visual(name, cat)}</body>"
     )
 

@@ -167,9 +167,11 @@ def _push(sc: _Scene, p_obj, half, region) -> _Motion:
     lead = jnp.minimum(PUSH_LEAD, jnp.linalg.norm(to_goal))  # eases off near the goal: no overshoot
     rel = sc.tcp[:2] - p_obj[:2]
     off_line = jnp.abs(u[0] * rel[1] - u[1] * rel[0]) > 0.035
+    # after a restart the fingers are down beside the object: rise before moving across, not through it
+    low = sc.tcp[2] < sc.hover_z - 0.03
     return _motion(
         [
-            _above(behind, sc.hover_z),
+            jnp.where(low, _above(sc.tcp[:2], sc.hover_z), _above(behind, sc.hover_z)),
             _above(behind, PUSH_Z),
             sc.target_pos + _above(p_obj[:2] - u * (radius + 0.008) + u * lead, PUSH_Z) - sc.tcp,
             _above(sc.tcp[:2] - u * 0.04, sc.hover_z),

@@ -28,6 +28,7 @@ from sedino_jax.sim.libero_categories import (
     category,
     fixture_body,
     object_body,
+    table_geoms,
 )
 from sedino_jax.sim.mjcf import vec
 
@@ -199,11 +200,12 @@ def scene_xml(objects, fixtures, stacks, supports, config: scene.SceneConfig) ->
     bodies += [fixture_body(n, category(c, True)) for n, c in fixtures]
     fr = vec(config.friction, config.friction, 0.005, 0.0001, 0.0001)
     pairs = []
-    for name, _ in objects:
+    for name, cat in objects:
         hull = f"{name}_hull"
-        pairs.append(
-            f'<pair geom1="table_plane" geom2="{hull}" condim="3" friction="1 1 0.005 0.0001 0.0001"/>'
-        )
+        for geom in table_geoms(name, category(cat, False)):
+            pairs.append(
+                f'<pair geom1="table_plane" geom2="{geom}" condim="3" friction="1 1 0.005 0.0001 0.0001"/>'
+            )
         for side in ("left", "right"):
             pairs.append(f'<pair geom1="finger_{side}_pad" geom2="{hull}" condim="3" friction="{fr}"/>')
     for obj, support in supports:

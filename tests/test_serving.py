@@ -20,6 +20,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -274,6 +275,13 @@ def test_chunk_executor_is_the_rollouts_ensemble_and_openpis_replanning():
         for i in range(n):
             ref, states[i] = ensemble(states[i], jnp.asarray(chunks[t, i]), 0.3)
             np.testing.assert_allclose(ours[i], np.asarray(ref), rtol=1e-6, atol=1e-6)
+    partly = ChunkExecutor(n, "ensemble")  # world 2 is never asked (its episode ended): zeros, no 0 / 0
+    partly.update(np.arange(2), chunks[0][:2])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        acts = partly.actions()
+    np.testing.assert_array_equal(acts[2], 0.0)
+    np.testing.assert_allclose(acts[:2], chunks[0][:2, 0], rtol=1e-6)
     first = ChunkExecutor(n, "first")
     first.update(np.arange(n), chunks[0])
     np.testing.assert_array_equal(first.actions(), chunks[0][:, 0])

@@ -324,7 +324,8 @@ class ChunkExecutor:
             decay = np.exp(-np.float32(self.decay) * order.astype(np.float32))
             w = np.where(valid, decay, 0.0).astype(np.float32)
             now = self.history[:, ages, ages]  # (N, H, A): what the chunk of age k predicted for this step
-            out = (w[..., None] * now).sum(1) / w.sum(1, keepdims=True)
+            # a world that holds no chunk (it finished, or pads the last round) gets zeros, not 0 / 0
+            out = (w[..., None] * now).sum(1) / np.maximum(w.sum(1, keepdims=True), 1e-12)
         else:
             idx = np.minimum(self.age, self.chunk.shape[1] - 1)
             out = self.chunk[np.arange(self.n), idx]

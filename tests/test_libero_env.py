@@ -243,6 +243,31 @@ def _expert_episodes(env, task_ids, is_random, steps: int, seed: int):
     return jax.device_get(xla.jit(episode)(jax.random.key(seed)))
 
 
+def test_the_grasp_of_a_round_object_turns_its_fingers_clear_of_a_plate_beside_it():
+    """A bowl (8 x 8 cm) at the origin; the open fingers are 5.5 cm either side of the wrist, along the
+    gripper's y. With nothing around, the first of its two grasp yaws (-pi/2 + the bowl's yaw, wrapped to
+    [-pi/4, pi/4): 0 here). With the plate's 16 cm box touching the bowl along y, a finger at yaw 0 (fingers
+    along world y) lands on it, so the wrist turns a quarter turn (fingers along x). A box with a narrow
+    side keeps it whatever stands beside it."""
+    import jax.numpy as jnp
+
+    from sedino_jax.sim import libero_expert as ex
+
+    bowl, box = jnp.array([0.04, 0.04, 0.025]), jnp.array([0.06, 0.035, 0.02])
+    p_obj = jnp.array([0.0, 0.0, 0.025])
+    plate = (jnp.array([[0.0, 0.04 + 0.08, 0.008]]), jnp.zeros(1), jnp.array([[0.08, 0.08, 0.008]]))
+    none = (*plate, jnp.array([False]))
+    beside = (*plate, jnp.array([True]))
+    assert abs(float(ex._grasp_yaw(p_obj, 0.0, bowl, none))) < 1e-6
+    assert int(ex._fingers_blocked(p_obj, 0.0, beside)) == 1  # the +y finger, over the plate's edge
+    assert int(ex._fingers_blocked(p_obj, np.pi / 2, beside)) == 0
+    assert abs(abs(float(ex._grasp_yaw(p_obj, 0.0, bowl, beside))) - np.pi / 2) < 1e-6
+    # the box's narrow side is along y at yaw 0: fingers along y (yaw 0), plate or not
+    assert int(ex._fingers_blocked(p_obj, 0.0, beside)) == 1
+    assert abs(float(ex._grasp_yaw(p_obj, 0.0, box, none))) < 1e-6
+    assert abs(float(ex._grasp_yaw(p_obj, 0.0, box, beside))) < 1e-6
+
+
 @pytest.mark.slow
 def test_the_expert_opens_turns_pushes_and_places_on_libero_goal(envs):
     """ExpertPolicy on held-out layouts of libero_goal: "open the top drawer and put the bowl inside" (pull

@@ -4,10 +4,11 @@ It works through the task's plan (`tables.plan_*`: the goals, Open and TurnOn fi
 each placement into a closed drawer preceded by opening it), one step after the other; a step that already
 holds when its turn comes is skipped. Each step is a phase machine of at most PHASES phases, picked by its
 predicate and what it acts on:
-- PLACE (On / In): hover over the object with the fingers across its narrow side, descend to its centre,
-  close, lift, carry its centre over the target's centre (the region's centre in its body's frame), lower it
-  until its bottom is just over the support surface (or it stops descending), open, retreat. Fingers that
-  close on nothing while carrying start the step again.
+- PLACE (On / In): hover over the object with the fingers across its narrow side (of a square footprint's
+  two, the one whose fingers land clear of the neighbours), descend to its centre, close, lift, carry its
+  centre over the target's centre (the region's centre in its body's frame), lower it until its bottom is
+  just over the support surface (or it stops descending), open, retreat. Fingers that close on nothing while
+  carrying start the step again.
 - PUSH (On of an object wider than the open fingers, LIBERO's plate): set the open fingers behind it,
   across the line to the target, push it there, retreat; the push starts again when it slides off the line.
 - OPEN / CLOSE a drawer: straddle its handle with the fingers across the pull direction, close, pull past
@@ -39,6 +40,7 @@ RELEASE_GAP = 0.006  # m between the object's bottom and the support surface whe
 LOWER_MAX_STEPS = 30  # the object stopped descending (a floor under it): open anyway
 STUCK_STEPS = 60  # a phase that has not ended after this many steps starts its step again
 PHASES = 8
+FINGER_MARGIN = 0.012  # m around a neighbour's footprint that an open finger (radius 8 mm) keeps clear of
 PUSH_MIN_HALF = 0.045  # m: objects whose narrow half width exceeds this are pushed (open fingers: 0.047)
 PUSH_Z = GRASP_MIN_Z  # TCP height while pushing: the finger tips just over the table
 PUSH_BEHIND = 0.025  # m between the object's edge and the fingers before a push
@@ -109,13 +111,34 @@ def _at(sc: _Scene, point, xy_tol: float, z_tol: float) -> jax.Array:
     return (jnp.linalg.norm(sc.tcp[:2] - point[:2]) < xy_tol) & (jnp.abs(sc.tcp[2] - point[2]) < z_tol)
 
 
-def _place(env, sc: _Scene, p_obj, y_obj, half, region, surface, empty, carry_floor, clear_top) -> _Motion:
-    # the fingers close across the box's narrow side (along the gripper's y at yaw 0, as sim/expert.py)
-    grasp_yaw = jnp.where(
-        half[0] < half[1],
-        _wrap(y_obj - np.pi / 2, np.pi),
-        jnp.where(half[0] > half[1], _wrap(y_obj, np.pi), _wrap(y_obj - np.pi / 2, np.pi / 2)),
-    )
+def _fingers_blocked(p_obj, yaw, neighbours) -> jax.Array:
+    """() how many of the two open fingers, at wrist yaw `yaw` over `p_obj` (3,), come down inside a
+    neighbour's footprint (`neighbours`: positions (M, 3), yaws (M,), half extents (M, 3), mask (M,))."""
+    pos, yaws, halves, mask = neighbours
+    side = jnp.stack([-jnp.sin(yaw), jnp.cos(yaw)])  # (2,) the gripper's y: the fingers' line
+    fingers = p_obj[:2] + jnp.array([[1.0], [-1.0]]) * scene.FINGER_OPEN_HALF_GAP * side  # (2, 2)
+    rel = fingers[:, None] - pos[None, :, :2]  # (2, M, 2)
+    c, s = jnp.cos(yaws), jnp.sin(yaws)
+    local = jnp.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], -1)
+    inside = jnp.all(jnp.abs(local) < halves[None, :, :2] + FINGER_MARGIN, -1) & mask[None]  # (2, M)
+    return jnp.sum(inside)
+
+
+def _grasp_yaw(p_obj, y_obj, half, neighbours) -> jax.Array:
+    """The fingers close across the box's narrow side (along the gripper's y at yaw 0, as sim/expert.py). A
+    square footprint (a bowl, a can, a mug) has two such sides: the one whose fingers land clear of the
+    neighbours (the plate beside a bowl), the first on a tie."""
+    square = jnp.abs(half[0] - half[1]) < 1e-3
+    first = jnp.where(half[0] > half[1], _wrap(y_obj, np.pi), _wrap(y_obj - np.pi / 2, np.pi))
+    first = jnp.where(square, _wrap(y_obj - np.pi / 2, np.pi / 2), first)
+    second = _wrap(first + np.pi / 2, np.pi)
+    better = _fingers_blocked(p_obj, second, neighbours) < _fingers_blocked(p_obj, first, neighbours)
+    return jnp.where(square & better, second, first)
+
+
+def _place(env, sc: _Scene, p_obj, y_obj, half, region, surface, empty, carry_floor, clear_top,
+           neighbours) -> _Motion:
+    grasp_yaw = _grasp_yaw(p_obj, y_obj, half, neighbours)
     tcp = sc.tcp
     grasp_z = jnp.maximum(p_obj[2], GRASP_MIN_Z)
     hover_z = jnp.maximum(sc.hover_z, grasp_z + 0.08)  # over an object standing on a cabinet or a box
@@ -302,6 +325,9 @@ def act(env, state: State, es: ExpertState) -> tuple[jax.Array, ExpertState]:
     hover_z = jnp.max(jnp.where(present, tops, 0.0)) + FINGER_CLEAR
     others = present & (jnp.arange(len(env.obj_bodies)) != obj)
     clear_top = jnp.max(jnp.where(others, tops, 0.0))
+    # the things beside the object that a finger could land on: not the ones under it (a bowl on a box)
+    bottom = slot_pos[obj, 2] - jnp.asarray(env.obj_half)[obj, 2]
+    neighbours = (slot_pos, slot_yaw, jnp.asarray(env.obj_half), others & (tops > bottom + 0.005))
     if len(env.fix_bodies):
         fix_tops = data.xpos[env.fix_bodies, 2] + jnp.asarray(env.fix_height)  # (F,)
         clear_top = jnp.maximum(clear_top, jnp.max(jnp.where(tb.fix_present[task], fix_tops, 0.0)))
@@ -323,7 +349,8 @@ def act(env, state: State, es: ExpertState) -> tuple[jax.Array, ExpertState]:
     # the carry height clears where the object was grasped (fixed once it is lifted: it moves with it)
     carry_floor = jnp.where(es.phase <= 2, jnp.maximum(p_obj[2], GRASP_MIN_Z) + 0.05, es.carry_floor)
     motions = [
-        _place(env, sc, p_obj, slot_yaw[obj], half, region, surface, empty, carry_floor, clear_top),
+        _place(env, sc, p_obj, slot_yaw[obj], half, region, surface, empty, carry_floor, clear_top,
+               neighbours),
         _push(sc, p_obj, half, region),
         _drawer(sc, grip_at, data.xaxis[jid], q, True),
         _drawer(sc, grip_at, data.xaxis[jid], q, False),

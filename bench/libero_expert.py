@@ -43,8 +43,7 @@ def main() -> None:
     plan_kind = np.asarray(env.tables.plan_kind)
     kind_name = {v: k for k, v in goals.KINDS.items()}
     # tasks whose first step pushes its object (wider than the fingers): it is never lifted
-    wide = np.min(env.obj_half[:, :2], axis=1) > libero_expert.PUSH_MIN_HALF
-    pushed = wide[np.asarray(env.tables.plan_obj)[:, 0]]
+    pushed = np.asarray(libero_expert.is_pushed(env.obj_half))[np.asarray(env.tables.plan_obj)[:, 0]]
 
     def episode(rng):
         keys = jax.random.split(rng, len(task_ids) + 1)

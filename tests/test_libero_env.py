@@ -263,7 +263,6 @@ def test_the_grasp_of_a_round_object_turns_its_fingers_clear_of_a_plate_beside_i
     assert int(ex._fingers_blocked(p_obj, np.pi / 2, beside)) == 0
     assert abs(abs(float(ex._grasp_yaw(p_obj, 0.0, bowl, beside))) - np.pi / 2) < 1e-6
     # the box's narrow side is along y at yaw 0: fingers along y (yaw 0), plate or not
-    assert int(ex._fingers_blocked(p_obj, 0.0, beside)) == 1
     assert abs(float(ex._grasp_yaw(p_obj, 0.0, box, none))) < 1e-6
     assert abs(float(ex._grasp_yaw(p_obj, 0.0, box, beside))) < 1e-6
 

@@ -111,6 +111,12 @@ def _at(sc: _Scene, point, xy_tol: float, z_tol: float) -> jax.Array:
     return (jnp.linalg.norm(sc.tcp[:2] - point[:2]) < xy_tol) & (jnp.abs(sc.tcp[2] - point[2]) < z_tol)
 
 
+def is_pushed(half: jax.Array) -> jax.Array:
+    """Whether an object of collision half extents `half` (..., 3) is pushed, not grasped: its narrow side is
+    wider than the open fingers."""
+    return jnp.minimum(half[..., 0], half[..., 1]) > PUSH_MIN_HALF
+
+
 def _fingers_blocked(p_obj, yaw, neighbours) -> jax.Array:
     """() how many of the two open fingers, at wrist yaw `yaw` over `p_obj` (3,), come down inside a
     neighbour's footprint (`neighbours`: positions (M, 3), yaws (M,), half extents (M, 3), mask (M,))."""
@@ -325,9 +331,6 @@ def act(env, state: State, es: ExpertState) -> tuple[jax.Array, ExpertState]:
     hover_z = jnp.max(jnp.where(present, tops, 0.0)) + FINGER_CLEAR
     others = present & (jnp.arange(len(env.obj_bodies)) != obj)
     clear_top = jnp.max(jnp.where(others, tops, 0.0))
-    # the things beside the object that a finger could land on: not the ones under it (a bowl on a box)
-    bottom = slot_pos[obj, 2] - jnp.asarray(env.obj_half)[obj, 2]
-    neighbours = (slot_pos, slot_yaw, jnp.asarray(env.obj_half), others & (tops > bottom + 0.005))
     if len(env.fix_bodies):
         fix_tops = data.xpos[env.fix_bodies, 2] + jnp.asarray(env.fix_height)  # (F,)
         clear_top = jnp.maximum(clear_top, jnp.max(jnp.where(tb.fix_present[task], fix_tops, 0.0)))
@@ -335,6 +338,8 @@ def act(env, state: State, es: ExpertState) -> tuple[jax.Array, ExpertState]:
     sc = _Scene(tcp, tcp_yaw, info["target_yaw"], info["target_pos"], hover_z, es.timer, es.phase)
 
     p_obj, half = slot_pos[obj], jnp.asarray(env.obj_half)[obj]  # (3,), (3,)
+    # the things beside the object that a finger could land on: not the ones under it (a bowl on a box)
+    neighbours = (slot_pos, slot_yaw, jnp.asarray(env.obj_half), others & (tops > p_obj[2] - half[2] + 0.005))
     region, surface = _region(data, tb.plan_body[task, step], tb.plan_centre[task, step],
                               tb.plan_half[task, step], kind)
     fingers = jnp.mean(data.qpos[env.finger_qpos])  # 0 open .. FINGER_OPEN_HALF_GAP closed
@@ -359,7 +364,7 @@ def act(env, state: State, es: ExpertState) -> tuple[jax.Array, ExpertState]:
         _turn(sc, grip_at, part_yaw, q, -1.0),
     ]
     is_door = jnp.asarray(env.joint_is_door if len(env.joint_qpos) else np.zeros(1, bool))[j]
-    wide = jnp.minimum(half[0], half[1]) > PUSH_MIN_HALF
+    wide = is_pushed(half)
     motion = jnp.select(
         [
             (kind == goals.ON) & wide,

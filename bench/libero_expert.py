@@ -31,7 +31,7 @@ def main() -> None:
     ap.add_argument("--json", default="", help="write the table to this JSON file")
     args = ap.parse_args()
 
-    from sedino_jax.sim import goals, libero_expert, xla
+    from sedino_jax.sim import goals, libero_expert, libero_grasp, xla
     from sedino_jax.sim.env import EnvConfig, TabletopEnv
 
     env = TabletopEnv(EnvConfig(suite=args.suite))
@@ -43,7 +43,7 @@ def main() -> None:
     plan_kind = np.asarray(env.tables.plan_kind)
     kind_name = {v: k for k, v in goals.KINDS.items()}
     # tasks whose first step pushes its object (wider than the fingers): it is never lifted
-    pushed = np.asarray(libero_expert.is_pushed(env.obj_half))[np.asarray(env.tables.plan_obj)[:, 0]]
+    pushed = np.asarray(libero_grasp.is_pushed(env.obj_half))[np.asarray(env.tables.plan_obj)[:, 0]]
 
     def episode(rng):
         keys = jax.random.split(rng, len(task_ids) + 1)

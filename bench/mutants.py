@@ -78,7 +78,7 @@ MUTANTS = [
            "    return False",
            "the plate stands on the table on its collision box (it sinks when pushed at a tilt)",
            (f"{LIBERO_ENV}::test_a_sunk_tilted_plate_rises_flat_onto_the_table",)),
-    Mutant("libero-expert-fingers-onto-the-neighbour", "sedino_jax/sim/libero_expert.py",
+    Mutant("libero-expert-fingers-onto-the-neighbour", "sedino_jax/sim/libero_grasp.py",
            "    return jnp.where(square & better, second, first)",
            "    return first",
            "the grasp of a round object ignores the plate beside it (a finger lands on the plate)",

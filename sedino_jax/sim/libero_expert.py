@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sedino_jax.sim import goals, scene
+from sedino_jax.sim import goals, libero_grasp, scene
 from sedino_jax.sim.env import State
 from sedino_jax.sim.expert import CLOSE_STEPS, GRASP_MIN_Z, OPEN_STEPS, _above, _wrap
 
@@ -40,8 +40,6 @@ RELEASE_GAP = 0.006  # m between the object's bottom and the support surface whe
 LOWER_MAX_STEPS = 30  # the object stopped descending (a floor under it): open anyway
 STUCK_STEPS = 60  # a phase that has not ended after this many steps starts its step again
 PHASES = 8
-FINGER_MARGIN = 0.012  # m around a neighbour's footprint that an open finger (radius 8 mm) keeps clear of
-PUSH_MIN_HALF = 0.045  # m: objects whose narrow half width exceeds this are pushed (open fingers: 0.047)
 PUSH_Z = GRASP_MIN_Z  # TCP height while pushing: the finger tips just over the table
 PUSH_BEHIND = 0.025  # m between the object's edge and the fingers before a push
 PUSH_LEAD = 0.03  # m the push leads the contact point, on the line from the object to the goal
@@ -111,40 +109,9 @@ def _at(sc: _Scene, point, xy_tol: float, z_tol: float) -> jax.Array:
     return (jnp.linalg.norm(sc.tcp[:2] - point[:2]) < xy_tol) & (jnp.abs(sc.tcp[2] - point[2]) < z_tol)
 
 
-def is_pushed(half: jax.Array) -> jax.Array:
-    """Whether an object of collision half extents `half` (..., 3) is pushed, not grasped: its narrow side is
-    wider than the open fingers."""
-    return jnp.minimum(half[..., 0], half[..., 1]) > PUSH_MIN_HALF
-
-
-def _fingers_blocked(p_obj, yaw, neighbours) -> jax.Array:
-    """() how many of the two open fingers, at wrist yaw `yaw` over `p_obj` (3,), come down inside a
-    neighbour's footprint (`neighbours`: positions (M, 3), yaws (M,), half extents (M, 3), mask (M,))."""
-    pos, yaws, halves, mask = neighbours
-    side = jnp.stack([-jnp.sin(yaw), jnp.cos(yaw)])  # (2,) the gripper's y: the fingers' line
-    fingers = p_obj[:2] + jnp.array([[1.0], [-1.0]]) * scene.FINGER_OPEN_HALF_GAP * side  # (2, 2)
-    rel = fingers[:, None] - pos[None, :, :2]  # (2, M, 2)
-    c, s = jnp.cos(yaws), jnp.sin(yaws)
-    local = jnp.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], -1)
-    inside = jnp.all(jnp.abs(local) < halves[None, :, :2] + FINGER_MARGIN, -1) & mask[None]  # (2, M)
-    return jnp.sum(inside)
-
-
-def _grasp_yaw(p_obj, y_obj, half, neighbours) -> jax.Array:
-    """The fingers close across the box's narrow side (along the gripper's y at yaw 0, as sim/expert.py). A
-    square footprint (a bowl, a can, a mug) has two such sides: the one whose fingers land clear of the
-    neighbours (the plate beside a bowl), the first on a tie."""
-    square = jnp.abs(half[0] - half[1]) < 1e-3
-    first = jnp.where(half[0] > half[1], _wrap(y_obj, np.pi), _wrap(y_obj - np.pi / 2, np.pi))
-    first = jnp.where(square, _wrap(y_obj - np.pi / 2, np.pi / 2), first)
-    second = _wrap(first + np.pi / 2, np.pi)
-    better = _fingers_blocked(p_obj, second, neighbours) < _fingers_blocked(p_obj, first, neighbours)
-    return jnp.where(square & better, second, first)
-
-
 def _place(env, sc: _Scene, p_obj, y_obj, half, region, surface, empty, carry_floor, clear_top,
            neighbours) -> _Motion:
-    grasp_yaw = _grasp_yaw(p_obj, y_obj, half, neighbours)
+    grasp_yaw = libero_grasp.grasp_yaw(p_obj, y_obj, half, neighbours)
     tcp = sc.tcp
     grasp_z = jnp.maximum(p_obj[2], GRASP_MIN_Z)
     hover_z = jnp.maximum(sc.hover_z, grasp_z + 0.08)  # over an object standing on a cabinet or a box
@@ -364,7 +331,7 @@ def act(env, state: State, es: ExpertState) -> tuple[jax.Array, ExpertState]:
         _turn(sc, grip_at, part_yaw, q, -1.0),
     ]
     is_door = jnp.asarray(env.joint_is_door if len(env.joint_qpos) else np.zeros(1, bool))[j]
-    wide = is_pushed(half)
+    wide = libero_grasp.is_pushed(half)
     motion = jnp.select(
         [
             (kind == goals.ON) & wide,

@@ -251,20 +251,20 @@ def test_the_grasp_of_a_round_object_turns_its_fingers_clear_of_a_plate_beside_i
     side keeps it whatever stands beside it."""
     import jax.numpy as jnp
 
-    from sedino_jax.sim import libero_grasp as ex
+    from sedino_jax.sim import libero_grasp
 
     bowl, box = jnp.array([0.04, 0.04, 0.025]), jnp.array([0.06, 0.035, 0.02])
     p_obj = jnp.array([0.0, 0.0, 0.025])
     plate = (jnp.array([[0.0, 0.04 + 0.08, 0.008]]), jnp.zeros(1), jnp.array([[0.08, 0.08, 0.008]]))
     none = (*plate, jnp.array([False]))
     beside = (*plate, jnp.array([True]))
-    assert abs(float(ex.grasp_yaw(p_obj, 0.0, bowl, none))) < 1e-6
-    assert int(ex.fingers_blocked(p_obj, 0.0, beside)) == 1  # the +y finger, over the plate's edge
-    assert int(ex.fingers_blocked(p_obj, np.pi / 2, beside)) == 0
-    assert abs(abs(float(ex.grasp_yaw(p_obj, 0.0, bowl, beside))) - np.pi / 2) < 1e-6
+    assert abs(float(libero_grasp.grasp_yaw(p_obj, 0.0, bowl, none))) < 1e-6
+    assert int(libero_grasp.fingers_blocked(p_obj, 0.0, beside)) == 1  # the +y finger, over the plate's edge
+    assert int(libero_grasp.fingers_blocked(p_obj, np.pi / 2, beside)) == 0
+    assert abs(abs(float(libero_grasp.grasp_yaw(p_obj, 0.0, bowl, beside))) - np.pi / 2) < 1e-6
     # the box's narrow side is along y at yaw 0: fingers along y (yaw 0), plate or not
-    assert abs(float(ex.grasp_yaw(p_obj, 0.0, box, none))) < 1e-6
-    assert abs(float(ex.grasp_yaw(p_obj, 0.0, box, beside))) < 1e-6
+    assert abs(float(libero_grasp.grasp_yaw(p_obj, 0.0, box, none))) < 1e-6
+    assert abs(float(libero_grasp.grasp_yaw(p_obj, 0.0, box, beside))) < 1e-6
 
 
 @pytest.mark.slow

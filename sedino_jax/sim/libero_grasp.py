@@ -14,6 +14,9 @@ from sedino_jax.sim.expert import _wrap
 FINGER_MARGIN = 0.012  # m around a neighbour's footprint that an open finger (radius 8 mm) keeps clear of
 PUSH_MIN_HALF = 0.045  # m: objects whose narrow half width exceeds this are pushed (open fingers: 0.047)
 
+# the objects around: positions (M, 3), yaws (M,), collision half extents (M, 3), which count (M,)
+Neighbours = tuple[jax.Array, jax.Array, jax.Array, jax.Array]
+
 
 def is_pushed(half: jax.Array) -> jax.Array:
     """Whether an object of collision half extents `half` (..., 3) is pushed, not grasped: its narrow side is
@@ -21,7 +24,7 @@ def is_pushed(half: jax.Array) -> jax.Array:
     return jnp.minimum(half[..., 0], half[..., 1]) > PUSH_MIN_HALF
 
 
-def fingers_blocked(p_obj, yaw, neighbours) -> jax.Array:
+def fingers_blocked(p_obj: jax.Array, yaw: float | jax.Array, neighbours: Neighbours) -> jax.Array:
     """() how many of the two open fingers, at wrist yaw `yaw` over `p_obj` (3,), come down inside a
     neighbour's footprint (`neighbours`: positions (M, 3), yaws (M,), half extents (M, 3), mask (M,))."""
     pos, yaws, halves, mask = neighbours
@@ -34,7 +37,9 @@ def fingers_blocked(p_obj, yaw, neighbours) -> jax.Array:
     return jnp.sum(inside)
 
 
-def grasp_yaw(p_obj, y_obj, half, neighbours) -> jax.Array:
+def grasp_yaw(
+    p_obj: jax.Array, y_obj: float | jax.Array, half: jax.Array, neighbours: Neighbours
+) -> jax.Array:
     """The fingers close across the box's narrow side (along the gripper's y at yaw 0, as sim/expert.py). A
     square footprint (a bowl, a can, a mug) has two such sides: the one whose fingers land clear of the
     neighbours (the plate beside a bowl), the first on a tie."""
